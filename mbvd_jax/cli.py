@@ -1,0 +1,67 @@
+"""Shared command-line plumbing: one-line errors and config assembly."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from mbvd_jax import config as C
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, exit code 2."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors are a single line (no usage dump)."""
+
+    def error(self, message):  # noqa: D401 - argparse API
+        raise UsageError(message)
+
+
+def run_main(main, argv=None) -> int:
+    """Call ``main(argv)``, turning user errors into one line on stderr and exit code 2."""
+    try:
+        return main(argv) or 0
+    except (UsageError, C.ConfigError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def preset_files(env_name: str, algo: str) -> list[Path]:
+    """The repository's scenario and algorithm YAMLs that apply, if present."""
+    files = [CONFIG_DIR / "algo" / f"{algo}.yaml", CONFIG_DIR / "env" / f"{env_name}.yaml"]
+    return [f for f in files if f.is_file()]
+
+
+def assemble_config(*, env_name: str | None, algo: str | None, config_file: str | None,
+                    sets: list[str], sweeps: list[str], extra: dict) -> C.Config:
+    """Defaults < algorithm and scenario presets < --config file < flags < --set < --sweep."""
+    user = C.load_yaml(config_file) if config_file else {}
+    algo = algo or user.get("algo") or C.Config().algo
+    env_name = env_name or (user.get("env") or {}).get("name") or C.EnvConfig().name
+    data: dict = {}
+    for f in preset_files(env_name, algo):
+        data = C.merge(data, C.load_yaml(f))
+    data = C.merge(data, user)
+    data = C.set_dotted(data, "algo", algo)
+    data = C.set_dotted(data, "env.name", env_name)
+    for key, value in extra.items():
+        if value is not None:
+            data = C.set_dotted(data, key, value)
+    for text in sets:
+        key, value = C.parse_assignment(text)
+        data = C.set_dotted(data, key, value)
+    if sweeps:
+        sweep = dict(data.get("sweep") or {})
+        for text in sweeps:
+            key, values = C.parse_sweep(text)
+            sweep[key] = values
+        data["sweep"] = sweep
+    return C.from_dict(data)

@@ -1,0 +1,153 @@
+"""Collect whole episodes with an epsilon-greedy GRU policy.
+
+One call runs ``E`` envs from reset until every one of them has terminated or
+reached the episode limit (a ``lax.while_loop``, so a batch of early
+terminations ends early) and returns them as :class:`Episode` records ready for
+replay.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mbvd_jax.networks import agent_inputs
+from mbvd_jax.normalize import NormStats, normalize
+
+
+@struct.dataclass
+class Episode:
+    """One stored episode; what the learner needs, once.
+
+    Observations are not stored: they are gathers of ``state``.
+
+    Attributes:
+      state: [T+1, S] global state before each step and after the last one.
+      actions: [T, n] joint action (uint8 when K <= 256).
+      reward: [T] shared reward.
+      terminated: [T] the step ended the episode by termination (not truncation).
+      filled: [T] the step was taken (False after the episode ended).
+      avail: [T+1, n, K] action masks, only for envs with real masks (else None).
+    """
+
+    state: jnp.ndarray
+    actions: jnp.ndarray
+    reward: jnp.ndarray
+    terminated: jnp.ndarray
+    filled: jnp.ndarray
+    avail: jnp.ndarray | None = None
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Per-env summaries of a collection call: ``ret [E]``, ``length [E]``."""
+
+    ret: jnp.ndarray
+    length: jnp.ndarray
+
+
+def action_dtype(num_actions: int):
+    return jnp.uint8 if num_actions <= 256 else jnp.int32
+
+
+def empty_episode(env, state_dtype, lead: tuple[int, ...] = ()) -> Episode:
+    """Zero episode record(s) with leading shape ``lead``."""
+    T, n = env.episode_limit, env.num_agents
+    avail = None
+    if env.has_action_masks:
+        avail = jnp.zeros((*lead, T + 1, n, env.num_actions), jnp.bool_)
+    return Episode(
+        state=jnp.zeros((*lead, T + 1, env.state_size), state_dtype),
+        actions=jnp.zeros((*lead, T, n), action_dtype(env.num_actions)),
+        reward=jnp.zeros((*lead, T), jnp.float32),
+        terminated=jnp.zeros((*lead, T), jnp.bool_),
+        filled=jnp.zeros((*lead, T), jnp.bool_),
+        avail=avail,
+    )
+
+
+def epsilon_greedy(key, q: jnp.ndarray, avail: jnp.ndarray, epsilon) -> jnp.ndarray:
+    """Per agent: a uniform available action with probability ``epsilon``, else the argmax.
+
+    Args:
+      q: [..., n, A] utilities; avail: [..., n, A] (nonzero = available).
+    Returns:
+      int32 [..., n].
+    """
+    k_explore, k_random = jax.random.split(key)
+    ok = avail > 0
+    greedy = jnp.argmax(jnp.where(ok, q, -jnp.inf), axis=-1)
+    uniform = jax.random.categorical(k_random, jnp.where(ok, 0.0, -jnp.inf), axis=-1)
+    explore = jax.random.uniform(k_explore, greedy.shape) < epsilon
+    return jnp.where(explore, uniform, greedy).astype(jnp.int32)
+
+
+def collect(env, agent, agent_params: Any, norm: NormStats | None, epsilon, key,
+            num_envs: int, state_dtype=jnp.float32) -> tuple[Episode, EpisodeStats]:
+    """Run ``num_envs`` episodes to their end.
+
+    Args:
+      env: an ``envs`` environment.
+      agent: the ``AgentRNN`` module; ``agent_params`` its parameters.
+      norm: state statistics used for the agent's inputs (None: raw).
+      epsilon: exploration rate (0 for greedy evaluation); may be traced.
+    Returns:
+      ``Episode`` records with leading axis [E] and their returns and lengths.
+    """
+    T, n, H = env.episode_limit, env.num_agents, agent.hidden_dim
+    key, k_reset = jax.random.split(key)
+    env_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+    ep = empty_episode(env, state_dtype, (num_envs,))
+    ep = ep.replace(state=ep.state.at[:, 0].set(env_state.global_state.astype(state_dtype)))
+    if env.has_action_masks:
+        ep = ep.replace(avail=ep.avail.at[:, 0].set(env_state.avail_actions > 0))
+    obs_index = jnp.asarray(env.obs_index)
+    obs_mask = jnp.asarray(env.obs_mask)
+
+    def cond(c):
+        t, _, _, _, done, *_ = c
+        return (t < T) & ~jnp.all(done)
+
+    def body(c):
+        t, env_state, h, last_a, done, key, ep, ret, length = c
+        key, k_act = jax.random.split(key)
+        state = normalize(norm, env_state.global_state)
+        obs = state[..., obs_index] * obs_mask
+        h, q = agent.apply(agent_params, h, agent_inputs(obs, last_a, env.num_actions))
+        actions = epsilon_greedy(k_act, q, env_state.avail_actions, epsilon)
+        nxt = jax.vmap(env.step)(env_state, actions)
+        live = ~done
+        # Steps after an episode's end are recorded as zeros: masked everywhere,
+        # and never a source of non-finite values in masked arithmetic.
+        new_state = jnp.where(live[:, None], nxt.global_state, 0.0).astype(state_dtype)
+        ep = ep.replace(
+            state=ep.state.at[:, t + 1].set(new_state),
+            actions=ep.actions.at[:, t].set(jnp.where(live[:, None], actions, 0).astype(
+                ep.actions.dtype)),
+            reward=ep.reward.at[:, t].set(jnp.where(live, nxt.reward, 0.0)),
+            terminated=ep.terminated.at[:, t].set(live & nxt.terminated),
+            filled=ep.filled.at[:, t].set(live),
+        )
+        if env.has_action_masks:
+            ep = ep.replace(avail=ep.avail.at[:, t + 1].set(nxt.avail_actions > 0))
+        ret = ret + jnp.where(live, nxt.reward, 0.0)
+        length = length + live.astype(jnp.int32)
+        done = done | nxt.terminated | nxt.truncated
+        return t + 1, nxt, h, actions, done, key, ep, ret, length
+
+    carry = (
+        jnp.int32(0),
+        env_state,
+        jnp.zeros((num_envs, n, H)),
+        jnp.full((num_envs, n), -1, jnp.int32),
+        jnp.zeros(num_envs, jnp.bool_),
+        key,
+        ep,
+        jnp.zeros(num_envs),
+        jnp.zeros(num_envs, jnp.int32),
+    )
+    *_, ep, ret, length = jax.lax.while_loop(cond, body, carry)
+    return ep, EpisodeStats(ret=ret, length=length)

@@ -1,0 +1,174 @@
+"""The learner: loss over a sampled batch of episodes, one update, target sync."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from mbvd_jax.algos import AlgoSpec
+from mbvd_jax.collect import Episode
+from mbvd_jax.losses import double_q_next_actions, gather_q, td_loss, td_targets
+from mbvd_jax.networks import AgentRNN, agent_inputs, unroll_agent
+from mbvd_jax.normalize import normalize
+from mbvd_jax.replay import buffer_can_sample, buffer_sample
+from mbvd_jax.state import HyperParams, TrainState
+
+
+@dataclass(frozen=True)
+class Learner:
+    """Static parts of the learner: modules, sizes and options (hashable, not traced)."""
+
+    algo: AlgoSpec
+    agent: AgentRNN
+    mixer: Any
+    world_model: Any  # WorldModel or None
+    num_agents: int
+    num_actions: int
+    obs_index: Any  # np.int32 [n, O]
+    obs_mask: Any  # np.float32 [n, O]
+    has_action_masks: bool
+    batch_size: int
+    horizon: int
+    posterior_input: str
+    prior_action_loss: str
+
+    def optimizer(self, decay: float, eps: float) -> optax.GradientTransformation:
+        """RMSProp (PyTorch's form: eps outside the root) after global-norm clipping.
+
+        Learning rate and clip norm are injected hyperparameters so that runs of
+        a sweep carry their own values in the optimizer state.
+        """
+
+        def make(learning_rate, max_norm):
+            return optax.chain(
+                optax.clip_by_global_norm(max_norm),
+                optax.rmsprop(learning_rate, decay=decay, eps=eps, eps_in_sqrt=False),
+            )
+
+        return optax.inject_hyperparams(make)(learning_rate=5e-4, max_norm=10.0)
+
+
+def time_major(batch: Episode) -> Episode:
+    """[B, T, ...] -> [T, B, ...] for every field."""
+    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), batch)
+
+
+def valid_states(filled: jnp.ndarray) -> jnp.ndarray:
+    """[T+1, B]: state t is real (t = 0, or step t-1 was taken)."""
+    return jnp.concatenate([jnp.ones_like(filled[:1]), filled], axis=0)
+
+
+def agent_forward(learner: Learner, params, target_params, states, actions):
+    """Online and target agent networks over whole episodes in one time scan.
+
+    Args:
+      states: [T+1, B, S] (normalised) global states; actions: [T, B, n] int.
+    Returns:
+      (hs, qs, target_hs, target_qs), each [T+1, B, n, H or A].
+    """
+    T1, B = states.shape[:2]
+    n, A = learner.num_agents, learner.num_actions
+    obs = states[..., jnp.asarray(learner.obs_index)] * jnp.asarray(learner.obs_mask)
+    last = jnp.concatenate([jnp.full((1, B, n), -1, jnp.int32), actions.astype(jnp.int32)], 0)
+    inputs = agent_inputs(obs, last, A)
+    resets = jnp.zeros((T1, B), jnp.bool_)
+    h0 = jnp.zeros((B, n, learner.agent.hidden_dim))
+    # One scan for both parameter sets halves the sequential depth of the unroll.
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, jax.lax.stop_gradient(
+        target_params))
+    hs, qs = jax.vmap(lambda p: unroll_agent(learner.agent, p, inputs, resets, h0))(both)
+    return hs[0], qs[0], hs[1], qs[1]
+
+
+def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key,
+            learner: Learner):
+    """Total loss of one batch and its metrics.
+
+    Args:
+      batch: sampled episodes, time-major: state [T+1, B, S], actions [T, B, n], ...
+    """
+    states = normalize(norm, batch.state)
+    actions = batch.actions.astype(jnp.int32)
+    hs, qs, target_hs, target_qs = agent_forward(learner, params["agent"],
+                                                 target_params["agent"], states, actions)
+    if learner.has_action_masks:
+        avail = batch.avail.astype(jnp.float32)
+    else:
+        avail = jnp.ones(qs.shape, jnp.float32)
+    chosen = gather_q(qs[:-1], actions)
+    next_actions = double_q_next_actions(jax.lax.stop_gradient(qs[1:]), avail[1:])
+    target_chosen = gather_q(target_qs[1:], next_actions)
+
+    metrics = {}
+    aux_total = 0.0
+    mixer_state = states
+    if learner.algo.aggregate is not None:
+        s_roll, aux, wm_metrics = world_model_terms(learner, params, hs, target_hs, actions,
+                                                    avail, states, batch.filled, key, hp)
+        mixer_state = jnp.concatenate([states, s_roll], axis=-1)
+        if learner.algo.world_model:
+            weights = {"rc": hp.w_rc, "rc_prior": hp.w_rc_prior, "kl_prior_std": hp.w_kl,
+                       "kl_balance": hp.w_kl, "fa": hp.w_fa}
+            for name, value in aux.items():
+                aux_total = aux_total + weights[name] * value
+                metrics[f"loss_{name}"] = value
+            metrics.update(wm_metrics)
+
+    q_tot = learner.mixer.apply(params["mixer"], chosen, mixer_state[:-1])
+    next_q_tot = learner.mixer.apply(target_params["mixer"], target_chosen,
+                                     jax.lax.stop_gradient(mixer_state[1:]))
+    y = td_targets(batch.reward, batch.terminated.astype(jnp.float32), next_q_tot, hp.gamma)
+    mask = batch.filled.astype(jnp.float32)
+    td = td_loss(q_tot, y, mask)
+    metrics["loss_td"] = td
+    metrics["q_tot_mean"] = (q_tot * mask).sum() / jnp.maximum(mask.sum(), 1.0)
+    return td + aux_total, metrics
+
+
+def world_model_terms(learner: Learner, params, hs, target_hs, actions, avail, states, filled,
+                      key, hp: HyperParams):
+    """Aggregated rollout state [T+1, B, S] and the world-model losses."""
+    from mbvd_jax.imagination import world_model_forward
+
+    agent, agent_params = learner.agent, params["agent"]
+
+    def q_fn(h):
+        return agent.apply(agent_params, h, method=AgentRNN.q_values)
+
+    h_post = target_hs if learner.posterior_input == "target" else jax.lax.stop_gradient(hs)
+    return world_model_forward(
+        learner.world_model, params["world_model"], q_fn,
+        h_post=h_post, h_online=hs, actions=actions, avail=avail, states=states,
+        valid=valid_states(filled), key=key, mode=learner.algo.aggregate,
+        horizon=learner.horizon, action_loss=learner.prior_action_loss, alpha=hp.kl_alpha,
+    )
+
+
+def update_step(ts: TrainState, tx: optax.GradientTransformation, learner: Learner):
+    """One gradient step on a fresh batch (a no-op until the buffer holds a batch)."""
+    key, k_sample, k_loss = jax.random.split(ts.key, 3)
+    batch = time_major(buffer_sample(ts.buffer, k_sample, learner.batch_size))
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    (loss, metrics), grads = grad_fn(ts.params, ts.target_params, batch, ts.norm, ts.hp, k_loss,
+                                     learner)
+    updates, opt_state = tx.update(grads, ts.opt_state, ts.params)
+    params = optax.apply_updates(ts.params, updates)
+    ready = buffer_can_sample(ts.buffer, learner.batch_size)
+    # Under vmap a cond runs both branches anyway; a select says the same plainly.
+    pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
+    metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads),
+               "updated": ready.astype(jnp.float32)}
+    ts = ts.replace(params=pick(params, ts.params), opt_state=pick(opt_state, ts.opt_state),
+                    updates=ts.updates + ready.astype(jnp.int32), key=key)
+    return ts, metrics
+
+
+def target_sync(ts: TrainState) -> TrainState:
+    """Hard copy of the online parameters every ``target_update_episodes`` episodes."""
+    due = ts.episodes - ts.last_sync >= ts.hp.target_update_episodes
+    target = jax.tree.map(lambda p, t: jnp.where(due, p, t), ts.params, ts.target_params)
+    return ts.replace(target_params=target, last_sync=jnp.where(due, ts.episodes, ts.last_sync))

@@ -1,0 +1,119 @@
+"""Run outputs: metrics.csv, TensorBoard events and the progress bar."""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Columns that always lead metrics.csv, in this order; metric names follow.
+LEAD_COLUMNS = ["run", "seed", "env_steps", "episodes", "updates", "train_return",
+                "test_return", "test_return_std", "sps", "wall_time"]
+
+
+def summarize_chunk(metrics: dict[str, np.ndarray]) -> list[dict[str, float]]:
+    """Per-run summary of a chunk's metrics (leaves [R, iterations]).
+
+    Counters take their last value; everything else the mean over iterations
+    with an update (NaN entries mark iterations without one).
+    """
+    counters = {"env_steps", "episodes", "updates"}
+    runs = next(iter(metrics.values())).shape[0]
+    rows = []
+    for r in range(runs):
+        row = {}
+        for name, value in metrics.items():
+            v = np.asarray(value[r], dtype=np.float64)
+            if name in counters:
+                row[name] = int(v[-1])
+            else:
+                ok = ~np.isnan(v)
+                row[name] = float(v[ok].mean()) if ok.any() else math.nan
+        rows.append(row)
+    return rows
+
+
+class MetricsWriter:
+    """Appends one row per run per log point to ``metrics.csv`` (and TensorBoard)."""
+
+    def __init__(self, run_dir: Path, run_columns: list[str], tensorboard: bool,
+                 resume: bool = False):
+        self.path = run_dir / "metrics.csv"
+        self.run_columns = run_columns
+        self._fields: list[str] | None = None
+        if resume and self.path.exists():
+            with self.path.open() as f:
+                header = f.readline().strip()
+            self._fields = header.split(",") if header else None
+        self._tb = None
+        if tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+
+                self._tb = SummaryWriter(str(run_dir / "tensorboard"))
+            except ImportError:
+                print("note: tensorboardX is not installed; no TensorBoard events",
+                      file=sys.stderr)
+
+    def write(self, rows: list[dict[str, Any]], run_labels: list[str]) -> None:
+        if not rows:
+            return
+        if self._fields is None:
+            names = sorted({k for row in rows for k in row} - set(LEAD_COLUMNS)
+                           - set(self.run_columns))
+            self._fields = LEAD_COLUMNS[:2] + self.run_columns + LEAD_COLUMNS[2:] + names
+            with self.path.open("w", newline="") as f:
+                csv.writer(f).writerow(self._fields)
+        with self.path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self._fields, extrasaction="ignore")
+            for row in rows:
+                w.writerow({k: _fmt(row.get(k, "")) for k in self._fields})
+        if self._tb is not None:
+            for row, label in zip(rows, run_labels, strict=True):
+                step = int(row["env_steps"])
+                for key, value in row.items():
+                    if isinstance(value, int | float) and key not in ("run", "seed") and \
+                            not (isinstance(value, float) and math.isnan(value)):
+                        self._tb.add_scalar(f"{label}/{key}", value, step)
+            self._tb.flush()
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.6g}"
+    return v
+
+
+class Progress:
+    """A tqdm bar over env steps per run, or plain lines when not on a terminal."""
+
+    def __init__(self, total: int, initial: int, enabled: bool):
+        self._bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True,
+                             file=sys.stderr, smoothing=0.3)
+        self._last = initial
+
+    def update(self, env_steps: int, sps: float, median_test: float | None) -> None:
+        if self._bar is None:
+            return
+        self._bar.update(max(0, env_steps - self._last))
+        self._last = env_steps
+        post = {"SPS": f"{sps:,.0f}"}
+        if median_test is not None and not math.isnan(median_test):
+            post["test"] = f"{median_test:.1f}"
+        self._bar.set_postfix(post, refresh=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()

@@ -1,0 +1,80 @@
+"""TD targets, double-Q action selection, masks and masked means.
+
+Shapes: `[T, B]` per step, `[T, B, n]` per agent, `[T, B, n, A]` per action;
+time is axis 0 wherever a function looks along time.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean of `x` over entries where `mask` (broadcastable to `x`) is non-zero.
+
+    Masked entries are zeroed with `where`, not multiplied, so an inf or NaN
+    there (e.g. a -inf Q of an unavailable action) cannot leak in. Returns 0
+    when the mask sums to 0.
+    """
+    mask = jnp.broadcast_to(mask, x.shape).astype(x.dtype)
+    total = jnp.sum(jnp.where(mask != 0, x * mask, 0.0))
+    count = jnp.sum(mask)
+    return jnp.where(count > 0, total / jnp.where(count > 0, count, 1.0), 0.0)
+
+
+def td_targets(
+    rewards: jax.Array, terminated: jax.Array, next_q_tot: jax.Array, gamma
+) -> jax.Array:
+    """One-step targets `y = r + gamma * (1 - terminated) * next_q_tot`, all `[T, B]`.
+
+    `next_q_tot[t]` must already be the target-network value at `t + 1`. Only a
+    real termination cuts the bootstrap: a time-limit truncation has
+    `terminated = False` and bootstraps. `gamma` may be traced (per-seed sweeps).
+    """
+    not_done = 1.0 - terminated.astype(rewards.dtype)
+    return rewards + gamma * not_done * next_q_tot
+
+
+def double_q_next_actions(online_qs_next: jax.Array, avail_next: jax.Array) -> jax.Array:
+    """Greedy next actions of the online net over available actions.
+
+    Args:
+      online_qs_next: `[T, B, n, A]` online-network Qs at `t + 1`.
+      avail_next: `[T, B, n, A]` available-action mask (bool or 0/1) at `t + 1`.
+
+    Returns:
+      `[T, B, n]` int32. An agent with no available action gets action 0.
+    """
+    masked = jnp.where(avail_next != 0, online_qs_next, -jnp.inf)
+    return jnp.argmax(masked, axis=-1).astype(jnp.int32)
+
+
+def gather_q(qs: jax.Array, actions: jax.Array) -> jax.Array:
+    """Q of the chosen actions: `qs [..., n, A]`, `actions [..., n]` int -> `[..., n]`."""
+    idx = actions.astype(jnp.int32)[..., None]
+    return jnp.take_along_axis(qs, idx, axis=-1)[..., 0]
+
+
+def td_loss(q_tot: jax.Array, y: jax.Array, mask: jax.Array) -> jax.Array:
+    """Masked mean of `(sg(y) - q_tot)^2`, all `[T, B]` -> scalar.
+
+    The stop-gradient is applied here so no caller can differentiate through the
+    targets (and hence the target networks) by mistake.
+    """
+    return masked_mean(jnp.square(jax.lax.stop_gradient(y) - q_tot), mask)
+
+
+def mask_from(filled: jax.Array, terminated: jax.Array) -> jax.Array:
+    """Float mask `[T, B]` of steps that count in the TD loss.
+
+    `mask[t] = filled[t] * (1 - any(terminated[:t]))`: a step counts if it was
+    really taken and no earlier step of the episode terminated. The terminal step
+    itself counts (its target simply does not bootstrap). PyMARL multiplies by
+    `terminated[t - 1]` only, which equals this when nothing after a termination
+    is marked filled; the cumulative form also holds when a fixed-length collector
+    keeps flagging steps after the end.
+    """
+    term = terminated.astype(jnp.float32)
+    ended_before = jnp.cumsum(term, axis=0) - term
+    return filled.astype(jnp.float32) * (ended_before == 0).astype(jnp.float32)

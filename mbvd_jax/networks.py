@@ -1,0 +1,134 @@
+"""Agent network, agent input builder, agent unroll and the VDN / QMIX mixers.
+
+Axis order: time, then batch, then agents (`[T, B, n, ...]`); every function also
+accepts any extra leading axes where stated as `...`.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+class AgentRNN(nn.Module):
+    """Per-agent recurrent Q network: Dense(H) -> ReLU -> GRUCell(H) -> Dense(A).
+
+    Parameters are shared by all agents: agents are only a leading batch axis of
+    `h` and `x`. Submodules are named in `setup` so that `q_values` reuses the
+    exact head of `__call__` (the imagination rollout reads Q from decoded
+    hidden states with it).
+    """
+
+    num_actions: int
+    hidden_dim: int = 64
+
+    def setup(self):
+        self.encoder = nn.Dense(self.hidden_dim, name="encoder")
+        self.gru = nn.GRUCell(features=self.hidden_dim, name="gru")
+        self.head = nn.Dense(self.num_actions, name="head")
+
+    def __call__(self, h: jax.Array, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """One step. `h [..., H]`, `x [..., D]` -> `(h_new [..., H], q [..., A])`."""
+        h_new, _ = self.gru(h, nn.relu(self.encoder(x)))
+        return h_new, self.head(h_new)
+
+    def q_values(self, h: jax.Array) -> jax.Array:
+        """Q head only: `h [..., H]` -> `q [..., A]`."""
+        return self.head(h)
+
+
+def agent_inputs(obs: jax.Array, last_actions: jax.Array, num_actions: int) -> jax.Array:
+    """Agent network input: obs ++ one-hot(last action) ++ one-hot(agent id).
+
+    Args:
+      obs: `[..., n, O]` float.
+      last_actions: `[..., n]` int; -1 means "no action yet" (t = 0) and maps to
+        an all-zero one-hot, because `jax.nn.one_hot` zeroes out-of-range ids.
+      num_actions: A.
+
+    Returns:
+      `[..., n, O + A + n]`, dtype of `obs`.
+    """
+    n = obs.shape[-2]
+    act = jax.nn.one_hot(last_actions.astype(jnp.int32), num_actions, dtype=obs.dtype)
+    ids = jnp.broadcast_to(jnp.eye(n, dtype=obs.dtype), (*obs.shape[:-1], n))
+    return jnp.concatenate([obs, act, ids], axis=-1)
+
+
+def unroll_agent(
+    module: AgentRNN,
+    params,
+    inputs: jax.Array,
+    resets: jax.Array,
+    h0: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Run the agent network over time with `lax.scan`.
+
+    Args:
+      module: the `AgentRNN`.
+      params: its parameters.
+      inputs: `[T, B, n, D]`.
+      resets: `[T, B]` bool; True zeroes the hidden state before step t reads it
+        (the first step of a new episode must not see the previous episode).
+      h0: `[B, n, H]` hidden state before step 0.
+
+    Returns:
+      `hs [T, B, n, H]` (hidden state after step t, the one that produced
+      `qs[t]`) and `qs [T, B, n, A]`.
+    """
+
+    def step(h, xs):
+        x, reset = xs
+        h = jnp.where(reset[..., None, None], jnp.zeros_like(h), h)
+        h, q = module.apply(params, h, x)
+        return h, (h, q)
+
+    _, (hs, qs) = jax.lax.scan(step, h0, (inputs, resets))
+    return hs, qs
+
+
+class VDNMixer(nn.Module):
+    """Q_tot = sum of the agents' chosen Qs. No parameters; the state is ignored."""
+
+    @nn.compact
+    def __call__(self, agent_qs: jax.Array, state: jax.Array) -> jax.Array:
+        """`agent_qs [..., n]`, `state [..., S]` -> `[...]`."""
+        del state
+        return jnp.sum(agent_qs, axis=-1)
+
+
+class QMixer(nn.Module):
+    """QMIX monotonic mixer with state-conditioned hypernetworks.
+
+    Monotonicity in every agent Q comes from the absolute value on both mixing
+    weights (ELU is increasing); the biases are unconstrained.
+    """
+
+    embed_dim: int = 32
+    hypernet_dim: int = 64
+
+    @nn.compact
+    def __call__(self, agent_qs: jax.Array, state: jax.Array) -> jax.Array:
+        """`agent_qs [..., n]`, `state [..., S]` -> `q_tot [...]`."""
+        n, e = agent_qs.shape[-1], self.embed_dim
+        w1 = nn.Dense(self.hypernet_dim, name="hyper_w1_0")(state)
+        w1 = jnp.abs(nn.Dense(e * n, name="hyper_w1_1")(nn.relu(w1)))
+        w1 = w1.reshape(*w1.shape[:-1], n, e)
+        b1 = nn.Dense(e, name="hyper_b1")(state)
+        w2 = nn.Dense(self.hypernet_dim, name="hyper_w2_0")(state)
+        w2 = jnp.abs(nn.Dense(e, name="hyper_w2_1")(nn.relu(w2)))
+        v = nn.Dense(e, name="hyper_b2_0")(state)
+        b2 = nn.Dense(1, name="hyper_b2_1")(nn.relu(v))[..., 0]
+        hidden = nn.elu(jnp.einsum("...n,...ne->...e", agent_qs, w1) + b1)
+        return jnp.sum(hidden * w2, axis=-1) + b2
+
+
+MIXERS: dict[str, type[nn.Module]] = {"vdn": VDNMixer, "qmix": QMixer}
+
+
+def make_mixer(name: str, **kwargs) -> nn.Module:
+    """Build a mixer from `MIXERS` by name; extra kwargs go to its constructor."""
+    if name not in MIXERS:
+        raise ValueError(f"unknown mixer {name!r}; valid names: {sorted(MIXERS)}")
+    return MIXERS[name](**kwargs)

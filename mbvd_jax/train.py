@@ -1,0 +1,246 @@
+"""Train QMIX, VDN, MBVD and its ablations: ``python -m mbvd_jax.train --env NAME``.
+
+The thin shell around :func:`mbvd_jax.trainer.make_train`: assembles the
+config, prepares the run directory, and runs compiled chunks in a Python loop
+that logs, evaluates and checkpoints between them.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from mbvd_jax import config as C
+from mbvd_jax.cli import OneLineParser, UsageError, assemble_config, run_main
+
+
+def build_parser() -> OneLineParser:
+    p = OneLineParser(
+        prog="python -m mbvd_jax.train",
+        description="Train a value-decomposition learner on a multi-agent MuJoCo (MJX) task. "
+        "Config precedence: defaults < configs/algo/ALGO.yaml < configs/env/ENV.yaml < "
+        "--config < flags < --set < --sweep.",
+        epilog="Config fields (set with --set section.key=value):\n  "
+        + "\n  ".join(C.describe()),
+        formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--env", help="scenario, e.g. halfcheetah_6x1 (see envs.list_scenarios())")
+    p.add_argument("--algo", help="mbvd (default), qmix, vdn, qmix_rs or qmix_ls")
+    p.add_argument("--seeds", type=int, help="seeds trained side by side (train.seeds)")
+    p.add_argument("--total-steps", type=int, help="env steps per seed (train.total_steps)")
+    p.add_argument("--config", help="YAML file with config overrides")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one config field (repeatable)")
+    p.add_argument("--sweep", action="append", default=[], metavar="SECTION.KEY=V1,V2",
+                   help="train every value of a sweepable field in the same program "
+                   "(repeatable; the product of all sweeps times the seeds is trained)")
+    p.add_argument("--run-dir", help="output directory (default runs/<env>-<algo>-<time>)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
+    p.add_argument("--overwrite", action="store_true",
+                   help="delete an existing --run-dir and start afresh")
+    p.add_argument("--devices", type=int, help="devices to shard runs over (run.devices)")
+    return p
+
+
+def make_env(cfg: C.Config):
+    import envs
+
+    try:
+        return envs.make(cfg.env.name, **cfg.env.overrides())
+    except ValueError as err:
+        raise UsageError(str(err).splitlines()[0]) from None
+
+
+def prepare_run_dir(cfg: C.Config, run_dir: str | None, resume: bool, overwrite: bool) -> Path:
+    """Create (or check, for --resume) the run directory without losing anything."""
+    if resume and overwrite:
+        raise UsageError("--resume and --overwrite exclude each other")
+    if run_dir is None:
+        if resume:
+            raise UsageError("--resume needs --run-dir")
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        run_dir = f"runs/{cfg.env.name.replace('|', '_')}-{cfg.algo}-{stamp}"
+    path = Path(run_dir)
+    if resume:
+        if not (path / "config.yaml").is_file():
+            raise UsageError(f"--resume: {path} holds no run (no config.yaml)")
+        saved = C.from_dict(C.load_yaml(path / "config.yaml"))
+        if _comparable(saved) != _comparable(cfg):
+            raise UsageError(f"--resume: the config differs from the one saved in {path} "
+                             "(only train.total_steps may change)")
+        return path
+    if path.exists() and any(path.iterdir()):
+        if not overwrite:
+            raise UsageError(f"run directory {path} exists; pass --resume to continue it or "
+                             "--overwrite to replace it")
+        shutil.rmtree(path)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _comparable(cfg: C.Config) -> dict:
+    d = C.to_dict(cfg)
+    d["train"].pop("total_steps")
+    for key in ("progress", "tensorboard", "compile_cache", "devices"):
+        d["run"].pop(key)
+    return d
+
+
+def setup_compile_cache(cfg: C.Config) -> None:
+    """JAX's persistent compilation cache, so a second run of a config skips compiling."""
+    import jax
+
+    where = cfg.run.compile_cache
+    if where == "off":
+        return
+    if where == "auto":
+        base = os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache"))
+        where = os.path.join(base, "mbvd_jax", "jax_cache")
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+@dataclass
+class TrainResult:
+    """What a finished (or stopped) training call leaves behind."""
+
+    state: object
+    run_dir: Path
+    env_steps: int
+    test_returns: np.ndarray | None  # [R, eval_episodes] of the last evaluation
+
+
+def run_labels(runs) -> list[str]:
+    labels = []
+    for r in runs:
+        parts = [f"{k}={v}" for k, v in r.point.items()]
+        labels.append("/".join([*parts, f"seed{r.seed}"]))
+    return labels
+
+
+def train(cfg: C.Config, run_dir: Path, *, resume: bool = False, env=None,
+          max_chunks: int | None = None) -> TrainResult:
+    """Run training to ``cfg.train.total_steps`` env steps per run (Python API)."""
+    import jax
+
+    from mbvd_jax import checkpoint as ckpt
+    from mbvd_jax.logging import MetricsWriter, Progress, summarize_chunk
+    from mbvd_jax.sharding import shard_runs
+    from mbvd_jax.trainer import make_train
+
+    env = env if env is not None else make_env(cfg)
+    run_dir = Path(run_dir)
+    if jax.default_backend() == "cpu":
+        print("note: no GPU found, training on the CPU", file=sys.stderr)
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(C.to_dict(cfg), sort_keys=False))
+
+    trainer = make_train(cfg, env)
+    runs = trainer.runs
+    labels = run_labels(runs)
+    manager = ckpt.CheckpointManager(run_dir, cfg)
+    ts = trainer.init()
+    last_test = None
+    if resume and manager.latest_step() is not None:
+        ts, extra = manager.restore(ts)
+        last_test = extra.get("test_returns")
+    ts = shard_runs(ts, cfg.run.devices)
+
+    writer = MetricsWriter(run_dir, list(runs[0].point), cfg.run.tensorboard, resume=resume)
+    steps = int(np.min(np.asarray(ts.env_steps)))
+    progress = Progress(cfg.train.total_steps, steps, cfg.run.progress)
+    next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
+    next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
+    eval_key = jax.random.key(cfg.train.seed + 10_007)
+    t_start, steps_start = time.perf_counter(), steps
+    chunks = 0
+    try:
+        while steps < cfg.train.total_steps and (max_chunks is None or chunks < max_chunks):
+            t0 = time.perf_counter()
+            ts, metrics = trainer.chunk(ts)
+            metrics = jax.device_get(metrics)
+            chunks += 1
+            prev = steps
+            steps = int(np.min(np.asarray(metrics["env_steps"])[:, -1]))
+            elapsed = time.perf_counter() - t0
+            sps = (steps - prev) * len(runs) / max(elapsed, 1e-9)
+            if np.asarray(metrics["nonfinite"]).any():
+                bad = np.where(np.asarray(metrics["nonfinite"]).any(axis=1))[0]
+                raise NonFiniteLoss(f"non-finite loss at env step ~{steps} in run "
+                                    f"{labels[bad[0]]}; the last good checkpoint is kept")
+            rows = summarize_chunk({k: v for k, v in metrics.items() if k != "nonfinite"})
+            test = None
+            if steps >= next_eval or steps >= cfg.train.total_steps:
+                eval_key, k = jax.random.split(eval_key)
+                last_test = np.asarray(trainer.evaluate(ts, k))
+                test = last_test
+                next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
+            wall = time.perf_counter() - t_start
+            for r, row in enumerate(rows):
+                row.update(run=r, seed=runs[r].seed, sps=sps, wall_time=wall, **runs[r].point)
+                if test is not None:
+                    row.update(test_return=float(test[r].mean()),
+                               test_return_std=float(test[r].std()))
+            writer.write(rows, labels)
+            median = float(np.median(test.mean(axis=1))) if test is not None else (
+                float(np.median(last_test.mean(axis=1))) if last_test is not None else None)
+            progress.update(min(steps, cfg.train.total_steps), sps, median)
+            if steps >= next_save:
+                manager.save(steps, ts, {"test_returns": last_test})
+                next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
+        if steps > 0 and manager.latest_step() != steps:
+            manager.save(steps, ts, {"test_returns": last_test})
+    finally:
+        manager.wait()
+        progress.close()
+        writer.close()
+    total = time.perf_counter() - t_start
+    if cfg.run.progress and total > 0:
+        print(f"done: {steps:,} env steps per run, {len(runs)} runs, "
+              f"{(steps - steps_start) * len(runs) / total:,.0f} env steps/s overall; "
+              f"run directory {run_dir}", file=sys.stderr)
+    return TrainResult(state=ts, run_dir=run_dir, env_steps=steps, test_returns=last_test)
+
+
+class NonFiniteLoss(UsageError):
+    """Training diverged; reported in one line, the last good checkpoint stays."""
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    for name in ("seeds", "total_steps", "devices"):
+        v = getattr(args, name)
+        if v is not None and v < (0 if name == "devices" else 1):
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    extra = {"train.seeds": args.seeds, "train.total_steps": args.total_steps,
+             "run.devices": args.devices}
+    if args.resume and args.run_dir and (Path(args.run_dir) / "config.yaml").is_file() and \
+            not (args.env or args.algo or args.config or args.set or args.sweep):
+        cfg = C.from_dict(C.load_yaml(Path(args.run_dir) / "config.yaml"))
+        for key, value in extra.items():
+            if value is not None:
+                cfg = C.replace_dotted(cfg, key, value)
+    else:
+        cfg = assemble_config(env_name=args.env, algo=args.algo, config_file=args.config,
+                              sets=args.set, sweeps=args.sweep, extra=extra)
+    env = make_env(cfg)  # a bad scenario fails before the run directory is touched
+    run_dir = prepare_run_dir(cfg, args.run_dir, args.resume, args.overwrite)
+    setup_compile_cache(cfg)
+    result = train(cfg, run_dir, resume=args.resume, env=env)
+    if result.test_returns is not None and not math.isnan(float(result.test_returns.mean())):
+        med = float(np.median(result.test_returns.mean(axis=1)))
+        print(f"median test return over runs: {med:.2f}", file=sys.stderr)
+    return 0
+
+
+
+if __name__ == "__main__":
+    sys.exit(run_main(main))

@@ -1,0 +1,206 @@
+"""``make_train``: the compiled training program of one configuration.
+
+The program works on a batch of *runs* (sweep points x seeds) along a leading
+axis: ``chunk = jit(vmap(scan(iteration)))`` with the carry donated. A Python
+loop (``mbvd_jax.train``) calls it, and logs, evaluates and checkpoints between
+calls.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mbvd_jax.algos import get_algo
+from mbvd_jax.collect import collect, empty_episode
+from mbvd_jax.config import Config, replace_dotted, sweep_points
+from mbvd_jax.learner import Learner, target_sync, update_step, valid_states
+from mbvd_jax.networks import AgentRNN, make_mixer
+from mbvd_jax.normalize import norm_init, norm_update
+from mbvd_jax.replay import buffer_add, buffer_init
+from mbvd_jax.state import TrainState, epsilon_at, hyper_from_config
+
+STATE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """What distinguishes one run of the batch: its seed and its sweep values."""
+
+    index: int
+    seed: int
+    point: dict[str, Any]
+
+
+def enumerate_runs(cfg: Config) -> list[RunInfo]:
+    """Sweep points (outer) times seeds (inner)."""
+    runs = []
+    for point in sweep_points(cfg):
+        for s in range(cfg.train.seeds):
+            runs.append(RunInfo(len(runs), cfg.train.seed + s, point))
+    return runs
+
+
+def point_config(cfg: Config, point: dict[str, Any]) -> Config:
+    for key, value in point.items():
+        cfg = replace_dotted(cfg, key, value)
+    return dataclasses.replace(cfg, sweep={})
+
+
+def build_learner(cfg: Config, env) -> Learner:
+    algo = get_algo(cfg.algo)
+    world_model = None
+    if algo.aggregate is not None:
+        from mbvd_jax.imagination import WorldModel
+
+        world_model = WorldModel(
+            num_agents=env.num_agents, num_actions=env.num_actions,
+            hidden_dim=cfg.model.hidden_dim, latent_dim=cfg.mbvd.latent_per_agent,
+            state_dim=env.state_size, mlp_dim=cfg.mbvd.mlp_dim, use_fa_head=cfg.mbvd.fa_head,
+            aggregate_states=algo.aggregate == "real_states",
+        )
+    mixer_kw = {}
+    if algo.mixer == "qmix":
+        mixer_kw = {"embed_dim": cfg.model.mixer_embed_dim,
+                    "hypernet_dim": cfg.model.hypernet_dim}
+    return Learner(
+        algo=algo,
+        agent=AgentRNN(num_actions=env.num_actions, hidden_dim=cfg.model.hidden_dim),
+        mixer=make_mixer(algo.mixer, **mixer_kw),
+        world_model=world_model,
+        num_agents=env.num_agents,
+        num_actions=env.num_actions,
+        obs_index=np.asarray(env.obs_index),
+        obs_mask=np.asarray(env.obs_mask),
+        has_action_masks=bool(env.has_action_masks),
+        batch_size=cfg.train.batch_size,
+        horizon=cfg.mbvd.horizon,
+        posterior_input=cfg.mbvd.posterior_input,
+        prior_action_loss=cfg.mbvd.prior_action_loss,
+    )
+
+
+@dataclass(frozen=True)
+class Trainer:
+    """The compiled pieces of one configuration (built by :func:`make_train`).
+
+    Attributes:
+      init: ``init() -> TrainState`` with a leading run axis [R].
+      chunk: ``chunk(ts) -> (ts, metrics)``; metrics leaves are [R, iterations].
+      evaluate: ``evaluate(ts, key) -> returns [R, eval_episodes]`` (greedy).
+      runs: the R runs, in axis order.
+      iterations_per_chunk: iterations (each E episodes) per chunk call.
+    """
+
+    init: Any
+    chunk: Any
+    evaluate: Any
+    runs: list[RunInfo]
+    iterations_per_chunk: int
+    learner: Learner
+    hypers: Any
+
+
+def init_params(learner: Learner, env, key):
+    """Fresh parameters ``{"agent", "mixer"[, "world_model"]}`` of one run."""
+    k_agent, k_mixer, k_wm = jax.random.split(key, 3)
+    n, A = env.num_agents, env.num_actions
+    in_dim = env.obs_size + A + n
+    h = jnp.zeros((1, n, learner.agent.hidden_dim))
+    params = {"agent": learner.agent.init(k_agent, h, jnp.zeros((1, n, in_dim)))}
+    mixer_state = env.state_size * (2 if learner.algo.aggregate is not None else 1)
+    params["mixer"] = learner.mixer.init(k_mixer, jnp.zeros((1, n)), jnp.zeros((1, mixer_state)))
+    if learner.world_model is not None:
+        params["world_model"] = learner.world_model.init(k_wm, h)
+    return params
+
+
+def make_train(cfg: Config, env) -> Trainer:
+    """Bind a configuration and an env into the compiled training program."""
+    learner = build_learner(cfg, env)
+    runs = enumerate_runs(cfg)
+    tc = cfg.train
+    tx = learner.optimizer(tc.rms_decay, tc.rms_eps)
+    state_dtype = STATE_DTYPES[tc.state_dtype]
+    E = tc.envs_per_seed
+    hypers = jax.tree.map(lambda *xs: jnp.stack(xs),
+                          *[hyper_from_config(point_config(cfg, r.point)) for r in runs])
+    keys = jnp.stack([jax.random.key(r.seed) for r in runs])
+
+    def init_run(key, hp):
+        k_params, k_run = jax.random.split(key)
+        params = init_params(learner, env, k_params)
+        opt_state = tx.init(params)
+        opt_state.hyperparams["learning_rate"] = hp.lr
+        opt_state.hyperparams["max_norm"] = hp.grad_clip
+        return TrainState(
+            params=params,
+            target_params=params,
+            opt_state=opt_state,
+            buffer=buffer_init(empty_episode(env, state_dtype), tc.buffer_size),
+            norm=norm_init(env.state_size) if tc.normalize else None,
+            hp=hp,
+            key=k_run,
+            env_steps=jnp.int32(0),
+            episodes=jnp.int32(0),
+            updates=jnp.int32(0),
+            last_sync=jnp.int32(0),
+        )
+
+    def iteration(ts: TrainState, _):
+        key, k_collect = jax.random.split(ts.key)
+        eps = epsilon_at(ts.hp, ts.env_steps)
+        episodes, stats = collect(env, learner.agent, ts.params["agent"], ts.norm, eps, k_collect,
+                                  E, state_dtype)
+        norm = ts.norm
+        if norm is not None:
+            valid = jax.vmap(valid_states)(episodes.filled)
+            norm = norm_update(norm, episodes.state, valid)
+        ts = ts.replace(
+            buffer=buffer_add(ts.buffer, episodes), norm=norm, key=key,
+            env_steps=ts.env_steps + stats.length.sum(), episodes=ts.episodes + E,
+        )
+        ts, upd = jax.lax.scan(lambda s, _: update_step(s, tx, learner), ts, None, length=E)
+        ts = target_sync(ts)
+        done = upd.pop("updated")
+        metrics = {k: _mean_where(v, done) for k, v in upd.items()}
+        metrics["nonfinite"] = jnp.any((done > 0) & ~jnp.isfinite(upd["loss"]))
+        metrics.update(
+            train_return=stats.ret.mean(), episode_length=stats.length.mean().astype(jnp.float32),
+            epsilon=eps, env_steps=ts.env_steps, episodes=ts.episodes, updates=ts.updates,
+        )
+        return ts, metrics
+
+    steps_per_iter = E * env.episode_limit
+    iters = max(1, cfg.run.log_every // steps_per_iter)
+
+    def chunk_run(ts):
+        return jax.lax.scan(iteration, ts, None, length=iters)
+
+    def eval_run(ts, key):
+        _, stats = collect(env, learner.agent, ts.params["agent"], ts.norm, 0.0, key,
+                           cfg.run.eval_episodes, state_dtype)
+        return stats.ret
+
+    def init():
+        return jax.jit(jax.vmap(init_run))(keys, hypers)
+
+    chunk = jax.jit(jax.vmap(chunk_run), donate_argnums=0)
+    evaluate_v = jax.jit(jax.vmap(eval_run))
+
+    def evaluate(ts, key):
+        return evaluate_v(ts, jax.random.split(key, len(runs)))
+
+    return Trainer(init=init, chunk=chunk, evaluate=evaluate, runs=runs,
+                   iterations_per_chunk=iters, learner=learner, hypers=hypers)
+
+
+def _mean_where(x, w):
+    """Mean of ``x`` over entries with ``w > 0``; NaN when there are none (no update)."""
+    total = w.sum()
+    return jnp.where(total > 0, (jnp.where(w > 0, x, 0.0)).sum() / jnp.maximum(total, 1), jnp.nan)

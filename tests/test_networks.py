@@ -1,0 +1,133 @@
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbvd_jax.networks import (
+    MIXERS,
+    AgentRNN,
+    QMixer,
+    VDNMixer,
+    agent_inputs,
+    make_mixer,
+    unroll_agent,
+)
+
+N, A, OBS, H, S = 3, 4, 5, 8, 6
+D = OBS + A + N
+
+
+def _agent(key=0):
+    module = AgentRNN(num_actions=A, hidden_dim=H)
+    params = jax.jit(module.init)(jax.random.key(key), jnp.zeros((N, H)), jnp.zeros((N, D)))
+    return module, params
+
+
+def test_qmix_monotonic_in_agent_qs():
+    mixer = QMixer(embed_dim=8, hypernet_dim=16)
+
+    @jax.jit
+    @jax.vmap
+    def min_grad(key):
+        # Fresh random params and 64 random (qs, state) points per key.
+        k_init, k_q, k_s = jax.random.split(key, 3)
+        params = mixer.init(k_init, jnp.zeros(N), jnp.zeros(S))
+        qs = 10.0 * jax.random.normal(k_q, (64, N))
+        state = 3.0 * jax.random.normal(k_s, (64, S))
+        grads = jax.vmap(jax.grad(mixer.apply, argnums=1), in_axes=(None, 0, 0))(params, qs, state)
+        return jnp.min(grads)
+
+    assert bool(jnp.all(min_grad(jax.random.split(jax.random.key(0), 50)) >= 0.0))
+
+
+def test_qmix_leading_dims():
+    mixer = QMixer()
+    params = jax.jit(mixer.init)(jax.random.key(0), jnp.zeros(N), jnp.zeros(S))
+    qs = jax.random.normal(jax.random.key(1), (4, 2, N))
+    state = jax.random.normal(jax.random.key(2), (4, 2, S))
+    apply = jax.jit(mixer.apply)
+    out = apply(params, qs, state)
+    assert out.shape == (4, 2)
+    np.testing.assert_allclose(out[3, 1], apply(params, qs[3, 1], state[3, 1]), rtol=1e-5)
+
+
+def test_vdn_is_sum():
+    qs = jnp.array([[1.0, 2.0, -4.0], [0.5, 0.5, 0.0]])
+    mixer = make_mixer("vdn")
+    assert isinstance(mixer, VDNMixer)
+    params = mixer.init(jax.random.key(0), qs, jnp.zeros((2, S)))
+    np.testing.assert_allclose(mixer.apply(params, qs, jnp.zeros((2, S))), [-1.0, 1.0])
+
+
+def test_make_mixer_registry():
+    assert set(MIXERS) == {"vdn", "qmix"}
+    assert make_mixer("qmix", embed_dim=16).embed_dim == 16
+    with pytest.raises(ValueError, match="qmix"):
+        make_mixer("qtran")
+
+
+def test_agent_inputs_layout():
+    obs = jnp.arange(2 * N * OBS, dtype=jnp.float32).reshape(2, N, OBS)
+    last = jnp.array([[-1, -1, -1], [0, 3, 2]])
+    x = agent_inputs(obs, last, A)
+    assert x.shape == (2, N, D)
+    np.testing.assert_array_equal(x[..., :OBS], obs)
+    np.testing.assert_array_equal(x[0, :, OBS : OBS + A], 0.0)  # "no last action"
+    np.testing.assert_array_equal(x[1, :, OBS : OBS + A], np.eye(A)[[0, 3, 2]])
+    np.testing.assert_array_equal(x[0, :, OBS + A :], np.eye(N))
+    np.testing.assert_array_equal(x[1, :, OBS + A :], np.eye(N))
+
+
+def test_q_values_matches_call_head():
+    module, params = _agent()
+    h = jax.random.normal(jax.random.key(1), (2, N, H))
+    x = jax.random.normal(jax.random.key(2), (2, N, D))
+    h_new, q = jax.jit(module.apply)(params, h, x)
+    assert h_new.shape == (2, N, H) and q.shape == (2, N, A)
+    q_head = jax.jit(functools.partial(module.apply, method=AgentRNN.q_values))
+    np.testing.assert_allclose(q_head(params, h_new), q)
+
+
+def test_init_keys_give_different_params():
+    _, p0 = _agent(0)
+    _, p1 = _agent(1)
+    diffs = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), p0, p1)
+    # Biases start at zero in both; every kernel must differ.
+    kernels = [d for path, d in jax.tree_util.tree_leaves_with_path(diffs) if "kernel" in str(path)]
+    assert kernels and all(kernels)
+
+
+def _unroll_inputs(T=6, B=2):
+    inputs = jax.random.normal(jax.random.key(3), (T, B, N, D))
+    h0 = jax.random.normal(jax.random.key(4), (B, N, H)) * 0.5
+    return inputs, h0
+
+
+def test_unroll_matches_python_loop():
+    module, params = _agent()
+    inputs, h0 = _unroll_inputs()
+    resets = jnp.zeros(inputs.shape[:2], bool).at[2, 1].set(True)
+    hs, qs = jax.jit(unroll_agent, static_argnums=0)(module, params, inputs, resets, h0)
+    step = jax.jit(module.apply)
+    h = h0
+    for t in range(inputs.shape[0]):
+        h = jnp.where(resets[t][:, None, None], 0.0, h)
+        h, q = step(params, h, inputs[t])
+        np.testing.assert_allclose(hs[t], h, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(qs[t], q, rtol=1e-5, atol=1e-6)
+
+
+def test_unroll_reset_equals_fresh_start():
+    module, params = _agent()
+    inputs, h0 = _unroll_inputs()
+    t_reset = 3
+    resets = jnp.zeros(inputs.shape[:2], bool).at[t_reset, 0].set(True)
+    hs, qs = unroll_agent(module, params, inputs, resets, h0)
+    fresh_resets = jnp.zeros_like(resets[t_reset:])
+    hs_f, qs_f = unroll_agent(module, params, inputs[t_reset:], fresh_resets, jnp.zeros_like(h0))
+    np.testing.assert_allclose(hs[t_reset:, 0], hs_f[:, 0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(qs[t_reset:, 0], qs_f[:, 0], rtol=1e-5, atol=1e-6)
+    # The episode without a reset carries its history, so it must differ from a fresh start.
+    assert not np.allclose(qs[t_reset:, 1], qs_f[:, 1], atol=1e-4)

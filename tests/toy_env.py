@@ -1,0 +1,71 @@
+"""A tiny cooperative task with the ``envs`` contract, for learner tests.
+
+Two agents see a target symbol (one-hot) and are paid 1 only when both pick
+it: the joint optimum is the only rewarded joint action, so independent random
+play earns 1/K^2 per step. The target is redrawn every step, so the policy
+must read its observation; episodes last ``episode_limit`` steps.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+@struct.dataclass
+class ToyState:
+    obs: jnp.ndarray
+    global_state: jnp.ndarray
+    avail_actions: jnp.ndarray
+    reward: jnp.ndarray
+    terminated: jnp.ndarray
+    truncated: jnp.ndarray
+    step: jnp.ndarray
+    key: jnp.ndarray
+    data: None = None
+
+
+class CoordinationGame:
+    has_action_masks = False
+
+    def __init__(self, num_actions: int = 4, episode_limit: int = 4, terminate_at: int = 0):
+        self.num_agents = 2
+        self.num_actions = num_actions
+        self.episode_limit = episode_limit
+        self.state_size = num_actions
+        self.obs_size = num_actions
+        self.obs_index = np.tile(np.arange(num_actions, dtype=np.int32), (2, 1))
+        self.obs_mask = np.ones((2, num_actions), np.float32)
+        # Terminate (not truncate) after this many steps when > 0.
+        self.terminate_at = terminate_at
+
+    def obs_from_state(self, s):
+        return s[..., self.obs_index] * self.obs_mask
+
+    def _state(self, key, step, reward, terminated, truncated):
+        key, k = jax.random.split(key)
+        target = jax.random.randint(k, (), 0, self.num_actions)
+        s = jax.nn.one_hot(target, self.num_actions)
+        return ToyState(
+            self.obs_from_state(s),
+            s,
+            jnp.ones((2, self.num_actions)),
+            reward,
+            terminated,
+            truncated,
+            step,
+            key,
+        )
+
+    def reset(self, key):
+        return self._state(key, jnp.int32(0), jnp.float32(0), jnp.bool_(False), jnp.bool_(False))
+
+    def step(self, state, actions):
+        target = jnp.argmax(state.global_state)
+        reward = jnp.all(actions == target).astype(jnp.float32)
+        step = state.step + 1
+        terminated = (self.terminate_at > 0) & (step >= self.terminate_at)
+        truncated = (step >= self.episode_limit) & ~terminated
+        return self._state(state.key, step, reward, terminated, truncated)
