@@ -18,7 +18,7 @@ class UsageError(Exception):
 class OneLineParser(argparse.ArgumentParser):
     """argparse whose errors are a single line (no usage dump)."""
 
-    def error(self, message):  # noqa: D401 - argparse API
+    def error(self, message):
         raise UsageError(message)
 
 
@@ -36,7 +36,7 @@ def run_main(main, argv=None) -> int:
 
 def preset_files(env_name: str, algo: str) -> list[Path]:
     """The repository's scenario and algorithm YAMLs that apply, if present."""
-    files = [CONFIG_DIR / "algo" / f"{algo}.yaml", CONFIG_DIR / "env" / f"{env_name}.yaml"]
+    files = [CONFIG_DIR / "algo" / f"{algo}.yaml", CONFIG_DIR / "env" / f"{env_name.replace('|', '_')}.yaml"]
     return [f for f in files if f.is_file()]
 
 

@@ -147,6 +147,12 @@ def _is_section(tp) -> bool:
 
 def _coerce(path: str, tp, value, meta: dict):
     """Check ``value`` against the field type and bounds; return the typed value."""
+    if tp in (int, float) and isinstance(value, str):
+        # YAML 1.1 reads 1e-4 (no dot) as a string; accept any numeric spelling.
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{path}: expected true or false, got {value!r}")
@@ -389,3 +395,33 @@ def describe(cls=Config, prefix: str = "") -> list[str]:
                          f"{extra}: {f.metadata['help']}")
     return lines
 
+
+
+def default_yaml() -> str:
+    """The documented default config as YAML (``configs/default.yaml``)."""
+    lines = ["# mbvd_jax: every config field with its default (paper hyperparameters).",
+             "# Override with --config FILE.yaml, --set section.key=value or --sweep.", ""]
+    default = Config()
+    for f in dataclasses.fields(Config):
+        if f.name == "sweep":
+            continue
+        tp = _hints(Config)[f.name]
+        if not _is_section(tp):
+            lines += [f"# {f.metadata['help']}", f"{f.name}: {getattr(default, f.name)}", ""]
+            continue
+        lines.append(f"{f.name}:  # {f.metadata['help']}")
+        section = getattr(default, f.name)
+        for g in dataclasses.fields(tp):
+            meta = g.metadata
+            notes = []
+            if meta.get("choices"):
+                notes.append("one of " + ", ".join(meta["choices"]))
+            if meta.get("sweep"):
+                notes.append("sweepable")
+            note = f" ({'; '.join(notes)})" if notes else ""
+            lines.append(f"  # {meta['help']}{note}")
+            lines.append(f"  {g.name}: {yaml.safe_dump(getattr(section, g.name)).splitlines()[0]}")
+        lines.append("")
+    lines += ["# dotted sweepable field -> list of values, trained in one program, e.g.",
+              "#   sweep: {train.lr: [1.0e-4, 5.0e-4]}", "sweep: {}", ""]
+    return "\n".join(lines)

@@ -1,0 +1,111 @@
+# mbvd_jax: every config field with its default (paper hyperparameters).
+# Override with --config FILE.yaml, --set section.key=value or --sweep.
+
+# algorithm (see `mbvd_jax.algos.ALGOS`)
+algo: mbvd
+
+env:  # scenario
+  # scenario name (see `envs.list_scenarios()`)
+  name: halfcheetah_6x1
+  # steps before an episode is truncated
+  episode_limit: 1000
+  # atomic actions per joint (K)
+  num_bins: 31
+  # observation distance in the joint graph
+  obs_k: 1
+  # physics profile: default (the scenario's), faithful or fast
+  physics: default
+
+model:  # networks
+  # agent GRU hidden size (H)
+  hidden_dim: 64
+  # QMIX mixing embedding width
+  mixer_embed_dim: 32
+  # QMIX hypernetwork hidden width
+  hypernet_dim: 64
+
+mbvd:  # imagination
+  # imagined rollout horizon k
+  horizon: 3
+  # latent size per agent z (joint latent n*z)
+  latent_per_agent: 8
+  # hidden width of the world-model MLPs (M)
+  mlp_dim: 128
+  # KL balancing: weight of the posterior side (sweepable)
+  kl_alpha: 0.3
+  # hidden states the posterior encodes (one of target, online)
+  posterior_input: target
+  # learn a feasible-action head and act on its mask in imagination
+  fa_head: false
+  # prior action reconstruction loss (one of ce, mse)
+  prior_action_loss: ce
+  # weight of the posterior reconstruction loss (sweepable)
+  w_rc: 1.0
+  # weight of the prior reconstruction loss (sweepable)
+  w_rc_prior: 1.0
+  # weight of the KL terms (sweepable)
+  w_kl: 1.0
+  # weight of the feasible-action loss (sweepable)
+  w_fa: 1.0
+
+train:  # training
+  # independent seeds trained side by side (vmapped)
+  seeds: 1
+  # first seed; seed i of the run uses seed + i
+  seed: 0
+  # env steps per seed
+  total_steps: 2000000
+  # parallel envs per seed (E); E episodes and E updates an iteration
+  envs_per_seed: 1
+  # episodes per gradient step
+  batch_size: 32
+  # replay capacity in episodes
+  buffer_size: 5000
+  # RMSProp learning rate (sweepable)
+  lr: 0.0005
+  # RMSProp decay (alpha)
+  rms_decay: 0.99
+  # RMSProp epsilon
+  rms_eps: 1.0e-05
+  # global-norm gradient clip (sweepable)
+  grad_clip: 10.0
+  # discount (sweepable)
+  gamma: 0.99
+  # hard target update interval in episodes (sweepable)
+  target_update_episodes: 200
+  # epsilon at the start of annealing (sweepable)
+  eps_start: 1.0
+  # epsilon after annealing (sweepable)
+  eps_finish: 0.05
+  # env steps of linear epsilon annealing (sweepable)
+  eps_anneal_steps: 50000
+  # running mean/variance normalisation of state and observations
+  normalize: false
+  # dtype of stored states in replay (one of float32, bfloat16, float16)
+  state_dtype: float32
+
+run:  # logging and saving
+  # env steps per seed between log points (one jitted chunk)
+  log_every: 10000
+  # env steps per seed between greedy evaluations
+  eval_every: 50000
+  # greedy episodes per seed at each evaluation
+  eval_episodes: 8
+  # env steps per seed between checkpoints
+  save_every: 200000
+  # checkpoints kept (latest N)
+  keep_checkpoints: 3
+  # include the replay buffer in checkpoints (exact resume)
+  save_buffer: true
+  # write TensorBoard event files
+  tensorboard: true
+  # show a progress bar
+  progress: true
+  # JAX persistent compilation cache: auto (user cache), off, or a directory
+  compile_cache: auto
+  # devices to shard the run axis over (0 = all local devices)
+  devices: 0
+
+# dotted sweepable field -> list of values, trained in one program, e.g.
+#   sweep: {train.lr: [1.0e-4, 5.0e-4]}
+sweep: {}

@@ -1,0 +1,95 @@
+"""Config loading: strict keys, types, bounds, dotted overrides and sweeps."""
+
+import pytest
+
+from mbvd_jax import config as C
+from mbvd_jax.cli import CONFIG_DIR, assemble_config
+
+
+def test_default_yaml_is_in_sync_and_documents_every_field():
+    text = (CONFIG_DIR / "default.yaml").read_text()
+    assert text == C.default_yaml()
+    assert C.from_dict(C.load_yaml(CONFIG_DIR / "default.yaml")) == C.Config()
+    for line in C.describe():
+        key = line.split(" ")[0].split(".")[-1]
+        assert f"  {key}:" in text or f"{key}:" in text
+
+
+def test_every_preset_file_loads():
+    for path in sorted(CONFIG_DIR.rglob("*.yaml")):
+        C.from_dict(C.load_yaml(path))
+
+
+@pytest.mark.parametrize(
+    "data, needle",
+    [
+        ({"train": {"lrr": 1}}, "unknown key train.lrr"),
+        ({"bogus": 1}, "unknown key bogus"),
+        ({"train": {"lr": 0.0}}, "train.lr: must be > 0"),
+        ({"train": {"lr": -1e-3}}, "train.lr: must be > 0"),
+        ({"train": {"batch_size": 0}}, "train.batch_size: must be >= 1"),
+        ({"train": {"seeds": -2}}, "train.seeds: must be >= 1"),
+        ({"train": {"buffer_size": 1.5}}, "train.buffer_size: expected an integer"),
+        ({"train": {"normalize": "yes"}}, "train.normalize: expected true or false"),
+        ({"mbvd": {"posterior_input": "both"}}, "mbvd.posterior_input: 'both' is not one of"),
+        ({"algo": "dqn"}, "unknown algorithm 'dqn'"),
+        ({"train": {"eps_start": 0.1, "eps_finish": 0.5}}, "eps_finish must not exceed"),
+        ({"train": {"batch_size": 64, "buffer_size": 32}}, "batch_size must not exceed"),
+        ({"env": 3}, "env: expected a mapping"),
+    ],
+)
+def test_bad_values_name_the_field(data, needle):
+    with pytest.raises(C.ConfigError) as err:
+        C.from_dict(data)
+    assert needle in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_dotted_set_and_precedence(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("train:\n  lr: 0.001\n  gamma: 0.9\n")
+    cfg = assemble_config(env_name="hopper_3x1", algo="qmix", config_file=str(f),
+                          sets=["train.gamma=0.95", "env.episode_limit=100"], sweeps=[],
+                          extra={"train.seeds": 4})
+    assert cfg.algo == "qmix" and cfg.env.name == "hopper_3x1"
+    assert cfg.train.lr == 0.001 and cfg.train.gamma == 0.95
+    assert cfg.env.episode_limit == 100 and cfg.train.seeds == 4
+
+
+def test_set_unknown_key_is_refused():
+    with pytest.raises(C.ConfigError, match="unknown key train.nope"):
+        C.parse_assignment("train.nope=1")
+    with pytest.raises(C.ConfigError, match="section"):
+        C.parse_assignment("train=1")
+
+
+def test_malformed_yaml(tmp_path):
+    f = tmp_path / "bad.yaml"
+    f.write_text("train: [1, 2\n")
+    with pytest.raises(C.ConfigError, match="malformed YAML"):
+        C.load_yaml(f)
+    with pytest.raises(C.ConfigError, match="not found"):
+        C.load_yaml(tmp_path / "missing.yaml")
+
+
+def test_sweep_points_and_refusal_of_shape_fields():
+    cfg = assemble_config(env_name=None, algo=None, config_file=None, sets=[],
+                          sweeps=["train.lr=1e-4,5e-4", "mbvd.kl_alpha=0.3,0.5,0.7"], extra={})
+    points = C.sweep_points(cfg)
+    assert len(points) == 6
+    assert {p["train.lr"] for p in points} == {1e-4, 5e-4}
+    with pytest.raises(C.ConfigError, match="cannot be swept.*changes shapes"):
+        assemble_config(env_name=None, algo=None, config_file=None, sets=[],
+                        sweeps=["model.hidden_dim=32,64"], extra={})
+    with pytest.raises(C.ConfigError, match="train.lr: must be > 0"):
+        assemble_config(env_name=None, algo=None, config_file=None, sets=[],
+                        sweeps=["train.lr=1e-4,0"], extra={})
+    with pytest.raises(C.ConfigError, match="kl_alpha must be in"):
+        assemble_config(env_name=None, algo=None, config_file=None, sets=[],
+                        sweeps=["mbvd.kl_alpha=0.5,1.5"], extra={})
+
+
+def test_resolved_config_round_trips():
+    cfg = assemble_config(env_name="walker2d_6x1", algo="vdn", config_file=None,
+                          sets=["train.lr=0.002"], sweeps=["train.gamma=0.9,0.99"], extra={})
+    assert C.from_dict(C.to_dict(cfg)) == cfg
