@@ -160,7 +160,7 @@ def update_step(ts: TrainState, tx: optax.GradientTransformation, learner: Learn
     ready = buffer_can_sample(ts.buffer, learner.batch_size)
     # Under vmap a cond runs both branches anyway; a select says the same plainly.
     pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
-    metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads),
+    metrics = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads),
                "updated": ready.astype(jnp.float32)}
     ts = ts.replace(params=pick(params, ts.params), opt_state=pick(opt_state, ts.opt_state),
                     updates=ts.updates + ready.astype(jnp.int32), key=key)

@@ -1,0 +1,92 @@
+"""The compiled trainer on a small cooperative task: learning, seeds, determinism."""
+
+import jax
+import numpy as np
+import pytest
+from toy_env import CoordinationGame
+
+from mbvd_jax import config as C
+from mbvd_jax.trainer import make_train
+
+
+def small_config(algo="qmix", **train):
+    base = {"seeds": 2, "buffer_size": 200, "batch_size": 16, "eps_anneal_steps": 1500,
+            "target_update_episodes": 50}
+    base.update(train)
+    return C.from_dict({"algo": algo, "train": base,
+                        "run": {"log_every": 400, "eval_episodes": 16}})
+
+
+def run_chunks(trainer, chunks):
+    ts = trainer.init()
+    for _ in range(chunks):
+        ts, metrics = trainer.chunk(ts)
+    return ts, jax.device_get(metrics)
+
+
+@pytest.mark.parametrize("algo", ["qmix", "vdn"])
+def test_learns_the_joint_optimum(algo):
+    """Random play earns 4/16 = 0.25 per episode; the optimum is 4 (both pick the target)."""
+    env = CoordinationGame(num_actions=4, episode_limit=4)
+    trainer = make_train(small_config(algo), env)
+    ts = trainer.init()
+    before = np.asarray(trainer.evaluate(ts, jax.random.key(0))).mean()
+    for _ in range(8):
+        ts, _ = trainer.chunk(ts)
+    after = np.asarray(trainer.evaluate(ts, jax.random.key(1))).mean(axis=1)
+    assert before < 2.0
+    np.testing.assert_allclose(after, 4.0)
+
+
+def test_seeds_start_apart_and_same_seed_repeats():
+    env = CoordinationGame()
+    trainer = make_train(small_config(), env)
+    ts = trainer.init()
+    kernel = np.asarray(ts.params["agent"]["params"]["encoder"]["kernel"])
+    assert not np.allclose(kernel[0], kernel[1])
+    _, m1 = run_chunks(trainer, 2)
+    _, m2 = run_chunks(make_train(small_config(), env), 2)
+    for key in ("loss_td", "train_return", "grad_norm"):
+        np.testing.assert_array_equal(m1[key], m2[key])
+    assert not np.array_equal(m1["train_return"][0], m1["train_return"][1])
+
+
+def test_sweep_runs_every_value_in_one_program():
+    env = CoordinationGame()
+    cfg = C.from_dict({"algo": "qmix", "train": {"seeds": 2, "buffer_size": 64,
+                                                 "batch_size": 8},
+                       "run": {"log_every": 80}, "sweep": {"train.lr": [1e-4, 1e-3]}})
+    trainer = make_train(cfg, env)
+    assert [(r.seed, r.point["train.lr"]) for r in trainer.runs] == [
+        (0, 1e-4), (1, 1e-4), (0, 1e-3), (1, 1e-3)]
+    ts = trainer.init()
+    lr = np.asarray(ts.opt_state.hyperparams["learning_rate"])
+    np.testing.assert_allclose(lr, [1e-4, 1e-4, 1e-3, 1e-3])
+    ts, m = trainer.chunk(ts)
+    assert np.asarray(m["env_steps"]).shape == (4, trainer.iterations_per_chunk)
+
+
+def test_updates_wait_for_a_batch_and_target_syncs():
+    env = CoordinationGame(episode_limit=4)
+    cfg = small_config(seeds=1, batch_size=16, target_update_episodes=10)
+    trainer = make_train(cfg, env)
+    ts, m = run_chunks(trainer, 1)  # 100 iterations, one episode each
+    updated = ~np.isnan(m["loss_td"][0])
+    # The buffer holds 16 episodes after iteration 16: updates start there.
+    assert not updated[:15].any() and updated[15:].all()
+    assert int(ts.updates[0]) == 100 - 15
+    assert int(ts.last_sync[0]) == 100
+    online = jax.tree.leaves(ts.params)
+    target = jax.tree.leaves(ts.target_params)
+    assert all(np.array_equal(a, b) for a, b in zip(online, target, strict=True))
+
+
+def test_terminated_episodes_end_collection_early():
+    env = CoordinationGame(episode_limit=6, terminate_at=2)
+    trainer = make_train(small_config(seeds=1), env)
+    ts, m = run_chunks(trainer, 1)
+    np.testing.assert_array_equal(m["episode_length"][0], 2)
+    stored = jax.device_get(ts.buffer.data)
+    assert stored.filled[0, 0].tolist() == [True, True, False, False, False, False]
+    assert stored.terminated[0, 0].tolist() == [False, True, False, False, False, False]
+    assert int(ts.env_steps[0]) == 2 * trainer.iterations_per_chunk
