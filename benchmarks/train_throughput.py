@@ -1,0 +1,130 @@
+"""Aggregate env steps/s *with learning* at the paper protocol, per algorithm and seed count.
+
+    python benchmarks/train_throughput.py --envs halfcheetah_6x1 --algos qmix mbvd \
+        --seeds 1 8 32 --envs-per-seed 1 --chunks 2 --json out.json
+
+Per configuration: compile time of the first chunk (compile + one run), then
+the steady-state time of ``--chunks`` further chunks (each chunk = ``iters``
+iterations of: collect E whole episodes, store, E gradient steps on 32
+sampled episodes, target sync). Also: time of one update alone (jitted
+``update_step`` on a full buffer, vmapped over the seeds), device memory in use
+per seed, and replay bytes per stored step. Updates run from the first
+iteration (the not-yet-ready select still computes them), so timings are the
+steady state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import numpy as np
+
+import envs
+from mbvd_jax import config as C
+from mbvd_jax.learner import update_step
+from mbvd_jax.replay import bytes_per_step
+from mbvd_jax.trainer import make_train
+
+
+def device_bytes_in_use() -> int | None:
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:
+        return None
+    return None if not stats else int(stats.get("bytes_in_use", 0))
+
+
+def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_dtype):
+    env = envs.make(env_name, **({"physics": physics} if physics else {}))
+    T = env.episode_limit
+    cfg = C.from_dict({
+        "algo": algo, "env": {"name": env_name},
+        "train": {"seeds": seeds, "envs_per_seed": E, "buffer_size": buffer_size,
+                  "state_dtype": state_dtype},
+        "run": {"log_every": iters * E * T},
+    })
+    mem0 = device_bytes_in_use()
+    trainer = make_train(cfg, env)
+    ts = trainer.init()
+    jax.block_until_ready(ts)
+    mem1 = device_bytes_in_use()
+    t0 = time.perf_counter()
+    ts, m = trainer.chunk(ts)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    steps0 = int(np.asarray(m["env_steps"])[:, -1].sum())
+    t0 = time.perf_counter()
+    for _ in range(chunks):
+        ts, m = trainer.chunk(ts)
+    jax.block_until_ready(m)
+    run_s = time.perf_counter() - t0
+    steps = int(np.asarray(m["env_steps"])[:, -1].sum()) - steps0
+
+    tx = trainer.learner.optimizer(cfg.train.rms_decay, cfg.train.rms_eps)
+    upd = jax.jit(jax.vmap(lambda s: update_step(s, tx, trainer.learner)[0].params))
+    jax.block_until_ready(upd(ts))
+    t0 = time.perf_counter()
+    for _ in range(3):
+        out = upd(ts)
+    jax.block_until_ready(out)
+    update_s = (time.perf_counter() - t0) / 3
+    one_buffer = jax.tree.map(lambda x: x[0], ts.buffer)
+    row = {
+        "env": env_name, "algo": algo, "seeds": seeds, "envs_per_seed": E,
+        "physics": env.physics.name,
+        "aggregate_sps": steps / run_s, "per_seed_sps": steps / run_s / seeds,
+        "compile_first_chunk_s": compile_s, "update_s": update_s,
+        "iteration_s": run_s / (chunks * iters),
+        "replay_bytes_per_step": bytes_per_step(one_buffer, T),
+        "state_actions_reward_flags_bytes": env.state_size * 4 + env.num_agents + 4 + 2,
+        "mem_per_seed_gb": None if mem0 is None else (mem1 - mem0) / seeds / 1e9,
+        "peak_gb": None,
+    }
+    try:
+        row["peak_gb"] = jax.devices()[0].memory_stats()["peak_bytes_in_use"] / 1e9
+    except Exception:
+        pass
+    return row
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--envs", nargs="+", default=["halfcheetah_6x1"])
+    p.add_argument("--algos", nargs="+", default=["qmix", "mbvd"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[1, 8, 32])
+    p.add_argument("--envs-per-seed", nargs="+", type=int, default=[1])
+    p.add_argument("--chunks", type=int, default=2)
+    p.add_argument("--iters", type=int, default=2, help="iterations per chunk")
+    p.add_argument("--buffer-size", type=int, default=5000)
+    p.add_argument("--physics", default=None)
+    p.add_argument("--state-dtype", default="float32")
+    p.add_argument("--json")
+    args = p.parse_args()
+    dev = jax.devices()[0]
+    header = {"device": dev.device_kind, "jax": jax.__version__, "date": time.strftime("%F")}
+    print(json.dumps(header), flush=True)
+    rows = []
+    for env_name in args.envs:
+        for algo in args.algos:
+            for seeds in args.seeds:
+                for E in args.envs_per_seed:
+                    row = bench(env_name, algo, seeds, E, args.chunks, args.iters,
+                                args.buffer_size, args.physics, args.state_dtype)
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
+                    if args.json:
+                        with open(args.json, "w") as f:
+                            json.dump({"header": header, "rows": rows}, f, indent=1)
+    print("\n| env | algo | seeds | E | agg steps/s | update s | iter s | compile s | B/step |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['env']} | {r['algo']} | {r['seeds']} | {r['envs_per_seed']} | "
+              f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {r['iteration_s']:.2f} | "
+              f"{r['compile_first_chunk_s']:.0f} | {r['replay_bytes_per_step']:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
