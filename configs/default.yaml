@@ -101,7 +101,7 @@ run:  # logging and saving
   tensorboard: true
   # show a progress bar
   progress: true
-  # JAX persistent compilation cache: auto (user cache), off, or a directory
+  # JAX persistent compilation cache: auto (user cache), none, or a directory
   compile_cache: auto
   # devices to shard the run axis over (0 = all local devices)
   devices: 0

@@ -36,7 +36,8 @@ def run_main(main, argv=None) -> int:
 
 def preset_files(env_name: str, algo: str) -> list[Path]:
     """The repository's scenario and algorithm YAMLs that apply, if present."""
-    files = [CONFIG_DIR / "algo" / f"{algo}.yaml", CONFIG_DIR / "env" / f"{env_name.replace('|', '_')}.yaml"]
+    safe_name = env_name.replace("|", "_")
+    files = [CONFIG_DIR / "algo" / f"{algo}.yaml", CONFIG_DIR / "env" / f"{safe_name}.yaml"]
     return [f for f in files if f.is_file()]
 
 

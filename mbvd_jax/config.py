@@ -118,7 +118,7 @@ class RunConfig:
     save_buffer: bool = _f(True, "include the replay buffer in checkpoints (exact resume)")
     tensorboard: bool = _f(True, "write TensorBoard event files")
     progress: bool = _f(True, "show a progress bar")
-    compile_cache: str = _f("auto", "JAX persistent compilation cache: auto (user cache), off, "
+    compile_cache: str = _f("auto", "JAX persistent compilation cache: auto (user cache), none, "
                             "or a directory")
     devices: int = _f(0, "devices to shard the run axis over (0 = all local devices)", low=0)
 

@@ -47,7 +47,7 @@ class _Encoder(nn.Module):
 
     @nn.compact
     def __call__(self, h):
-        x = nn.relu(nn.Dense(self.mlp_dim)(h))
+        x = nn.relu(nn.Dense(self.mlp_dim, name="hidden")(h))
         return nn.Dense(self.latent_dim, name="mean")(x), nn.Dense(self.latent_dim, name="logvar")(
             x
         )
@@ -69,7 +69,7 @@ class _Prior(nn.Module):
     def __call__(self, prev_latent, prev_action_onehot):
         lat = _MLP(self.mlp_dim, self.mlp_dim, name="latent_branch")(prev_latent)
         act = nn.Dense(self.action_embed_dim, name="action_embed")(prev_action_onehot)
-        act = act.reshape(act.shape[:-2] + (-1,))
+        act = act.reshape((*act.shape[:-2], -1))
         x = _MLP(self.mlp_dim, self.mlp_dim, name="trunk")(jnp.concatenate([lat, act], -1))
         return (
             nn.Dense(self.joint_latent_dim, name="mean")(x),
@@ -158,13 +158,13 @@ class WorldModel(nn.Module):
     def __call__(self, h):
         """Touches every submodule, so ``init(key, zeros([n, H]))`` creates all parameters."""
         mean, _ = self.encode(h)
-        joint = mean.reshape(mean.shape[:-2] + (self.joint_latent_dim,))
-        onehot = jnp.zeros(h.shape[:-1] + (self.num_actions,), h.dtype)
+        joint = mean.reshape((*mean.shape[:-2], self.joint_latent_dim))
+        onehot = jnp.zeros((*h.shape[:-1], self.num_actions), h.dtype)
         prior_mean, _ = self.prior(joint, onehot)
         out = {"h_rec": self.decode(mean), "prior": self.prior_decode(prior_mean)}
         if self.use_fa_head:
             out["fa_logits"] = self.fa_logits(mean)
-        agg_in = jnp.zeros(joint.shape[:-1] + (self.state_dim,)) if self.aggregate_states else joint
+        agg_in = jnp.zeros((*joint.shape[:-1], self.state_dim)) if self.aggregate_states else joint
         out["s_roll"] = self.aggregate(agg_in[None])
         return out
 
@@ -177,7 +177,10 @@ class WorldModel(nn.Module):
         return jnp.tanh(self.decoder(lat))
 
     def prior(self, prev_latent, prev_action_onehot):
-        """``prev_latent [..., Z]``, ``prev_action_onehot [..., n, A] -> (mean, logvar) [..., Z]``."""
+        """``(prev_latent [..., Z], prev_action_onehot [..., n, A]) -> (mean, logvar) [..., Z]``.
+
+        The caller passes zeros for both at t = 0 (no previous step).
+        """
         return self.prior_net(prev_latent, prev_action_onehot)
 
     def prior_decode(self, prior_sample):
@@ -205,7 +208,7 @@ class WorldModel(nn.Module):
         (s_hat_t) last, so the current step has the most direct influence; the last
         hidden state is returned.
         """
-        carry = jnp.zeros(seq.shape[1:-1] + (self.state_dim,), seq.dtype)
+        carry = jnp.zeros((*seq.shape[1:-1], self.state_dim), seq.dtype)
         carry, _ = self.aggregator(carry, seq)
         return carry
 
@@ -241,12 +244,12 @@ def imagine(params, module: WorldModel, q_fn, latent0, h0, avail, k: int):
         q = jax.lax.stop_gradient(q_fn(h))
         mask = avail
         if module.use_fa_head:
-            lat = jax.lax.stop_gradient(latent).reshape(latent.shape[:-1] + (n, z))
+            lat = jax.lax.stop_gradient(latent).reshape((*latent.shape[:-1], n, z))
             mask = jnp.where(i == 0, avail, apply(lat, method=WorldModel.fa_mask))
         u_hat = jnp.argmax(jnp.where(mask, q, -jnp.inf), axis=-1)
         onehot = jax.nn.one_hot(u_hat, module.num_actions, dtype=latent.dtype)
         next_latent, _ = apply(latent, onehot, method=WorldModel.prior)
-        next_h = apply(next_latent.reshape(latent.shape[:-1] + (n, z)), method=WorldModel.decode)
+        next_h = apply(next_latent.reshape((*latent.shape[:-1], n, z)), method=WorldModel.decode)
         return (next_latent, next_h), next_latent
 
     _, rolled = jax.lax.scan(step, (latent0, h0), jnp.arange(k))
@@ -263,7 +266,7 @@ def future_window(x, k: int, valid=None):
     if valid is not None:
         x = jnp.where(valid.reshape(valid.shape + (1,) * (x.ndim - valid.ndim)), x, 0)
     steps = x.shape[0]
-    padded = jnp.concatenate([x, jnp.zeros((k,) + x.shape[1:], x.dtype)], axis=0)
+    padded = jnp.concatenate([x, jnp.zeros((k, *x.shape[1:]), x.dtype)], axis=0)
     return jnp.stack([padded[i : i + steps] for i in range(k + 1)])
 
 
@@ -318,9 +321,9 @@ def world_model_forward(
         )
     sg = jax.lax.stop_gradient
     apply = functools.partial(wm_module.apply, wm_params)
-    n, num_actions, zdim = wm_module.num_agents, wm_module.num_actions, wm_module.joint_latent_dim
+    num_actions, zdim = wm_module.num_actions, wm_module.joint_latent_dim
     lead = h_post.shape[:-2]
-    joint = lambda x: x.reshape(lead + (zdim,))
+    joint = lambda x: x.reshape((*lead, zdim))
     valid = valid.astype(bool)
     key_post, key_prior = jax.random.split(key)
 

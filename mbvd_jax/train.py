@@ -99,7 +99,7 @@ def setup_compile_cache(cfg: C.Config) -> None:
     import jax
 
     where = cfg.run.compile_cache
-    if where == "off":
+    if where == "none":
         return
     if where == "auto":
         base = os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache"))

@@ -13,18 +13,18 @@ terms average over steps and hidden units.
 import jax
 import jax.numpy as jnp
 
+from mbvd_jax import losses as _losses
+
 
 def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     """Mean of ``x`` over the elements where ``mask`` is set.
 
-    ``mask`` covers the leading axes of ``x`` (e.g. ``[T, B]`` for ``x [T, B, n, H]``)
+    ``mask`` covers the *leading* axes of ``x`` (e.g. ``[T, B]`` for ``x [T, B, n, H]``)
     and is broadcast over the trailing ones, so every element of a masked-in step
-    counts once. Returns 0 when nothing is masked in (an all-padding batch must not
-    produce NaN inside the fused training program).
+    counts once. Returns 0 when nothing is masked in. Wraps ``losses.masked_mean``,
+    whose mask broadcasts NumPy-style from the trailing axes.
     """
-    m = mask.astype(x.dtype).reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
-    m = jnp.broadcast_to(m, x.shape)
-    return jnp.sum(x * m) / jnp.maximum(jnp.sum(m), 1.0)
+    return _losses.masked_mean(x, mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)))
 
 
 def _reduce(kl: jax.Array, reduce: bool) -> jax.Array:

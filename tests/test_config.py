@@ -57,7 +57,7 @@ def test_dotted_set_and_precedence(tmp_path):
 
 
 def test_set_unknown_key_is_refused():
-    with pytest.raises(C.ConfigError, match="unknown key train.nope"):
+    with pytest.raises(C.ConfigError, match=r"unknown key train\.nope"):
         C.parse_assignment("train.nope=1")
     with pytest.raises(C.ConfigError, match="section"):
         C.parse_assignment("train=1")
@@ -78,10 +78,10 @@ def test_sweep_points_and_refusal_of_shape_fields():
     points = C.sweep_points(cfg)
     assert len(points) == 6
     assert {p["train.lr"] for p in points} == {1e-4, 5e-4}
-    with pytest.raises(C.ConfigError, match="cannot be swept.*changes shapes"):
+    with pytest.raises(C.ConfigError, match=r"cannot be swept.*changes shapes"):
         assemble_config(env_name=None, algo=None, config_file=None, sets=[],
                         sweeps=["model.hidden_dim=32,64"], extra={})
-    with pytest.raises(C.ConfigError, match="train.lr: must be > 0"):
+    with pytest.raises(C.ConfigError, match=r"train\.lr: must be > 0"):
         assemble_config(env_name=None, algo=None, config_file=None, sets=[],
                         sweeps=["train.lr=1e-4,0"], extra={})
     with pytest.raises(C.ConfigError, match="kl_alpha must be in"):

@@ -1,0 +1,113 @@
+"""The training command line: bad input gives one line and exit code 2; a real short run."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from mbvd_jax.cli import run_main
+from mbvd_jax.train import main
+
+
+def run(argv, capsys):
+    code = run_main(main, argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    return code, err
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--env", "cheetah"], "unknown scenario"),
+        (["--algo", "dqn"], "unknown algorithm 'dqn'"),
+        (["--set", "train.nope=1"], "unknown key train.nope"),
+        (["--set", "train.lr=0"], "train.lr: must be > 0"),
+        (["--set", "train.lr=-0.1"], "train.lr: must be > 0"),
+        (["--set", "train.batch_size=0"], "train.batch_size: must be >= 1"),
+        (["--seeds", "0"], "--seeds must be >= 1"),
+        (["--total-steps", "-5"], "--total-steps must be >= 1"),
+        (["--set", "env.num_bins=1"], "num_bins"),
+        (["--sweep", "model.hidden_dim=32,64"], "cannot be swept"),
+        (["--resume"], "--resume needs --run-dir"),
+        (["--bogus-flag"], "unrecognized arguments"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(argv, needle, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, err = run(argv, capsys)
+    assert code == 2
+    assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_malformed_yaml_and_missing_file(capsys, tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train: {lr: [\n")
+    code, err = run(["--config", str(bad)], capsys)
+    assert code == 2 and len(err) == 1 and "malformed YAML" in err[0]
+    code, err = run(["--config", str(tmp_path / "none.yaml")], capsys)
+    assert code == 2 and "not found" in err[0]
+
+
+def test_existing_run_dir_is_never_overwritten(capsys, tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "metrics.csv").write_text("precious\n")
+    code, err = run(["--run-dir", str(run_dir)], capsys)
+    assert code == 2 and "exists" in err[0] and "--resume" in err[0]
+    assert (run_dir / "metrics.csv").read_text() == "precious\n"
+    code, err = run(["--run-dir", str(run_dir), "--resume"], capsys)
+    assert code == 2 and "no config.yaml" in err[0]
+    assert (run_dir / "metrics.csv").read_text() == "precious\n"
+
+
+def test_subprocess_error_has_no_traceback(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "mbvd_jax.train", "--env", "nope"],
+                         capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+def _short_run_argv(run_dir, env="hopper_3x1"):
+    return ["--env", env, "--algo", "qmix", "--seeds", "2", "--total-steps", "60",
+            "--set", "env.episode_limit=15", "--set", "train.batch_size=2",
+            "--set", "train.buffer_size=8", "--set", "run.log_every=15",
+            "--set", "run.eval_every=30", "--set", "run.eval_episodes=2",
+            "--set", "run.progress=false", "--set", "run.compile_cache=none",
+            "--run-dir", str(run_dir)]
+
+
+def test_short_run_leaves_a_run_directory(tmp_path, monkeypatch):
+    """The whole command on the coordination game (compiles in seconds)."""
+    import mbvd_jax.train as train_mod
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from toy_env import CoordinationGame
+
+    monkeypatch.setattr(train_mod, "make_env", lambda cfg: CoordinationGame(
+        episode_limit=cfg.env.episode_limit))
+    run_dir = tmp_path / "run"
+    assert main(_short_run_argv(run_dir)) == 0
+    check_run_dir(run_dir)
+
+
+@pytest.mark.slow
+def test_short_real_run_on_hopper(tmp_path):
+    run_dir = tmp_path / "run"
+    assert main(_short_run_argv(run_dir)) == 0
+    check_run_dir(run_dir)
+
+
+def check_run_dir(run_dir):
+    cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert cfg["env"]["episode_limit"] == 15 and cfg["algo"] == "qmix"
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert {r["seed"] for r in rows} == {"0", "1"}
+    assert {"env_steps", "train_return", "test_return", "loss_td", "sps"} <= set(rows[0])
+    assert any(r["test_return"] for r in rows)
+    assert list((run_dir / "tensorboard").iterdir())
+    assert (run_dir / "checkpoints").is_dir()
