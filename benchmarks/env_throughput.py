@@ -111,7 +111,13 @@ def main():
     p.add_argument("--no-raw", action="store_true")
     p.add_argument("--mamujoco", action="store_true")
     p.add_argument("--json", help="write all rows here")
+    p.add_argument("--extra-profile", action="append", default=[], metavar="NAME:ITER:LS",
+                   help="also register a solver profile (iterations, line-search iterations)")
     args = p.parse_args()
+    for spec in args.extra_profile:
+        name, iters, ls = spec.split(":")
+        envs.PROFILES[name] = envs.PhysicsProfile(name, iterations=int(iters),
+                                                  ls_iterations=int(ls))
 
     dev = jax.devices()[0]
     header = {"device": dev.device_kind, "platform": dev.platform, "jax": jax.__version__,

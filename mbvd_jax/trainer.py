@@ -54,6 +54,10 @@ def point_config(cfg: Config, point: dict[str, Any]) -> Config:
 
 def build_learner(cfg: Config, env) -> Learner:
     algo = get_algo(cfg.algo)
+    shape = tuple(getattr(env, "action_shape", (env.num_agents,)))
+    if shape != (env.num_agents,):
+        raise ValueError(f"{cfg.env.name}: agents drive {shape[1]} joints each; the trainer "
+                         "needs one joint per agent (e.g. halfcheetah_6x1, ant_8x1)")
     world_model = None
     if algo.aggregate is not None:
         from mbvd_jax.imagination import WorldModel

@@ -1,0 +1,143 @@
+"""MJX (float32) against MuJoCo C (float64, Gymnasium v5) for each robot and profile.
+
+One-step parity: from the same physics states (reached by MuJoCo C rollouts
+under random controls) and the same controls, one env step on both sides:
+max |qpos|, |qvel|, state, obs and reward differences.
+Drift: a 1000-step trajectory under one action sequence from the same
+initial state; max and mean |state difference| at steps 1, 10, 100, 1000.
+
+    python benchmarks/env_parity.py [--robots ant humanoid] [--profiles fast]
+"""
+
+import argparse
+import json
+import time
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+import envs
+
+SCENARIO = {
+    "halfcheetah": "halfcheetah_6x1",
+    "hopper": "hopper_3x1",
+    "walker2d": "walker2d_6x1",
+    "ant": "ant_8x1",
+    "humanoid": "humanoid_17x1",
+}
+GYM_ID = {
+    "halfcheetah": "HalfCheetah-v5",
+    "hopper": "Hopper-v5",
+    "walker2d": "Walker2d-v5",
+    "ant": "Ant-v5",
+    "humanoid": "Humanoid-v5",
+}
+
+
+def gym_env(robot: str, newton: bool):
+    """The Gymnasium v5 env (MuJoCo C); `newton` swaps PGS for Newton (humanoid)."""
+    env = gymnasium.make(GYM_ID[robot]).unwrapped
+    if newton and env.model.opt.solver == mujoco.mjtSolver.mjSOL_PGS:
+        env.model.opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    return env
+
+
+def sample_states(robot: str, count: int, seed: int = 0, steps: int = 15):
+    """(qpos, qvel) pairs reached by random-control C rollouts from v5 resets."""
+    env = gym_env(robot, newton=True)
+    rng = np.random.default_rng(seed)
+    states = []
+    for i in range(count):
+        env.reset(seed=seed + i)
+        low, high = env.model.actuator_ctrlrange.T
+        for _ in range(steps):
+            _, _, terminated, _, _ = env.step(rng.uniform(low, high))
+            if terminated:
+                break
+        states.append((env.data.qpos.copy(), env.data.qvel.copy()))
+    return states
+
+
+def state_from_c(env, gym, qpos, qvel):
+    """An EnvState of `env` holding the C physics state (qpos, qvel)."""
+    gym.reset(seed=0)
+    gym.set_state(qpos, qvel)
+    data = mujoco.MjData(env.mj_model)
+    data.qpos[:], data.qvel[:] = qpos, qvel
+    mujoco.mj_forward(env.mj_model, data)
+    if env.robot.contact_forces:
+        mujoco.mj_rnePostConstraint(env.mj_model, data)
+    return env.from_mujoco(jax.random.key(0), data)
+
+
+def one_step(env, gym, step, states, rng):
+    worst = dict.fromkeys(("qpos", "qvel", "state", "obs", "reward"), 0.0)
+    for qpos, qvel in states:
+        state = state_from_c(env, gym, qpos, qvel)
+        bins = rng.integers(0, env.num_actions, env.action_shape)
+        ctrl = np.asarray(env.controls(jnp.asarray(bins)), np.float64)
+        out = step(state, jnp.asarray(bins))
+        c_state, c_reward, *_ = gym.step(ctrl)
+        diffs = {
+            "qpos": np.abs(np.asarray(out.data.qpos) - gym.data.qpos).max(),
+            "qvel": np.abs(np.asarray(out.data.qvel) - gym.data.qvel).max(),
+            "state": np.abs(np.asarray(out.global_state) - c_state).max(),
+            "obs": np.abs(np.asarray(out.obs) - env.obs_from_state(c_state)).max(),
+            "reward": abs(float(out.reward) - c_reward),
+        }
+        worst = {k: max(worst[k], float(v)) for k, v in diffs.items()}
+    return worst
+
+
+def drift(env, gym, step, qpos, qvel, rng, length=1000, marks=(1, 10, 100, 1000)):
+    state = state_from_c(env, gym, qpos, qvel)
+    result = {}
+    for t in range(1, length + 1):
+        bins = rng.integers(0, env.num_actions, env.action_shape)
+        ctrl = np.asarray(env.controls(jnp.asarray(bins)), np.float64)
+        state = step(state, jnp.asarray(bins))
+        c_state, *_ = gym.step(ctrl)
+        if t in marks:
+            err = np.abs(np.asarray(state.global_state, np.float64) - c_state)
+            result[t] = (float(np.nanmax(err)), float(np.nanmean(err)))
+    return result
+
+
+def measure(robot: str, profile: str, count: int, drift_steps: int):
+    env = envs.make(SCENARIO[robot], physics=profile)
+    step = jax.jit(env.step)
+    states = sample_states(robot, count)
+    t0 = time.time()
+    step(state_from_c(env, gym_env(robot, True), *states[0]), jnp.zeros(env.action_shape, int))
+    compile_s = time.time() - t0
+    out = {"robot": robot, "profile": profile, "compile_s": round(compile_s, 1)}
+    refs = {"gymnasium": False}
+    if gym_env(robot, False).model.opt.solver == mujoco.mjtSolver.mjSOL_PGS:
+        refs["newton"] = True
+    for ref_name, newton in refs.items():
+        gym = gym_env(robot, newton)
+        out[f"one_step_vs_{ref_name}"] = one_step(env, gym, step, states, np.random.default_rng(1))
+        if drift_steps:
+            marks = tuple(m for m in (1, 10, 100, 1000) if m <= drift_steps)
+            traj = drift(env, gym, step, *states[0], np.random.default_rng(2), drift_steps, marks)
+            out[f"drift_vs_{ref_name}"] = traj
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--robots", nargs="*", default=list(SCENARIO))
+    parser.add_argument("--profiles", nargs="*", default=list(envs.PROFILES))
+    parser.add_argument("--states", type=int, default=8)
+    parser.add_argument("--drift-steps", type=int, default=1000)
+    args = parser.parse_args()
+    for robot in args.robots:
+        for profile in args.profiles:
+            print(json.dumps(measure(robot, profile, args.states, args.drift_steps)), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,243 @@
+"""The multi-agent discrete MuJoCo env on MJX: pure `reset` / `step`.
+
+Shapes: n agents, J joints per agent (max), K bins per joint, O padded
+observation size, S global state size, nu actuators.
+"""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from envs.layout import StateLayout
+from envs.obs_index import actuator_of, build_obs_index
+from envs.physics import PROFILES, apply_profile, prune_to_foot_contacts
+from envs.robots import ROBOTS
+from envs.scenarios import Overrides, Scenario
+from envs.tasks import TASKS
+
+ASSETS = Path(__file__).parent / "assets"
+
+
+@struct.dataclass
+class EnvState:
+    """State of one env after a reset or a step.
+
+    obs: float32 [n, O], per-agent observations (zero padded).
+    global_state: float32 [S], the Gymnasium v5 observation.
+    avail_actions: float32 [n, K], all ones on these tasks.
+    reward: float32 [], shared by all agents, earned by the last step.
+    terminated: bool [], the last step ended the episode (unhealthy robot).
+    truncated: bool [], the last step reached episode_limit without terminating.
+    data: mjx.Data; its ctrl is the control vector applied in the last step.
+    step: int32 [], env steps since reset.
+    key: PRNG key (used by AutoReset to draw the next reset).
+    episode_return: float32 [], sum of rewards of the episode so far.
+    episode_length: int32 [], steps of the episode so far.
+    final_obs: float32 [n, O], observation reached by the last step. Equal to
+        `obs` except after an AutoReset, where `obs` is the fresh episode's.
+    final_global_state: float32 [S], likewise for the global state.
+    """
+
+    obs: jax.Array
+    global_state: jax.Array
+    avail_actions: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    data: mjx.Data
+    step: jax.Array
+    key: jax.Array
+    episode_return: jax.Array
+    episode_length: jax.Array
+    final_obs: jax.Array
+    final_global_state: jax.Array
+
+
+class MultiAgentMujocoEnv:
+    """A scenario compiled for MJX. Build with `envs.make`."""
+
+    has_action_masks = False
+
+    def __init__(self, scenario: Scenario, options: Overrides):
+        robot = ROBOTS[scenario.robot]
+        self.name = scenario.name
+        self.robot = robot
+        self.physics = PROFILES[options.physics or robot.default_physics]
+        self.episode_limit = options.episode_limit
+        self.num_actions = options.num_bins
+        self.obs_k = options.obs_k
+
+        model = mujoco.MjModel.from_xml_path(str(ASSETS / robot.xml))
+        if options.prune_contacts:
+            model = prune_to_foot_contacts(model, "floor", robot.feet)
+        # The MuJoCo C model that MJX runs (profile applied), for parity checks.
+        self.mj_model = apply_profile(model, self.physics)
+        self.mjx_model = mjx.put_model(self.mj_model, impl=self.physics.impl)
+        self.dt = float(self.mj_model.opt.timestep) * robot.frame_skip
+
+        self._layout = StateLayout.build(robot.state, self.mj_model)
+        index = build_obs_index(
+            self.mj_model,
+            robot.graph,
+            self._layout,
+            scenario.partition,
+            robot.categories,
+            options.obs_k,
+        )
+        self.obs_index = index.index
+        self.obs_mask = index.mask
+        self.obs_sizes = index.sizes
+        self.num_agents = len(scenario.partition)
+        self.obs_size = int(index.index.shape[1])
+        self.state_size = self._layout.size
+        self._build_action_tables(scenario)
+        self._data0 = mjx.make_data(self.mjx_model, impl=self.physics.impl)
+        self._task = TASKS[robot.name]
+
+    def _build_action_tables(self, scenario: Scenario) -> None:
+        m = self.mj_model
+        joints = max(len(p) for p in scenario.partition)
+        self.joints_per_agent = joints
+        # int32 [n, J]: actuator driven by each agent's action slot (-1: no joint).
+        self.agent_actuators = np.full((self.num_agents, joints), -1, np.int32)
+        for i, part in enumerate(scenario.partition):
+            for j, label in enumerate(part):
+                joint = self.robot.graph.node(label).joint
+                self.agent_actuators[i, j] = actuator_of(m, joint)
+        used = np.sort(self.agent_actuators[self.agent_actuators >= 0])
+        if not np.array_equal(used, np.arange(m.nu)):
+            raise ValueError(f"{scenario.name}: every actuator must be driven exactly once")
+        # Gather tables (ctrl[u] = f(actions[agent[u], slot[u]])): no scatter in step.
+        agent, slot = np.nonzero(self.agent_actuators >= 0)
+        order = np.argsort(self.agent_actuators[agent, slot])
+        self._ctrl_agent = agent[order].astype(np.int32)
+        self._ctrl_slot = slot[order].astype(np.int32)
+        # float32 [nu, K]: control of each bin, computed in float64 once so that
+        # XLA's rewrites of the arithmetic cannot move the zero bin off zero.
+        k = self.num_actions
+        a = 2.0 * np.arange(k) / (k - 1) - 1.0
+        low, high = m.actuator_ctrlrange[:, :1], m.actuator_ctrlrange[:, 1:]
+        self._ctrl_table = ((high + low) / 2 + a * (high - low) / 2).astype(np.float32)
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        """(n,) when every agent drives one joint, else (n, J)."""
+        if self.joints_per_agent == 1:
+            return (self.num_agents,)
+        return (self.num_agents, self.joints_per_agent)
+
+    def controls(self, actions: jax.Array) -> jax.Array:
+        """Bins int32 `action_shape` -> controls float32 [nu], routed by actuator id.
+
+        Bin j means a = 2j/(K-1) - 1 in [-1, 1], mapped linearly onto the
+        actuator's ctrlrange; with odd K the middle bin is exactly zero.
+        """
+        bins = jnp.reshape(actions, (self.num_agents, self.joints_per_agent))
+        bins = jnp.clip(bins, 0, self.num_actions - 1)[self._ctrl_agent, self._ctrl_slot]
+        return jnp.asarray(self._ctrl_table)[np.arange(self.mj_model.nu), bins]
+
+    def obs_from_state(self, global_state: jax.Array) -> jax.Array:
+        """Per-agent observations [..., n, O] from global states [..., S]."""
+        return global_state[..., self.obs_index] * self.obs_mask
+
+    def reset(self, key: jax.Array) -> EnvState:
+        """A new episode from the model's qpos0 with Gymnasium v5 reset noise."""
+        key, key_qpos, key_qvel = jax.random.split(key, 3)
+        m, scale = self.mj_model, self.robot.reset_noise
+        qpos = m.qpos0 + jax.random.uniform(key_qpos, (m.nq,), minval=-scale, maxval=scale)
+        if self.robot.qvel_noise == "normal":
+            qvel = scale * jax.random.normal(key_qvel, (m.nv,))
+        else:
+            qvel = jax.random.uniform(key_qvel, (m.nv,), minval=-scale, maxval=scale)
+        return self.reset_to(key, qpos, qvel)
+
+    def reset_to(self, key: jax.Array, qpos: jax.Array, qvel: jax.Array) -> EnvState:
+        """A new episode from the given physics state (qpos [nq], qvel [nv])."""
+        data = self._data0.replace(
+            qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32)
+        )
+        return self._initial_state(key, self._forward(mjx.forward(self.mjx_model, data)))
+
+    def from_mujoco(self, key: jax.Array, data: mujoco.MjData) -> EnvState:
+        """A new episode from a MuJoCo C MjData of `mj_model` (after mj_forward).
+
+        No MJX forward pass runs: the C-computed quantities are copied, which
+        makes this the way to start MJX from exactly the state of a C reference.
+        """
+        return self._initial_state(key, mjx.put_data(self.mj_model, data))
+
+    def _initial_state(self, key: jax.Array, data: mjx.Data) -> EnvState:
+        global_state = self._layout.state(data)
+        obs = self.obs_from_state(global_state)
+        return EnvState(
+            obs=obs,
+            global_state=global_state,
+            avail_actions=jnp.ones((self.num_agents, self.num_actions), jnp.float32),
+            reward=jnp.zeros((), jnp.float32),
+            terminated=jnp.array(False),
+            truncated=jnp.array(False),
+            data=data,
+            step=jnp.zeros((), jnp.int32),
+            key=key,
+            episode_return=jnp.zeros((), jnp.float32),
+            episode_length=jnp.zeros((), jnp.int32),
+            final_obs=obs,
+            final_global_state=global_state,
+        )
+
+    def _forward(self, data: mjx.Data) -> mjx.Data:
+        # cfrc_ext is only computed by rne_postconstraint (as in Gymnasium's
+        # MujocoEnv, which calls mj_rnePostConstraint after mj_step).
+        if self.robot.contact_forces:
+            data = mjx.rne_postconstraint(self.mjx_model, data)
+        return data
+
+    def step(self, state: EnvState, actions: jax.Array) -> EnvState:
+        """One env step: frame_skip MJX substeps under the agents' bins `action_shape`."""
+        return self.step_controls(state, self.controls(actions))
+
+    def step_controls(self, state: EnvState, ctrl: jax.Array) -> EnvState:
+        """One env step under raw controls float32 [nu] (actuator order)."""
+        prev = state.data
+        data = prev.replace(ctrl=jnp.asarray(ctrl, jnp.float32))
+        data = jax.lax.fori_loop(
+            0, self.robot.frame_skip, lambda _, d: mjx.step(self.mjx_model, d), data
+        )
+        data = self._forward(data)
+        reward, terminated = self._task(self.mjx_model, prev, data, self.dt)
+        reward = reward.astype(jnp.float32)
+        global_state = self._layout.state(data)
+        obs = self.obs_from_state(global_state)
+        step = state.step + 1
+        # A step taken from an ended episode starts counting a new one.
+        ended = state.terminated | state.truncated
+        episode_return = jnp.where(ended, 0.0, state.episode_return) + reward
+        episode_length = jnp.where(ended, 0, state.episode_length) + 1
+        return state.replace(
+            obs=obs,
+            global_state=global_state,
+            reward=reward,
+            terminated=terminated,
+            truncated=(step >= self.episode_limit) & ~terminated,
+            data=data,
+            step=step,
+            episode_return=episode_return,
+            episode_length=episode_length,
+            final_obs=obs,
+            final_global_state=global_state,
+        )
+
+    def state_from_mujoco(self, data: mujoco.MjData) -> np.ndarray:
+        """Global state [S] (float64) of a MuJoCo C MjData of the same model."""
+        return self._layout.state_np(data)
+
+    def __repr__(self) -> str:
+        return (
+            f"MultiAgentMujocoEnv({self.name!r}, agents={self.num_agents}, "
+            f"K={self.num_actions}, physics={self.physics.name!r})"
+        )

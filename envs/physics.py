@@ -1,0 +1,77 @@
+"""Physics profiles: solver settings applied to the Gymnasium model before MJX.
+
+`faithful` keeps the model's own solver settings; `fast` cuts solver and
+line-search iterations, the lever that sets MJX's per-step latency at small
+batch (docs/envs.md has the parity each costs). A profile is data; add one by
+adding an entry to `PROFILES`.
+
+Always changed, whatever the profile: MJX has no PGS solver, so a model that
+asks for PGS (the humanoid) runs Newton.
+"""
+
+import copy
+from dataclasses import dataclass
+
+import mujoco
+
+
+@dataclass(frozen=True)
+class PhysicsProfile:
+    """Solver overrides; None keeps the model's value.
+
+    iterations: constraint solver iterations (model default 100; humanoid 50).
+    ls_iterations: line-search iterations of the Newton/CG solver (default 50).
+    tolerance: early-exit tolerance of the solver (default 1e-8).
+    impl: MJX backend passed to `mjx.put_model` ("jax"; "warp" on GPUs that have it).
+    """
+
+    name: str
+    iterations: int | None = None
+    ls_iterations: int | None = None
+    tolerance: float | None = None
+    impl: str = "jax"
+
+
+PROFILES: dict[str, PhysicsProfile] = {
+    p.name: p
+    for p in (
+        PhysicsProfile("faithful"),
+        # Close to Brax / MuJoCo Playground's MJX settings (1-4 iterations,
+        # 4-8 line-search steps); 4/8 keeps one-step parity within 1e-3.
+        PhysicsProfile("fast", iterations=4, ls_iterations=8),
+    )
+}
+
+
+def apply_profile(model: mujoco.MjModel, profile: PhysicsProfile) -> mujoco.MjModel:
+    """A copy of `model` with the profile's solver settings (and Newton for PGS)."""
+    model = copy.copy(model)
+    if model.opt.solver == mujoco.mjtSolver.mjSOL_PGS:
+        model.opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    if profile.iterations is not None:
+        model.opt.iterations = profile.iterations
+    if profile.ls_iterations is not None:
+        model.opt.ls_iterations = profile.ls_iterations
+    if profile.tolerance is not None:
+        model.opt.tolerance = profile.tolerance
+    return model
+
+
+def prune_to_foot_contacts(
+    model: mujoco.MjModel, floor: str, feet: tuple[str, ...]
+) -> mujoco.MjModel:
+    """A copy of `model` in which only foot geoms collide, and only with the floor.
+
+    Bit 1 is the floor's type and bit 2 its affinity; feet are the reverse, so
+    foot/floor pairs pass MuJoCo's contype/conaffinity filter and foot/foot,
+    body/body and body/floor pairs do not.
+    """
+    model = copy.copy(model)
+    model.geom_contype[:] = 0
+    model.geom_conaffinity[:] = 0
+    floor_id = model.geom(floor).id
+    model.geom_contype[floor_id], model.geom_conaffinity[floor_id] = 1, 2
+    for name in feet:
+        gid = model.geom(name).id
+        model.geom_contype[gid], model.geom_conaffinity[gid] = 2, 1
+    return model

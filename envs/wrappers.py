@@ -1,0 +1,44 @@
+"""Wrappers around an env's pure `reset` / `step`."""
+
+import jax
+import jax.numpy as jnp
+
+from envs.env import EnvState
+
+
+class AutoReset:
+    """Starts a new episode (fresh, re-randomised reset) whenever one ends.
+
+    The state returned by the step that ends an episode is the new episode's
+    reset state, except for what belongs to the step just taken: `reward`,
+    `terminated`, `truncated`, `episode_return`, `episode_length`, and
+    `final_obs` / `final_global_state` (the observation reached, to bootstrap
+    from when the episode was truncated). Pure and vmap-safe: the reset is
+    computed every step and selected with `where`.
+    """
+
+    def __init__(self, env):
+        self.env = env
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, key: jax.Array) -> EnvState:
+        return self.env.reset(key)
+
+    def step(self, state: EnvState, actions: jax.Array) -> EnvState:
+        stepped = self.env.step(state, actions)
+        key, reset_key = jax.random.split(stepped.key)
+        stepped = stepped.replace(key=key)
+        fresh = self.env.reset(reset_key).replace(
+            key=key,
+            reward=stepped.reward,
+            terminated=stepped.terminated,
+            truncated=stepped.truncated,
+            episode_return=stepped.episode_return,
+            episode_length=stepped.episode_length,
+            final_obs=stepped.obs,
+            final_global_state=stepped.global_state,
+        )
+        done = stepped.terminated | stepped.truncated
+        return jax.tree.map(lambda new, old: jnp.where(done, new, old), fresh, stepped)

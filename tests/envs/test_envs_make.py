@@ -1,0 +1,99 @@
+"""make(), overrides and the bin-to-control map (no MJX compilation)."""
+
+import numpy as np
+import pytest
+
+import envs
+
+
+def test_list_scenarios_and_alias():
+    assert set(envs.list_scenarios()) == {
+        "halfcheetah_6x1",
+        "hopper_3x1",
+        "walker2d_6x1",
+        "humanoid_17x1",
+        "halfcheetah_2x3",
+        "walker2d_2x3",
+        "ant_2x4",
+        "ant_4x2",
+        "ant_8x1",
+        "humanoid_9|8",
+    }
+    assert envs.make("humanoid_9_8").name == "humanoid_9|8"
+
+
+def test_unknown_scenario_lists_valid_names():
+    with pytest.raises(ValueError, match=r"unknown scenario 'cheetah'.*halfcheetah_6x1"):
+        envs.make("cheetah")
+
+
+@pytest.mark.parametrize(
+    ("overrides", "field"),
+    [
+        ({"num_bins": 1}, "num_bins"),
+        ({"num_bins": 3.0}, "num_bins"),
+        ({"obs_k": -1}, "obs_k"),
+        ({"episode_limit": 0}, "episode_limit"),
+        ({"episode_limit": True}, "episode_limit"),
+        ({"physics": "turbo"}, "physics must be one of faithful, fast"),
+        ({"prune_contacts": "yes"}, "prune_contacts"),
+        ({"prune_contacts": True}, "prune_contacts is only offered for robots: humanoid"),
+        ({"bins": 31}, "unknown override 'bins'; valid overrides: episode_limit"),
+    ],
+)
+def test_bad_overrides_name_the_field(overrides, field):
+    with pytest.raises(ValueError, match=field):
+        envs.make("halfcheetah_6x1", **overrides)
+
+
+def test_overrides_are_applied():
+    env = envs.make("hopper_3x1", episode_limit=7, num_bins=5, obs_k=0, physics="faithful")
+    assert (env.episode_limit, env.num_actions, env.obs_k) == (7, 5, 0)
+    assert env.physics.name == "faithful"
+    assert env.obs_sizes == (7, 7, 7)  # own qpos, qvel + 5 global items
+
+
+def test_bins_map_onto_ctrlrange_with_zero_mid_bin():
+    env = envs.make("humanoid_17x1")  # ctrlrange +-0.4
+    k = env.num_actions
+    assert k == 31
+    n = env.num_agents
+    for j in range(k):
+        ctrl = np.asarray(env.controls(np.full(n, j)))
+        # a = 2j/(K-1) - 1, times the half range 0.4; j = 15 is a = 0 exactly.
+        np.testing.assert_allclose(ctrl, 0.4 * (2 * j / 30 - 1), atol=1e-7)
+    assert np.all(np.asarray(env.controls(np.full(n, 15))) == 0.0)
+    assert np.all(np.asarray(env.controls(np.zeros(n, int))) == -0.4)
+    assert np.all(np.asarray(env.controls(np.full(n, k - 1))) == np.float32(0.4))
+
+
+def test_two_bins_are_the_ends_of_the_range():
+    env = envs.make("ant_4x2", num_bins=2)
+    assert env.action_shape == (4, 2)
+    ctrl = np.asarray(env.controls(np.array([[0, 1], [1, 0], [0, 0], [1, 1]])))
+    low, high = env.mj_model.actuator_ctrlrange.T
+    expected = np.empty(8)
+    for i, row in enumerate([[0, 1], [1, 0], [0, 0], [1, 1]]):
+        for j, b in enumerate(row):
+            act = env.agent_actuators[i, j]
+            expected[act] = high[act] if b else low[act]
+    np.testing.assert_array_equal(ctrl, expected)
+
+
+def test_every_obs_entry_is_a_state_entry():
+    for name in envs.list_scenarios():
+        env = envs.make(name)
+        assert env.obs_index.min() >= 0 and env.obs_index.max() < env.state_size
+        state = np.arange(env.state_size, dtype=np.float32) + 1
+        obs = env.obs_from_state(state)
+        np.testing.assert_array_equal(obs, (env.obs_index + 1) * env.obs_mask)
+        batch = env.obs_from_state(np.stack([state, state]))
+        assert batch.shape == (2, env.num_agents, env.obs_size)
+
+
+def test_agent_actuators_cover_each_actuator_once():
+    for name in envs.list_scenarios():
+        env = envs.make(name)
+        used = env.agent_actuators[env.agent_actuators >= 0]
+        assert sorted(used.tolist()) == list(range(env.mj_model.nu))
+        assert env.has_action_masks is False
