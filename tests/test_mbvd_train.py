@@ -1,0 +1,52 @@
+"""MBVD and its ablations inside the compiled trainer."""
+
+import jax
+import numpy as np
+import pytest
+from toy_env import CoordinationGame
+
+from mbvd_jax import config as C
+from mbvd_jax.trainer import make_train
+
+
+def cfg_for(algo, **mbvd):
+    return C.from_dict({"algo": algo, "mbvd": mbvd,
+                        "train": {"seeds": 2, "buffer_size": 64, "batch_size": 8,
+                                  "eps_anneal_steps": 500},
+                        "run": {"log_every": 160}})
+
+
+@pytest.mark.parametrize("algo", ["mbvd", "qmix_ls", "qmix_rs"])
+def test_aggregating_algorithms_train_with_finite_losses(algo):
+    env = CoordinationGame(episode_limit=4)
+    trainer = make_train(cfg_for(algo), env)
+    ts = trainer.init()
+    mixer_kernel = ts.params["mixer"]["params"]["hyper_w1_0"]["kernel"]
+    assert mixer_kernel.shape[-2] == 2 * env.state_size  # mixer sees [state, s_roll]
+    for _ in range(2):
+        ts, m = trainer.chunk(ts)
+    m = jax.device_get(m)
+    assert np.isfinite(m["loss_td"][:, -1]).all()
+    if algo == "qmix_rs":
+        assert "loss_rc" not in m  # no world model to train
+    else:
+        for key in ("loss_rc", "loss_rc_prior", "loss_kl_prior_std", "loss_kl_balance"):
+            assert np.isfinite(m[key][:, -1]).all(), key
+    if algo == "mbvd":
+        assert {"imagine_err_1", "imagine_err_2", "imagine_err_3"} <= set(m)
+
+
+def test_mbvd_learns_the_coordination_game():
+    env = CoordinationGame(episode_limit=4)
+    cfg = C.from_dict({"algo": "mbvd", "train": {"seeds": 2, "buffer_size": 200,
+                                                 "batch_size": 16, "eps_anneal_steps": 1500,
+                                                 "target_update_episodes": 50},
+                       "run": {"log_every": 400, "eval_episodes": 16}})
+    trainer = make_train(cfg, env)
+    ts = trainer.init()
+    for _ in range(8):
+        ts, m = trainer.chunk(ts)
+    returns = np.asarray(trainer.evaluate(ts, jax.random.key(3))).mean(axis=1)
+    np.testing.assert_allclose(returns, 4.0)
+    m = jax.device_get(m)
+    assert (m["loss_rc"][:, -1] < m["loss_rc"][:, 0] + 1.0).all()
