@@ -10,17 +10,21 @@ python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mu
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 case "${1:-env}" in
   env)
-    python3 benchmarks/env_throughput.py --profiles fast faithful p1_4 --extra-profile p1_4:1:4 \
-      --batches 8 32 128 1024 65536 --small-steps 300 --large-steps 30 \
+    python3 benchmarks/env_throughput.py --profiles fast p1_4 --extra-profile p1_4:1:4 \
+      --batches 8 128 1024 65536 --small-steps 300 --large-steps 30 \
       --json "$OUT/env.json" 2>&1 | grep -v "warp" | tee "$OUT/env.log"
+    python3 benchmarks/env_throughput.py --profiles faithful --batches 8 --small-steps 100 \
+      --json "$OUT/env_faithful.json" 2>&1 | grep -v "warp" | tee -a "$OUT/env.log"
     # Whole-loop CUDA graphs: XLA can capture while loops as command buffers.
     XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1" \
       python3 benchmarks/env_throughput.py --profiles fast p1_4 --extra-profile p1_4:1:4 \
-      --batches 8 128 --small-steps 300 --json "$OUT/env_graphs.json" 2>&1 | grep -v warp \
+      --batches 8 --small-steps 300 --no-raw --json "$OUT/env_graphs.json" 2>&1 | grep -v warp \
       | tee "$OUT/env_graphs.log"
+    python3 benchmarks/profile_update.py --json "$OUT/profile.json" 2>&1 | grep -v warp \
+      | tee "$OUT/profile.log"
     ;;
   train)
-    python3 benchmarks/train_throughput.py --algos qmix mbvd --seeds 1 8 32 --chunks 1 --iters 2 \
+    python3 benchmarks/train_throughput.py --algos qmix mbvd --seeds 8 1 32 --chunks 1 --iters 2 \
       --json "$OUT/train.json" 2>&1 | grep -v warp | tee "$OUT/train.log"
     ;;
   train-more)

@@ -108,8 +108,8 @@ def main():
     print(json.dumps(header), flush=True)
     rows = []
     for env_name in args.envs:
-        for algo in args.algos:
-            for seeds in args.seeds:
+        for seeds in args.seeds:
+            for algo in args.algos:
                 for E in args.envs_per_seed:
                     row = bench(env_name, algo, seeds, E, args.chunks, args.iters,
                                 args.buffer_size, args.physics, args.state_dtype)

@@ -1,0 +1,84 @@
+"""Where one update spends its time: agent unroll, world model, mixer, gradient.
+
+    python benchmarks/profile_update.py --env halfcheetah_6x1 --batch 32 [--episode-limit 1000]
+
+Times (median of repeats, compile excluded), each jitted alone on a random
+batch of stored episodes: the online+target agent unroll (forward), the QMIX
+loss forward, the MBVD loss forward, and value_and_grad of both losses (the
+update minus the optimizer, which is negligible).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+import envs
+from mbvd_jax import config as C
+from mbvd_jax.collect import empty_episode
+from mbvd_jax.learner import agent_forward, loss_fn, time_major
+from mbvd_jax.state import hyper_from_config
+from mbvd_jax.trainer import build_learner, init_params
+
+
+def timed(fn, *args, repeats=5):
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def random_batch(env, batch, key):
+    ep = empty_episode(env, jnp.float32, (batch,))
+    k1, k2 = jax.random.split(key)
+    return ep.replace(
+        state=jax.random.normal(k1, ep.state.shape),
+        actions=jax.random.randint(k2, ep.actions.shape, 0, env.num_actions).astype(
+            ep.actions.dtype),
+        filled=jnp.ones_like(ep.filled),
+    )
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="halfcheetah_6x1")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--episode-limit", type=int, default=1000)
+    p.add_argument("--json")
+    args = p.parse_args()
+    env = envs.make(args.env, episode_limit=args.episode_limit)
+    batch = time_major(random_batch(env, args.batch, jax.random.key(0)))
+    rows = {"device": jax.devices()[0].device_kind, "env": args.env, "batch": args.batch,
+            "T": args.episode_limit}
+    for algo in ("qmix", "mbvd"):
+        cfg = C.from_dict({"algo": algo, "env": {"name": args.env}})
+        learner = build_learner(cfg, env)
+        params = init_params(learner, env, jax.random.key(1))
+        hp = hyper_from_config(cfg)
+        if algo == "qmix":
+            fwd = jax.jit(lambda p, b: agent_forward(learner, p["agent"], p["agent"], b.state,
+                                                     b.actions.astype(jnp.int32)))
+            rows["agent_unroll_fwd_s"] = timed(fwd, params, batch)
+        loss = jax.jit(lambda p, b, lr=learner: loss_fn(p, p, b, None, hp, jax.random.key(2),
+                                                        lr)[0])
+        grad = jax.jit(jax.value_and_grad(
+            lambda p, b, lr=learner: loss_fn(p, p, b, None, hp, jax.random.key(2), lr)[0]))
+        rows[f"{algo}_loss_fwd_s"] = timed(loss, params, batch)
+        rows[f"{algo}_value_and_grad_s"] = timed(grad, params, batch)
+    rows["mbvd_over_qmix_grad"] = rows["mbvd_value_and_grad_s"] / rows["qmix_value_and_grad_s"]
+    print(json.dumps(rows, indent=1))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
