@@ -1,23 +1,43 @@
 """Orbax checkpoints of the whole training carry, for exact resume.
 
-A checkpoint holds every run's parameters, target parameters, optimizer state,
-replay buffer (unless ``run.save_buffer`` is off), normaliser statistics, keys
-and counters, plus a small JSON record (the last test returns). Saves are
-asynchronous (training continues while the files are written) and atomic
-(Orbax writes to a temporary directory and renames it when complete), so a run
-killed at any moment resumes from its latest complete checkpoint.
+A checkpoint ``RUN_DIR/checkpoints/<env step>/`` holds four items:
+
+- ``state``: every run's parameters, target parameters, optimizer state,
+  normaliser statistics, keys, counters and hyperparameters;
+- ``buffer``: the replay buffers (only with ``run.save_buffer``, the default;
+  kept apart so evaluation can restore the parameters without reading it);
+- ``extra``: JSON with what the Python loop needs to continue exactly (the
+  evaluation key, the last test returns);
+- ``config``: the resolved config as JSON, so a checkpoint restored under
+  another configuration is refused with the field that differs.
+
+Saves are asynchronous (Orbax copies the arrays off the device, then writes in
+a background thread while training continues) and atomic (written to a
+temporary directory that is renamed when complete), so a run killed at any
+moment resumes from its latest complete checkpoint.
 """
 
 from __future__ import annotations
 
+import csv
+import io
+import json
+import os
 from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from mbvd_jax.config import Config
+from mbvd_jax import config as C
+
+# Config entries that may change between a checkpoint and its restore: the run
+# length and the Python-side cadence of logging, evaluation and saving. Every
+# other field shapes the carry or its meaning.
+CONFIG_FREE_KEYS = ("train.total_steps",)
+CONFIG_FREE_SECTIONS = ("run",)
 
 
 class CheckpointError(ValueError):
@@ -25,44 +45,123 @@ class CheckpointError(ValueError):
 
 
 def _is_key(x) -> bool:
-    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+    return jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key)
 
 
 def to_saveable(tree):
     """Typed PRNG keys become their raw uint32 data (what Orbax can write)."""
-    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+
+    def leaf(x):
+        if not _is_key(x):
+            return x
+        if isinstance(x, jax.ShapeDtypeStruct):
+            return jax.eval_shape(jax.random.key_data, x)
+        return jax.random.key_data(x)
+
+    return jax.tree.map(leaf, tree)
+
+
+def _key_impl(template):
+    if isinstance(template, jax.Array):
+        return jax.random.key_impl(template)
+    # An abstract template (jax.eval_shape of init) carries only the key dtype;
+    # the trainer makes its keys with the default implementation.
+    default = jax.random.key(0)
+    if template.dtype != default.dtype:
+        raise CheckpointError(f"cannot restore keys of type {template.dtype}")
+    return jax.random.key_impl(default)
 
 
 def from_saveable(template, tree):
     return jax.tree.map(
-        lambda t, x: jax.random.wrap_key_data(x, impl=jax.random.key_impl(t)) if _is_key(t)
-        else x, template, tree)
+        lambda t, x: jax.random.wrap_key_data(x, impl=_key_impl(t)) if _is_key(t) else x,
+        template,
+        tree,
+    )
 
 
-def _abstract(tree):
-    def leaf(x):
-        sharding = getattr(x, "sharding", None)
-        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+def key_to_json(key) -> list:
+    return np.asarray(jax.random.key_data(key)).tolist()
 
-    return jax.tree.map(leaf, tree)
+
+def key_from_json(data, like) -> jax.Array:
+    return jax.random.wrap_key_data(jnp.asarray(data, jnp.uint32), impl=jax.random.key_impl(like))
+
+
+def _host_target(tree):
+    """Host arrays of the template's shapes: Orbax then restores into numpy."""
+    return jax.tree.map(lambda x: np.empty(x.shape, x.dtype), tree)
+
+
+def _to_devices(template, tree):
+    """Place restored host arrays where the template's leaves live (default device if abstract)."""
+    return jax.tree.map(
+        lambda t, x: jax.device_put(x, getattr(t, "sharding", None)), template, tree
+    )
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_record(cfg: C.Config) -> dict:
+    """The config as JSON data (what a checkpoint's ``config`` item holds)."""
+    return json.loads(json.dumps(C.to_dict(cfg)))
+
+
+def config_difference(saved: dict, cfg: C.Config) -> str | None:
+    """The first field where ``saved`` (a config record) and ``cfg`` differ, or None."""
+    there, here = _flatten(saved), _flatten(config_record(cfg))
+    for key in sorted(set(there) | set(here)):
+        if key in CONFIG_FREE_KEYS or key.split(".")[0] in CONFIG_FREE_SECTIONS:
+            continue
+        if key not in there or key not in here or there[key] != here[key]:
+            return (
+                f"{key}: {there.get(key, '(absent)')!r} in the checkpoint, "
+                f"{here.get(key, '(absent)')!r} here"
+            )
+    return None
+
+
+@jax.jit
+def _finite_per_run(tree):
+    leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    ok = [jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1) for x in leaves]
+    return jnp.stack(ok).all(axis=0)
+
+
+def nonfinite_runs(ts) -> np.ndarray:
+    """Indices of the runs whose parameters or optimizer state hold a NaN or inf.
+
+    A finite loss can still produce an infinite update; checking the state
+    itself keeps such a state out of every checkpoint.
+    """
+    ok = np.asarray(_finite_per_run((ts.params, ts.target_params, ts.opt_state)))
+    return np.flatnonzero(~ok)
 
 
 class CheckpointManager:
     """Checkpoints in ``RUN_DIR/checkpoints/<env step>``, keeping the latest N."""
 
-    def __init__(self, run_dir: Path, cfg: Config, read_only: bool = False):
+    def __init__(self, run_dir: Path, cfg: C.Config, read_only: bool = False):
         self.directory = Path(run_dir).resolve() / "checkpoints"
+        self.cfg = cfg
         self.save_buffer = cfg.run.save_buffer
-        options = ocp.CheckpointManagerOptions(
-            max_to_keep=cfg.run.keep_checkpoints, create=not read_only,
-            enable_async_checkpointing=True, read_only=read_only,
-        )
         if read_only and not self.directory.is_dir():
             raise CheckpointError(f"no checkpoints in {run_dir}")
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=cfg.run.keep_checkpoints,
+            create=not read_only,
+            enable_async_checkpointing=not read_only,
+            read_only=read_only,
+        )
         self._mngr = ocp.CheckpointManager(self.directory, options=options)
-
-    def _strip(self, ts):
-        return ts if self.save_buffer else ts.replace(buffer=None)
 
     def all_steps(self) -> list[int]:
         return sorted(self._mngr.all_steps())
@@ -71,45 +170,125 @@ class CheckpointManager:
         return self._mngr.latest_step()
 
     def save(self, step: int, ts, extra: dict[str, Any]) -> None:
-        """Start an asynchronous save of ``ts`` at env step ``step``."""
-        record = {k: (np.asarray(v).tolist() if v is not None else None)
-                  for k, v in extra.items()}
-        self._mngr.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(to_saveable(self._strip(ts))),
-            extra=ocp.args.JsonSave(record),
-        ))
+        """Start an asynchronous save of ``ts`` at env step ``step``.
 
-    def restore(self, template, step: int | None = None):
-        """Restore into the structure (and shardings) of ``template``.
-
-        Returns (state, extra). Raises CheckpointError with a one-line reason.
+        ``extra`` must be JSON data (arrays are written as nested lists).
         """
+        record = {
+            k: (np.asarray(v).tolist() if isinstance(v, np.ndarray | jax.Array) else v)
+            for k, v in extra.items()
+        }
+        items = {
+            "state": ocp.args.StandardSave(to_saveable(ts.replace(buffer=None))),
+            "extra": ocp.args.JsonSave(record),
+            "config": ocp.args.JsonSave(config_record(self.cfg)),
+        }
+        if self.save_buffer:
+            items["buffer"] = ocp.args.StandardSave(ts.buffer)
+        self._mngr.save(step, args=ocp.args.Composite(**items))
+
+    def _restore_items(self, step: int, **items):
+        try:
+            return self._mngr.restore(step, args=ocp.args.Composite(**items))
+        except Exception as err:  # Orbax raises many types for unreadable or mismatched data
+            text = str(err).strip()
+            msg = text.splitlines()[0] if text else type(err).__name__
+            raise CheckpointError(
+                f"cannot restore checkpoint {step} in {self.directory} "
+                f"(corrupt or incomplete): {msg[:200]}"
+            ) from None
+
+    def check_step(self, step: int | None) -> int:
+        """``step`` (latest if None) if it exists and was saved by this configuration."""
         step = self.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no complete checkpoint in {self.directory}")
         if step not in self._mngr.all_steps():
             steps = ", ".join(map(str, self.all_steps())) or "none"
             raise CheckpointError(f"no checkpoint at step {step}; saved steps: {steps}")
-        target = to_saveable(self._strip(template))
-        try:
-            out = self._mngr.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(_abstract(target)),
-                extra=ocp.args.JsonRestore(),
-            ))
-        except Exception as err:  # Orbax raises many types for unreadable or mismatched data
-            msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise CheckpointError(f"cannot restore checkpoint {step} (corrupt, or saved by "
-                                  f"another configuration): {msg[:200]}") from None
-        state = from_saveable(self._strip(template), out["state"])
-        if not self.save_buffer:
+        saved = self._restore_items(step, config=ocp.args.JsonRestore())["config"]
+        if not isinstance(saved, dict):
+            raise CheckpointError(f"checkpoint {step} in {self.directory} has no config record")
+        diff = config_difference(saved, self.cfg)
+        if diff is not None:
+            raise CheckpointError(f"checkpoint {step} was saved by another configuration ({diff})")
+        return step
+
+    def restore(self, template, step: int | None = None, with_buffer: bool = True):
+        """Restore into the structure (and shardings) of ``template`` (concrete or abstract).
+
+        The replay buffer is read when ``with_buffer`` and the checkpoint holds
+        one; otherwise the result keeps ``template.buffer``.
+
+        Returns (step, state, extra). Raises CheckpointError with a one-line reason.
+        """
+        step = self.check_step(step)
+        core = to_saveable(template.replace(buffer=None))
+        # Restored to host memory and placed on devices here: Orbax building the
+        # device arrays itself (from its worker threads) intermittently left the
+        # next computation on them waiting forever on the CPU backend.
+        items = {
+            "state": ocp.args.StandardRestore(_host_target(core)),
+            "extra": ocp.args.JsonRestore(),
+        }
+        has_buffer = (self.directory / str(step) / "buffer").is_dir()
+        if with_buffer and has_buffer and template.buffer is not None:
+            items["buffer"] = ocp.args.StandardRestore(_host_target(template.buffer))
+        out = self._restore_items(step, **items)
+        state = from_saveable(template.replace(buffer=None), _to_devices(core, out["state"]))
+        if "buffer" in items:
+            state = state.replace(buffer=_to_devices(template.buffer, out["buffer"]))
+        else:
             state = state.replace(buffer=template.buffer)
         extra = dict(out["extra"] or {})
         if extra.get("test_returns") is not None:
             extra["test_returns"] = np.asarray(extra["test_returns"])
-        return state, extra
+        return step, state, extra
 
     def wait(self) -> None:
         self._mngr.wait_until_finished()
 
     def close(self) -> None:
         self._mngr.close()
+
+    def __enter__(self) -> CheckpointManager:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def trim_metrics(path: Path, episodes: int) -> None:
+    """Drop the rows of ``metrics.csv`` logged after a checkpoint (and any torn last line).
+
+    A run killed after its latest checkpoint has logged chunks that the
+    resumed run logs again; rows are matched by the ``episodes`` counter,
+    which every run shares.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    header, body = rows[0], rows[1:]
+    if "episodes" not in header:
+        return
+    col = header.index("episodes")
+    keep = []
+    for row in body:
+        if len(row) != len(header):
+            continue
+        try:
+            if int(float(row[col])) <= episodes:
+                keep.append(row)
+        except ValueError:
+            continue
+    if len(keep) == len(body):
+        return
+    buf = io.StringIO()
+    csv.writer(buf).writerows([header, *keep])
+    tmp = path.with_suffix(".csv.tmp")
+    tmp.write_text(buf.getvalue())
+    os.replace(tmp, path)

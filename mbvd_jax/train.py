@@ -149,17 +149,33 @@ def train(cfg: C.Config, run_dir: Path, *, resume: bool = False, env=None,
     manager = ckpt.CheckpointManager(run_dir, cfg)
     ts = trainer.init()
     last_test = None
-    if resume and manager.latest_step() is not None:
-        ts, extra = manager.restore(ts)
-        last_test = extra.get("test_returns")
+    # The evaluation keys are a stream of their own, carried across a resume
+    # so a resumed run evaluates on exactly the episodes of an unbroken one.
+    eval_key = jax.random.key(cfg.train.seed + 10_007)
+    if resume:
+        if manager.latest_step() is not None:
+            try:
+                restored, ts, extra = manager.restore(ts)
+            except ckpt.CheckpointError as err:
+                manager.close()
+                raise UsageError(f"--resume: {err}") from None
+            last_test = extra.get("test_returns")
+            if extra.get("eval_key") is not None:
+                eval_key = ckpt.key_from_json(extra["eval_key"], eval_key)
+            print(f"resuming from the checkpoint at env step {restored}", file=sys.stderr)
+        # Rows logged after the checkpoint are logged again by this run.
+        ckpt.trim_metrics(run_dir / "metrics.csv", int(np.max(np.asarray(ts.episodes))))
     ts = shard_runs(ts, cfg.run.devices)
+    # Restored arrays are committed to their device and fresh ones are not; jit
+    # compiles a program for each, so commit both alike (one compile, one cache entry).
+    ts = jax.tree.map(lambda x: x if x.committed else jax.device_put(x, x.sharding), ts)
 
     writer = MetricsWriter(run_dir, list(runs[0].point), cfg.run.tensorboard, resume=resume)
     steps = int(np.min(np.asarray(ts.env_steps)))
     progress = Progress(cfg.train.total_steps, steps, cfg.run.progress)
     next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
+    # Both schedules are functions of the step alone, so a resumed run keeps them.
     next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
-    eval_key = jax.random.key(cfg.train.seed + 10_007)
     t_start, steps_start = time.perf_counter(), steps
     chunks = 0
     try:
@@ -172,10 +188,7 @@ def train(cfg: C.Config, run_dir: Path, *, resume: bool = False, env=None,
             steps = int(np.min(np.asarray(metrics["env_steps"])[:, -1]))
             elapsed = time.perf_counter() - t0
             sps = (steps - prev) * len(runs) / max(elapsed, 1e-9)
-            if np.asarray(metrics["nonfinite"]).any():
-                bad = np.where(np.asarray(metrics["nonfinite"]).any(axis=1))[0]
-                raise NonFiniteLoss(f"non-finite loss at env step ~{steps} in run "
-                                    f"{labels[bad[0]]}; the last good checkpoint is kept")
+            _stop_if_nonfinite(metrics, ts, runs, labels, manager)
             rows = summarize_chunk({k: v for k, v in metrics.items() if k != "nonfinite"})
             test = None
             if steps >= next_eval or steps >= cfg.train.total_steps:
@@ -194,12 +207,15 @@ def train(cfg: C.Config, run_dir: Path, *, resume: bool = False, env=None,
                 float(np.median(last_test.mean(axis=1))) if last_test is not None else None)
             progress.update(min(steps, cfg.train.total_steps), sps, median)
             if steps >= next_save:
-                manager.save(steps, ts, {"test_returns": last_test})
+                manager.save(steps, ts, {"test_returns": last_test,
+                                         "eval_key": ckpt.key_to_json(eval_key)})
                 next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
         if steps > 0 and manager.latest_step() != steps:
-            manager.save(steps, ts, {"test_returns": last_test})
+            manager.save(steps, ts, {"test_returns": last_test,
+                                     "eval_key": ckpt.key_to_json(eval_key)})
     finally:
         manager.wait()
+        manager.close()
         progress.close()
         writer.close()
     total = time.perf_counter() - t_start
@@ -212,6 +228,25 @@ def train(cfg: C.Config, run_dir: Path, *, resume: bool = False, env=None,
 
 class NonFiniteLoss(UsageError):
     """Training diverged; reported in one line, the last good checkpoint stays."""
+
+
+def _stop_if_nonfinite(metrics, ts, runs, labels, manager) -> None:
+    """Raise NonFiniteLoss naming the first diverged run, before its state is saved."""
+    from mbvd_jax import checkpoint as ckpt
+
+    loss_bad = np.asarray(metrics["nonfinite"])  # [R, iterations]
+    bad = sorted(set(np.flatnonzero(loss_bad.any(axis=1))) | set(ckpt.nonfinite_runs(ts)))
+    if not bad:
+        return
+    r = int(bad[0])
+    env_steps = np.asarray(metrics["env_steps"])[r]
+    at = int(env_steps[np.argmax(loss_bad[r])] if loss_bad[r].any() else env_steps[-1])
+    manager.wait()
+    kept = manager.latest_step()
+    kept = f"step {kept}" if kept is not None else "none yet"
+    which = ", ".join([*(f"{k}={v}" for k, v in runs[r].point.items()), f"seed {runs[r].seed}"])
+    raise NonFiniteLoss(f"non-finite loss at env step {at} in run {r} ({which}); training "
+                        f"stopped, last good checkpoint: {kept}")
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,146 @@
+"""Learning curves: ``python -m mbvd_jax.plot RUN [RUN ...] --out FILE.png``.
+
+Test return against env steps, as in the paper's figures: for each run
+directory (and each sweep point of a sweep), the median over seeds of the
+greedy test return with the 25-75% band between seeds. Points come from the
+rows of ``metrics.csv`` that carry a ``test_return``; a line is labelled by the
+algorithm and env of the run's ``config.yaml`` (plus the sweep values).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mbvd_jax import config as C
+from mbvd_jax.cli import OneLineParser, UsageError, run_main
+
+# Figure size in inches and resolution: the PNG is FIG_SIZE * DPI pixels.
+FIG_SIZE = (7.0, 4.5)
+DPI = 120
+
+
+@dataclass
+class Curve:
+    """One line: x [P] env steps, and the median and quartiles over seeds [P]."""
+
+    label: str
+    steps: np.ndarray
+    median: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    seeds: int
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def read_curves(run_dir: Path) -> list[Curve]:
+    """The curves of one run directory (one per sweep point)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise UsageError(f"run directory {run_dir} not found")
+    if not (run_dir / "config.yaml").is_file():
+        raise UsageError(f"{run_dir} holds no run (no config.yaml)")
+    metrics = run_dir / "metrics.csv"
+    if not metrics.is_file():
+        raise UsageError(f"{run_dir} has no metrics.csv")
+    cfg = C.from_dict(C.load_yaml(run_dir / "config.yaml"))
+    sweep_keys = list(cfg.sweep)
+    with metrics.open(newline="") as f:
+        reader = csv.DictReader(f)
+        needed = {"run", "env_steps", "test_return", *sweep_keys}
+        missing = needed - set(reader.fieldnames or [])
+        if missing:
+            raise UsageError(f"{metrics} lacks the column(s) {', '.join(sorted(missing))}")
+        # Per sweep point, per run (seed): the test returns in the order logged.
+        points: dict[tuple, dict[str, list[tuple[float, float]]]] = {}
+        for row in reader:
+            ret = _number(row["test_return"])
+            if math.isnan(ret):
+                continue
+            point = tuple(row[k] for k in sweep_keys)
+            points.setdefault(point, {}).setdefault(row["run"], []).append(
+                (_number(row["env_steps"]), ret)
+            )
+    if not points:
+        raise UsageError(f"{metrics} has no test returns yet (no evaluation was logged)")
+    base = f"{cfg.algo.upper()} {cfg.env.name}"
+    curves = []
+    for point, runs in points.items():
+        # Every seed is evaluated at the same loop points: align by evaluation
+        # index, the x value being the mean env step of the seeds there.
+        n = min(len(series) for series in runs.values())
+        data = np.array([series[:n] for series in runs.values()])  # [seeds, n, 2]
+        returns = data[:, :, 1]
+        low, median, high = np.percentile(returns, [25, 50, 75], axis=0)
+        extra = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(sweep_keys, point, strict=True))
+        curves.append(
+            Curve(
+                label=f"{base} ({extra})" if extra else base,
+                steps=data[:, :, 0].mean(axis=0),
+                median=median,
+                low=low,
+                high=high,
+                seeds=len(runs),
+            )
+        )
+    return curves
+
+
+def plot_curves(curves: list[Curve], out: Path, title: str | None = None) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=FIG_SIZE, dpi=DPI)
+    for c in curves:
+        (line,) = ax.plot(c.steps, c.median, label=f"{c.label} [{c.seeds} seeds]")
+        ax.fill_between(c.steps, c.low, c.high, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("test return (median, 25-75%)")
+    if title:
+        ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # No bbox_inches="tight": the image keeps exactly FIG_SIZE * DPI pixels.
+    fig.savefig(out, dpi=DPI)
+    plt.close(fig)
+    return out
+
+
+def build_parser() -> OneLineParser:
+    p = OneLineParser(
+        prog="python -m mbvd_jax.plot",
+        description="Test return against env steps: median over seeds with "
+        "the 25-75%% band, one line per run directory (and sweep point).",
+    )
+    p.add_argument("runs", nargs="+", metavar="RUN", help="run directories")
+    p.add_argument("--out", required=True, help="output image (PNG, or any matplotlib format)")
+    p.add_argument("--title", help="figure title")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    curves = [c for run in args.runs for c in read_curves(Path(run))]
+    out = plot_curves(curves, Path(args.out), args.title)
+    print(f"wrote {out} ({len(curves)} curves)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_main(main))

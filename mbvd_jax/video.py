@@ -1,0 +1,204 @@
+"""Render a greedy episode offscreen with MuJoCo's renderer, to MP4 (or GIF).
+
+The episode runs in JAX (:func:`greedy_episode`, one ``lax.scan`` that keeps
+the physics state of every step); the frames are drawn afterwards on the
+host, by copying each step's ``qpos``/``qvel`` into a C ``MjData``, running
+``mj_forward`` and rendering (:func:`render_frames`).
+
+OpenGL backend: ``MUJOCO_GL`` picks it and must be set before ``mujoco`` is
+first imported.
+
+- ``MUJOCO_GL=egl``: headless GPU servers (NVIDIA EGL); also Mesa's software
+  EGL on a CPU-only machine when ``libegl1`` is installed;
+- ``MUJOCO_GL=osmesa``: CPU-only machines without EGL (needs ``libosmesa6``);
+- ``MUJOCO_GL=glfw``: a desktop with a display (MuJoCo's default).
+
+``python -m mbvd_jax.evaluate --video`` sets ``egl`` when ``MUJOCO_GL`` is
+unset and there is no ``DISPLAY``.
+
+Encoding: MP4 (H.264) through ``imageio`` with the ``imageio-ffmpeg`` encoder
+(the ``video`` extra); without an encoder the frames are written as a GIF next
+to the requested name.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mbvd_jax.cli import UsageError
+from mbvd_jax.collect import epsilon_greedy
+from mbvd_jax.networks import agent_inputs
+from mbvd_jax.normalize import normalize
+
+# Frames per second of a video when the env does not say its control step.
+DEFAULT_FPS = 20.0
+
+
+class RenderError(UsageError):
+    """Offscreen rendering is not available here; reported in one line."""
+
+
+@struct.dataclass
+class PhysicsTrace:
+    """The physics states of one episode.
+
+    Attributes:
+      qpos: [T+1, nq] positions before the first step and after each step.
+      qvel: [T+1, nv] velocities, likewise.
+      reward: [T] shared reward (0 after the episode ended).
+      length: [] int32 steps taken; entries after ``length`` repeat the last state.
+    """
+
+    qpos: jnp.ndarray
+    qvel: jnp.ndarray
+    reward: jnp.ndarray
+    length: jnp.ndarray
+
+
+def greedy_episode(env, agent, agent_params, norm, key) -> PhysicsTrace:
+    """One greedy (epsilon 0) episode of one run, keeping every step's physics state.
+
+    The policy is exactly that of :func:`mbvd_jax.collect.collect` at epsilon 0;
+    a fixed-length scan (not collect's while loop) so every step's state can be
+    stacked. After the episode ends the state is frozen, never stepped on.
+
+    Args:
+      env: an env whose states carry ``data.qpos`` and ``data.qvel``.
+      agent, agent_params: the ``AgentRNN`` and one run's parameters.
+      norm: that run's state statistics (None: raw inputs).
+    """
+    T, n = env.episode_limit, env.num_agents
+    obs_index, obs_mask = jnp.asarray(env.obs_index), jnp.asarray(env.obs_mask)
+    k_reset, k_steps = jax.random.split(key)
+    first = env.reset(k_reset)
+
+    def body(carry, k_act):
+        state, h, last_a, done = carry
+        obs = normalize(norm, state.global_state)[..., obs_index] * obs_mask
+        h, q = agent.apply(agent_params, h, agent_inputs(obs[None], last_a[None], env.num_actions))
+        actions = epsilon_greedy(k_act, q[0], state.avail_actions, 0.0)
+        nxt = env.step(state, actions)
+        state = jax.tree.map(lambda old, new: jnp.where(done, old, new), state, nxt)
+        reward = jnp.where(done, 0.0, nxt.reward)
+        live = ~done
+        done = done | nxt.terminated | nxt.truncated
+        return (state, h, actions, done), (state.data.qpos, state.data.qvel, reward, live)
+
+    carry = (
+        first,
+        jnp.zeros((1, n, agent.hidden_dim)),
+        jnp.full((n,), -1, jnp.int32),
+        jnp.bool_(False),
+    )
+    _, (qpos, qvel, reward, live) = jax.lax.scan(body, carry, jax.random.split(k_steps, T))
+    return PhysicsTrace(
+        qpos=jnp.concatenate([first.data.qpos[None], qpos]),
+        qvel=jnp.concatenate([first.data.qvel[None], qvel]),
+        reward=reward,
+        length=live.sum().astype(jnp.int32),
+    )
+
+
+def render_frames(
+    mj_model, qpos: np.ndarray, qvel: np.ndarray, height: int = 480, width: int = 640
+) -> np.ndarray:
+    """Frames ``uint8 [F, height, width, 3]`` of the states ``qpos [F, nq]``, ``qvel [F, nv]``.
+
+    The camera follows the first body below the world (the robot's root), at a
+    distance that frames the robot in its first state.
+    """
+    import mujoco
+
+    # The offscreen buffer bounds the image; the model sets its size.
+    height = min(height, int(mj_model.vis.global_.offheight))
+    width = min(width, int(mj_model.vis.global_.offwidth))
+    try:
+        renderer = mujoco.Renderer(mj_model, height, width)
+    except Exception as err:  # the GL backends fail with many types
+        text = str(err).strip().splitlines()
+        reason = text[0] if text else type(err).__name__
+        raise RenderError(
+            f"cannot render offscreen ({reason[:120]}); set MUJOCO_GL=egl "
+            "(GPU servers), osmesa (CPU only) or glfw (with a display)"
+        ) from None
+    data = mujoco.MjData(mj_model)
+    camera = mujoco.MjvCamera()
+    mujoco.mjv_defaultFreeCamera(mj_model, camera)
+    if mj_model.nbody > 1:
+        camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+        camera.trackbodyid = 1
+        camera.elevation = -20.0
+        camera.distance = _robot_view_distance(mj_model, data, qpos[0])
+    frames = []
+    try:
+        for qp, qv in zip(np.asarray(qpos), np.asarray(qvel), strict=True):
+            data.qpos[:] = qp
+            data.qvel[:] = qv
+            mujoco.mj_forward(mj_model, data)
+            renderer.update_scene(data, camera=camera)
+            frames.append(renderer.render().copy())
+    finally:
+        # Closed here: left to the garbage collector, some GL backends fail at exit.
+        renderer.close()
+    return np.stack(frames)
+
+
+def _robot_view_distance(mj_model, data, qpos) -> float:
+    """Camera distance that frames the bodies (MuJoCo's default frames the floor too)."""
+    import mujoco
+
+    data.qpos[:] = qpos
+    mujoco.mj_forward(mj_model, data)
+    body = mj_model.geom_bodyid > 0  # geoms of the world body are floors and walls
+    if not body.any():
+        return 1.5 * float(mj_model.stat.extent)
+    centre = data.subtree_com[1]
+    reach = np.linalg.norm(data.geom_xpos[body] - centre, axis=1) + mj_model.geom_rbound[body]
+    return float(3.0 * max(reach.max(), 0.05))
+
+
+def has_mp4_encoder() -> bool:
+    try:
+        import imageio_ffmpeg
+
+        imageio_ffmpeg.get_ffmpeg_exe()
+    except Exception:  # not installed, or no ffmpeg binary found
+        return False
+    return True
+
+
+def write_video(frames: np.ndarray, path: str | Path, fps: float = DEFAULT_FPS) -> Path:
+    """Write ``uint8 [F, H, W, 3]`` frames; returns the file written.
+
+    ``.gif`` names are written as GIF; anything else as MP4 when an encoder is
+    present, else as a GIF with the suffix changed (and a note on stderr).
+    """
+    import imageio.v2 as imageio
+
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0 or frames.dtype != np.uint8:
+        raise ValueError(f"expected uint8 frames [F, H, W, 3], got {frames.dtype} {frames.shape}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() != ".gif" and not has_mp4_encoder():
+        gif = path.with_suffix(".gif")
+        print(f"note: no MP4 encoder (pip install imageio-ffmpeg); writing {gif}", file=sys.stderr)
+        path = gif
+    if path.suffix.lower() == ".gif":
+        # Pillow counts frame durations in milliseconds.
+        imageio.mimwrite(path, list(frames), format="GIF", duration=1000.0 / fps, loop=0)
+        return path
+    # H.264 in yuv420p needs even sizes; pad by repeating the edge rather than rescale.
+    pad_h, pad_w = frames.shape[1] % 2, frames.shape[2] % 2
+    if pad_h or pad_w:
+        frames = np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
+    imageio.mimwrite(
+        path, list(frames), format="FFMPEG", fps=fps, codec="libx264", macro_block_size=2
+    )
+    return path

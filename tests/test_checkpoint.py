@@ -1,0 +1,286 @@
+"""Checkpoints: exact resume, recovery from SIGKILL, refusal to overwrite, divergence.
+
+Everything trains the coordination game of ``toy_env`` (4-step episodes), so a
+whole train() call compiles and runs in seconds.
+"""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from toy_env import CoordinationGame
+
+from mbvd_jax import checkpoint as ckpt
+from mbvd_jax import config as C
+from mbvd_jax.cli import UsageError
+from mbvd_jax.train import NonFiniteLoss, prepare_run_dir, train
+
+TESTS = Path(__file__).resolve().parent
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compile_cache(tmp_path_factory):
+    """One persistent compilation cache for the session's tests and their subprocesses.
+
+    Every train() call builds a new program; with the toy env they are all the
+    same program, which on a 2-core CPU takes ~20 s to compile once.
+    """
+    where = tmp_path_factory.getbasetemp() / "jax_cache"
+    names = (
+        "jax_compilation_cache_dir",
+        "jax_persistent_cache_min_compile_time_secs",
+        "jax_persistent_cache_min_entry_size_bytes",
+    )
+    old = {n: getattr(jax.config, n) for n in names}
+    for name, value in zip(names, (str(where), 0.0, 0), strict=True):
+        jax.config.update(name, value)
+    yield str(where)
+    for name, value in old.items():
+        jax.config.update(name, value)
+
+
+def toy_config(total_steps=160, **run) -> C.Config:
+    """Two seeds, a chunk of 4 episodes (16 env steps), saves every 3 chunks."""
+    run_cfg = {
+        "log_every": 16,
+        "eval_every": 32,
+        "eval_episodes": 4,
+        "save_every": 48,
+        "keep_checkpoints": 2,
+        "progress": False,
+        "tensorboard": False,
+        "compile_cache": "none",
+    }
+    run_cfg.update(run)
+    return C.from_dict(
+        {
+            "algo": "qmix",
+            "env": {"episode_limit": 4},
+            "train": {
+                "seeds": 2,
+                "total_steps": total_steps,
+                "buffer_size": 32,
+                "batch_size": 4,
+                "eps_anneal_steps": 100,
+                "target_update_episodes": 8,
+            },
+            "run": run_cfg,
+        }
+    )
+
+
+def new_dir(cfg, path):
+    return prepare_run_dir(cfg, str(path), resume=False, overwrite=False)
+
+
+def leaves(ts):
+    return jax.tree.leaves(jax.device_get(ckpt.to_saveable(ts)))
+
+
+def metric_rows(run_dir):
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    return [{k: v for k, v in r.items() if k not in ("sps", "wall_time")} for r in rows]
+
+
+def test_stopped_and_resumed_run_matches_a_straight_run(tmp_path, capsys):
+    cfg, env = toy_config(), CoordinationGame(episode_limit=4)
+    straight = train(cfg, new_dir(cfg, tmp_path / "a"), env=env)
+    assert straight.env_steps == 160
+
+    # Stop after 5 chunks (80 steps: off the save schedule, so the end-of-call
+    # save is the one resumed from), then continue to the end.
+    first = train(cfg, new_dir(cfg, tmp_path / "b"), env=env, max_chunks=5)
+    assert first.env_steps == 80
+    assert saved_steps(tmp_path / "b") == [48, 80]
+    capsys.readouterr()
+    resumed = train(cfg, tmp_path / "b", env=env, resume=True)
+    assert "resuming from the checkpoint at env step 80" in capsys.readouterr().err
+    assert resumed.env_steps == 160
+
+    for x, y in zip(leaves(straight.state), leaves(resumed.state), strict=True):
+        np.testing.assert_array_equal(x, y)
+    # The logs continue under one header, with the same evaluations.
+    assert metric_rows(tmp_path / "a") == metric_rows(tmp_path / "b")
+    assert (tmp_path / "b" / "metrics.csv").read_text().count("run,seed") == 1
+    np.testing.assert_allclose(straight.test_returns, resumed.test_returns)
+    # Latest two kept; the end of the run is saved.
+    assert saved_steps(tmp_path / "b") == [144, 160]
+
+
+def test_restore_round_trip_without_buffer_and_config_check(tmp_path):
+    cfg = toy_config(total_steps=32, save_buffer=False)
+    env = CoordinationGame(episode_limit=4)
+    result = train(cfg, new_dir(cfg, tmp_path / "run"), env=env)
+    from mbvd_jax.trainer import make_train
+
+    trainer = make_train(cfg, env)
+    template = trainer.init()
+    manager = ckpt.CheckpointManager(tmp_path / "run", cfg, read_only=True)
+    step, ts, extra = manager.restore(template)  # closed by the last line
+    assert step == 32 and not (tmp_path / "run" / "checkpoints" / "32" / "buffer").exists()
+    for x, y in zip(leaves(result.state.params), leaves(ts.params), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert int(np.asarray(ts.buffer.num_stored).max()) == 0  # the template's empty buffer
+    assert extra["test_returns"].shape == (2, 4)
+    # An abstract template restores too (what evaluation uses).
+    _, ts2, _ = manager.restore(
+        jax.eval_shape(trainer.init).replace(buffer=None), with_buffer=False
+    )
+    np.testing.assert_array_equal(jax.random.key_data(ts2.key), jax.random.key_data(ts.key))
+
+    other = C.replace_dotted(cfg, "train.lr", 1e-3)
+    with (
+        ckpt.CheckpointManager(tmp_path / "run", other, read_only=True) as wrong,
+        pytest.raises(ckpt.CheckpointError, match=r"another configuration \(train.lr"),
+    ):
+        wrong.restore(template)
+    # The run section and the run length may change.
+    longer = C.replace_dotted(
+        C.replace_dotted(cfg, "train.total_steps", 64), "run.eval_episodes", 7
+    )
+    with ckpt.CheckpointManager(tmp_path / "run", longer, read_only=True) as same:
+        assert same.check_step(None) == 32
+    with pytest.raises(ckpt.CheckpointError, match="no checkpoint at step 5; saved steps: 32"):
+        manager.restore(template, step=5)
+    manager.close()
+    with pytest.raises(ckpt.CheckpointError, match="no checkpoints in"):
+        ckpt.CheckpointManager(tmp_path / "nothing", cfg, read_only=True)
+
+
+def test_trim_metrics_drops_rows_past_the_checkpoint_and_torn_lines(tmp_path):
+    path = tmp_path / "metrics.csv"
+    path.write_text("run,seed,episodes,x\n0,0,4,1\n1,1,4,2\n0,0,8,3\n1,1,8,4\n0,0,1")
+    ckpt.trim_metrics(path, 4)
+    assert path.read_text().splitlines() == ["run,seed,episodes,x", "0,0,4,1", "1,1,4,2"]
+
+
+SIGKILL_SCRIPT = textwrap.dedent("""
+    import sys
+    import jax
+    jax.config.update("jax_compilation_cache_dir", {cache!r})
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    sys.path.insert(0, {tests!r})
+    from test_checkpoint import toy_config
+    from toy_env import CoordinationGame
+    from mbvd_jax.train import train
+    train(toy_config(total_steps=10**9, save_every=16, keep_checkpoints=3), {run_dir!r},
+          env=CoordinationGame(episode_limit=4))
+""")
+
+
+def saved_steps(run_dir):
+    d = run_dir / "checkpoints"
+    return sorted(int(p.name) for p in d.iterdir() if p.name.isdigit()) if d.is_dir() else []
+
+
+def test_run_killed_with_sigkill_resumes_from_its_latest_complete_checkpoint(
+    tmp_path, capsys, compile_cache
+):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    script = SIGKILL_SCRIPT.format(tests=str(TESTS), run_dir=str(run_dir), cache=compile_cache)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    try:
+        deadline = time.time() + 90
+        while len(saved_steps(run_dir)) < 2 and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read()
+        assert saved_steps(run_dir), "no checkpoint appeared in time"
+        time.sleep(0.13)  # an arbitrary moment, often mid-save
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        proc.stderr.close()
+    before = saved_steps(run_dir)
+    cfg = toy_config(total_steps=before[-1] + 48, save_every=16, keep_checkpoints=3)
+    capsys.readouterr()
+    result = train(
+        cfg,
+        prepare_run_dir(cfg, str(run_dir), resume=True, overwrite=False),
+        env=CoordinationGame(episode_limit=4),
+        resume=True,
+    )
+    err = capsys.readouterr().err
+    restored = int(err.split("resuming from the checkpoint at env step ")[1].split()[0])
+    # Unfinished saves live in temporary directories, not under a step's name, so
+    # the latest step directory is complete and is the one restored.
+    assert restored == before[-1]
+    assert result.env_steps == cfg.train.total_steps
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    keys = [(r["run"], r["episodes"]) for r in rows]
+    assert len(keys) == len(set(keys))  # no chunk logged twice
+    assert sorted({int(r["episodes"]) for r in rows}) == list(
+        range(4, result.env_steps // 4 + 1, 4)
+    )
+
+
+def test_existing_run_dir_needs_resume_or_overwrite(tmp_path):
+    cfg = toy_config()
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "notes.txt").write_text("precious")
+    with pytest.raises(UsageError, match="exists; pass --resume"):
+        prepare_run_dir(cfg, str(run_dir), resume=False, overwrite=False)
+    assert (run_dir / "notes.txt").read_text() == "precious"
+    with pytest.raises(UsageError, match="exclude each other"):
+        prepare_run_dir(cfg, str(run_dir), resume=True, overwrite=True)
+    with pytest.raises(UsageError, match=r"no config\.yaml"):
+        prepare_run_dir(cfg, str(run_dir), resume=True, overwrite=False)
+    assert prepare_run_dir(cfg, str(run_dir), resume=False, overwrite=True) == run_dir
+    assert not any(run_dir.iterdir())
+    (run_dir / "config.yaml").write_text(
+        __import__("yaml").safe_dump(C.to_dict(C.replace_dotted(cfg, "train.lr", 1e-3)))
+    )
+    with pytest.raises(UsageError, match="config differs"):
+        prepare_run_dir(cfg, str(run_dir), resume=True, overwrite=False)
+    # An empty directory may be used; a fresh one is created.
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert prepare_run_dir(cfg, str(empty), resume=False, overwrite=False) == empty
+    assert prepare_run_dir(cfg, str(tmp_path / "new" / "run"), False, False).is_dir()
+
+
+def test_nonfinite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
+    """A huge learning rate: the one update of chunk 1 (episode 4, step 16) blows the
+    parameters up, and the first update of chunk 2 (step 20) has a non-finite loss."""
+    cfg = C.replace_dotted(toy_config(save_every=16), "train.lr", 1e30)
+    env = CoordinationGame(episode_limit=4)
+    with pytest.raises(NonFiniteLoss) as info:
+        train(cfg, new_dir(cfg, tmp_path / "run"), env=env)
+    assert str(info.value) == (
+        "non-finite loss at env step 20 in run 0 (seed 0); training "
+        "stopped, last good checkpoint: step 16"
+    )
+    assert saved_steps(tmp_path / "run") == [16]  # none of the diverged state at step 32
+    from mbvd_jax.trainer import make_train
+
+    with ckpt.CheckpointManager(tmp_path / "run", cfg, read_only=True) as manager:
+        _, ts, _ = manager.restore(make_train(cfg, env).init())
+    assert len(ckpt.nonfinite_runs(ts)) == 0
+
+
+def test_nonfinite_runs_looks_at_parameters_and_optimizer_state():
+    from types import SimpleNamespace
+
+    ok = np.zeros((3, 2), np.float32)
+    bad = ok.copy()
+    bad[2, 1] = np.inf
+    counts = np.zeros(3, np.int32)
+    ts = SimpleNamespace(params={"w": ok}, target_params={"w": ok}, opt_state=(bad, counts))
+    np.testing.assert_array_equal(ckpt.nonfinite_runs(ts), [2])
+    ts.opt_state = (ok, counts)
+    assert len(ckpt.nonfinite_runs(ts)) == 0

@@ -1,0 +1,288 @@
+"""Evaluating checkpoints: the table and JSON of every run, a video, and bad input.
+
+The env is the coordination game with a tiny MuJoCo body attached (its two
+slide joints show the step and the target), so evaluation and rendering run
+the real code paths in seconds.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from flax import struct
+from test_checkpoint import compile_cache  # noqa: F401  (the shared compilation cache)
+from toy_env import CoordinationGame
+
+import mbvd_jax.train as train_mod
+from mbvd_jax import config as C
+from mbvd_jax import evaluate, video
+from mbvd_jax.cli import run_main
+
+TESTS = Path(__file__).resolve().parent
+# subprocess and imageio's ffmpeg fork then exec at once, which JAX's warning does not know.
+pytestmark = pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
+
+BODY_XML = """
+<mujoco>
+  <worldbody>
+    <light pos="0 0 3"/>
+    <geom type="plane" size="2 2 0.1" rgba=".8 .8 .8 1"/>
+    <body name="box" pos="0 0 0.2">
+      <joint name="x" type="slide" axis="1 0 0"/>
+      <joint name="y" type="slide" axis="0 1 0"/>
+      <geom type="box" size="0.1 0.1 0.1" rgba="1 0 0 1"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+@struct.dataclass
+class Body:
+    qpos: jnp.ndarray
+    qvel: jnp.ndarray
+
+
+class BodyGame(CoordinationGame):
+    """CoordinationGame whose states carry a physics state of ``mj_model``."""
+
+    def __init__(self, episode_limit: int = 4):
+        super().__init__(episode_limit=episode_limit)
+        self.mj_model = mujoco.MjModel.from_xml_string(BODY_XML)
+        self.dt = 0.1
+
+    def _state(self, key, step, reward, terminated, truncated):
+        s = super()._state(key, step, reward, terminated, truncated)
+        target = jnp.argmax(s.global_state).astype(jnp.float32)
+        qpos = jnp.stack([0.2 * step.astype(jnp.float32), 0.2 * target])
+        return s.replace(data=Body(qpos=qpos, qvel=jnp.zeros(2)))
+
+
+def make_body_env(cfg):
+    return BodyGame(episode_limit=cfg.env.episode_limit)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A finished run: two sweep points x one seed, checkpoints at steps 16 and 32."""
+    cfg = C.from_dict(
+        {
+            "algo": "vdn",
+            "env": {"episode_limit": 4},
+            "train": {"seeds": 1, "total_steps": 32, "buffer_size": 16, "batch_size": 4},
+            "run": {
+                "log_every": 16,
+                "eval_every": 16,
+                "eval_episodes": 4,
+                "save_every": 16,
+                "progress": False,
+                "tensorboard": False,
+                "compile_cache": "none",
+            },
+            "sweep": {"train.lr": [5e-4, 1e-3]},
+        }
+    )
+    path = tmp_path_factory.mktemp("eval") / "run"
+    path = train_mod.prepare_run_dir(cfg, str(path), resume=False, overwrite=False)
+    train_mod.train(cfg, path, env=make_body_env(cfg))
+    return path
+
+
+@pytest.fixture
+def body_env(monkeypatch):
+    monkeypatch.setattr(train_mod, "make_env", make_body_env)
+
+
+def run(argv, capsys):
+    code = run_main(evaluate.main, argv)
+    out = capsys.readouterr()
+    return code, out.out.strip().splitlines(), out.err.strip().splitlines()
+
+
+def test_json_has_one_list_of_returns_per_run(run_dir, body_env, capsys):
+    code, out, _ = run(["--run", str(run_dir), "--json", "--episodes", "3"], capsys)
+    assert code == 0 and len(out) == 1
+    result = json.loads(out[0])
+    assert result["step"] == 32 and result["episodes"] == 3
+    assert result["labels"] == ["train.lr=0.0005/seed0", "train.lr=0.001/seed0"]
+    returns = np.asarray(result["returns"])
+    assert returns.shape == (2, 3)
+    assert ((returns >= 0) & (returns <= 4)).all()  # 0..4 rewarded steps per episode
+    np.testing.assert_allclose(result["mean"], returns.mean(axis=1))
+    np.testing.assert_allclose(result["std"], returns.std(axis=1))
+    assert result["median"] == pytest.approx(np.median(returns.mean(axis=1)))
+
+
+def test_table_names_every_run_and_an_older_step(run_dir, body_env, capsys):
+    code, out, _ = run(["--run", str(run_dir), "--step", "16"], capsys)
+    assert code == 0
+    assert out[0].startswith("checkpoint at env step 16 of ")
+    assert "train.lr=0.0005/seed0" in out[2] and "train.lr=0.001/seed0" in out[3]
+    assert out[-1].startswith("median over runs of the mean return:")
+
+
+def corrupt(path: Path) -> None:
+    for f in (path / "state").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"\x00garbage" * 8)
+
+
+def other_config(path: Path) -> None:
+    cfg = C.load_yaml(path / "config.yaml")
+    cfg["model"]["hidden_dim"] = 32
+    (path / "config.yaml").write_text(__import__("yaml").safe_dump(cfg))
+
+
+@pytest.mark.parametrize(
+    "case, argv, needle",
+    [
+        ("missing", [], "not found"),
+        ("no_config", [], "no config.yaml"),
+        ("ok", ["--step", "7"], "no checkpoint at step 7; saved steps: 16, 32"),
+        ("ok", ["--seed-index", "2"], "--seed-index 2 is out of range: the run holds 2 runs"),
+        ("ok", ["--seed-index", "-1"], "--seed-index -1 is out of range"),
+        ("ok", ["--episodes", "0"], "--episodes must be >= 1"),
+        ("ok", ["--step", "x"], "invalid int value"),
+        ("corrupt", [], "cannot restore checkpoint 32"),
+        (
+            "other_config",
+            [],
+            "another configuration (model.hidden_dim: 64 in the checkpoint, 32 here)",
+        ),
+        ("no_checkpoints", [], "no checkpoints in"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(case, argv, needle, run_dir, body_env, tmp_path, capsys):
+    path = tmp_path / "run"
+    if case != "missing":
+        shutil.copytree(run_dir, path)
+    if case == "no_config":
+        (path / "config.yaml").unlink()
+    if case == "corrupt":
+        corrupt(path / "checkpoints" / "32")
+    if case == "other_config":
+        other_config(path)
+    if case == "no_checkpoints":
+        shutil.rmtree(path / "checkpoints")
+    code, out, err = run(["--run", str(path), *argv], capsys)
+    assert code == 2 and not out
+    assert len(err) == 1 and needle in err[0], err
+
+
+def test_writer_makes_mp4_or_gif_from_frames(tmp_path, monkeypatch):
+    frames = np.zeros((6, 33, 47, 3), np.uint8)  # odd sizes: padded for H.264
+    frames[:, :, :, 0] = np.arange(6)[:, None, None] * 40
+    if video.has_mp4_encoder():
+        mp4 = video.write_video(frames, tmp_path / "a.mp4", fps=10)
+        assert mp4.suffix == ".mp4" and mp4.stat().st_size > 0
+    gif = video.write_video(frames, tmp_path / "b.gif", fps=10)
+    assert gif.stat().st_size > 0
+    from PIL import Image
+
+    with Image.open(gif) as img:
+        assert img.size == (47, 33) and img.n_frames == 6
+    # Without an encoder, an MP4 request becomes a GIF beside it.
+    monkeypatch.setattr(video, "has_mp4_encoder", lambda: False)
+    assert video.write_video(frames, tmp_path / "c.mp4").name == "c.gif"
+    with pytest.raises(ValueError, match="uint8 frames"):
+        video.write_video(frames[..., 0], tmp_path / "d.gif")
+
+
+def test_greedy_episode_keeps_each_steps_physics_state():
+    import jax
+
+    from mbvd_jax.trainer import build_learner, init_params
+
+    env = BodyGame(episode_limit=4)
+    cfg = C.from_dict({"algo": "vdn"})
+    learner = build_learner(cfg, env)
+    params = init_params(learner, env, jax.random.key(0))["agent"]
+    trace = video.greedy_episode(env, learner.agent, params, None, jax.random.key(1))
+    assert trace.qpos.shape == (5, 2) and trace.qvel.shape == (5, 2)
+    assert int(trace.length) == 4
+    np.testing.assert_allclose(trace.qpos[:, 0], 0.2 * np.arange(5), atol=1e-6)
+
+
+def gl_backend() -> str | None:
+    """A MUJOCO_GL value that renders here (probed in subprocesses), or None."""
+    probe = (
+        "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
+        "r = mujoco.Renderer(m, 16, 16); r.render(); r.close()"
+    )
+    for backend in ("egl", "osmesa"):
+        env = {**os.environ, "MUJOCO_GL": backend}
+        if (
+            subprocess.run(
+                [sys.executable, "-c", probe], env=env, capture_output=True, timeout=60
+            ).returncode
+            == 0
+        ):
+            return backend
+    return None
+
+
+VIDEO_SCRIPT = textwrap.dedent("""
+    import sys
+    import jax
+    jax.config.update("jax_compilation_cache_dir", {cache!r})
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    sys.path.insert(0, {tests!r})
+    import mbvd_jax.train as train_mod
+    from mbvd_jax import evaluate
+    from mbvd_jax.cli import run_main
+    from test_evaluate import make_body_env
+    train_mod.make_env = make_body_env
+    sys.exit(run_main(evaluate.main, sys.argv[1:]))
+""")
+
+
+def test_video_of_one_seed_is_written(run_dir, tmp_path, compile_cache):  # noqa: F811
+    backend = gl_backend()
+    if backend is None:
+        pytest.skip("no OpenGL backend renders here (tried MUJOCO_GL=egl and osmesa)")
+    out = tmp_path / "episode.mp4"
+    script = VIDEO_SCRIPT.format(cache=compile_cache, tests=str(TESTS))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            script,
+            "--run",
+            str(run_dir),
+            "--seed-index",
+            "1",
+            "--json",
+            "--video",
+            str(out),
+            "--size",
+            "64",
+            "96",
+        ],
+        env={**os.environ, "MUJOCO_GL": backend},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    written = out if out.exists() else out.with_suffix(".gif")
+    assert written.stat().st_size > 0
+    assert "5 frames" in proc.stderr and "of run 1 (train.lr=0.001/seed0)" in proc.stderr
+    assert json.loads(proc.stdout)["step"] == 32
+    frames = np.asarray(__import__("imageio.v2", fromlist=["x"]).mimread(written))
+    assert frames.shape[1:] == (64, 96, 3) and frames.std() > 0
+
+
+def test_video_needs_a_mujoco_env(run_dir, monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(
+        train_mod, "make_env", lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
+    )
+    code, _, err = run(["--run", str(run_dir), "--video", str(tmp_path / "v.mp4")], capsys)
+    assert code == 2 and err == ["error: --video: this env has no MuJoCo model to render"]

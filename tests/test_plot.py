@@ -1,0 +1,109 @@
+"""Learning curves from run directories: a PNG of the right size, and bad input."""
+
+import csv
+
+import numpy as np
+import pytest
+import yaml
+from PIL import Image
+
+from mbvd_jax import config as C
+from mbvd_jax import plot
+from mbvd_jax.cli import run_main
+
+
+def fake_run(path, algo="qmix", env="hopper_3x1", sweep=None, seeds=3, evals=4):
+    """A run directory as train() leaves it: config.yaml and metrics.csv.
+
+    Seed s of sweep point p logs test return 10 * e + s + 100 * p at its e-th
+    evaluation (every other log row), at env step 1000 * (e + 1) + s.
+    """
+    path.mkdir(parents=True)
+    data = {"algo": algo, "env": {"name": env}, "train": {"seeds": seeds}}
+    if sweep:
+        data["sweep"] = sweep
+    cfg = C.from_dict(data)
+    (path / "config.yaml").write_text(yaml.safe_dump(C.to_dict(cfg)))
+    keys = list(cfg.sweep)
+    points = C.sweep_points(cfg)
+    with (path / "metrics.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [
+                "run",
+                "seed",
+                *keys,
+                "env_steps",
+                "episodes",
+                "train_return",
+                "test_return",
+                "loss_td",
+            ]
+        )
+        for e in range(2 * evals):
+            for p, point in enumerate(points):
+                for s in range(seeds):
+                    run = p * seeds + s
+                    test = f"{10 * (e // 2) + s + 100 * p:g}" if e % 2 else ""
+                    w.writerow([run, s, *point.values(), 500 * (e + 1) + s, e, 1.0, test, 0.1])
+    return path
+
+
+def test_curves_are_the_median_and_quartiles_over_seeds(tmp_path):
+    (curve,) = plot.read_curves(fake_run(tmp_path / "a"))
+    assert curve.label == "QMIX hopper_3x1" and curve.seeds == 3
+    # Returns at evaluation e are 10e + {0, 1, 2}: median 10e + 1, quartiles +-0.5.
+    np.testing.assert_allclose(curve.median, [1, 11, 21, 31])
+    np.testing.assert_allclose(curve.low, [0.5, 10.5, 20.5, 30.5])
+    np.testing.assert_allclose(curve.high, [1.5, 11.5, 21.5, 31.5])
+    np.testing.assert_allclose(curve.steps, [1001, 2001, 3001, 4001])
+
+
+def test_sweep_points_are_separate_lines(tmp_path):
+    run = fake_run(tmp_path / "s", algo="mbvd", sweep={"train.lr": [1e-4, 1e-3]}, seeds=2)
+    curves = plot.read_curves(run)
+    assert [c.label for c in curves] == [
+        "MBVD hopper_3x1 (lr=0.0001)",
+        "MBVD hopper_3x1 (lr=0.001)",
+    ]
+    np.testing.assert_allclose(curves[1].median - curves[0].median, 100)
+
+
+def test_png_opens_with_the_figure_size(tmp_path, capsys):
+    a = fake_run(tmp_path / "a")
+    b = fake_run(tmp_path / "b", algo="vdn", sweep={"train.lr": [1e-4, 1e-3]})
+    out = tmp_path / "fig" / "curves.png"
+    assert run_main(plot.main, [str(a), str(b), "--out", str(out), "--title", "t"]) == 0
+    assert "3 curves" in capsys.readouterr().err
+    with Image.open(out) as img:
+        assert img.format == "PNG"
+        assert img.size == (round(plot.FIG_SIZE[0] * plot.DPI), round(plot.FIG_SIZE[1] * plot.DPI))
+        assert np.asarray(img.convert("L")).std() > 0  # something was drawn
+
+
+@pytest.mark.parametrize(
+    "case, needle",
+    [
+        ("missing", "not found"),
+        ("no_config", "no config.yaml"),
+        ("no_metrics", "has no metrics.csv"),
+        ("no_tests", "has no test returns yet"),
+        ("no_out", "--out"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(case, needle, tmp_path, capsys):
+    run = tmp_path / "run"
+    if case != "missing":
+        fake_run(run)
+    if case == "no_config":
+        (run / "config.yaml").unlink()
+    if case == "no_metrics":
+        (run / "metrics.csv").unlink()
+    if case == "no_tests":
+        rows = (run / "metrics.csv").read_text().splitlines()
+        (run / "metrics.csv").write_text(rows[0] + "\n")
+    argv = [str(run)] + ([] if case == "no_out" else ["--out", str(tmp_path / "x.png")])
+    assert run_main(plot.main, argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "x.png").exists()
