@@ -54,9 +54,14 @@ def make_env(cfg: C.Config):
     import envs
 
     try:
-        return envs.make(cfg.env.name, **cfg.env.overrides())
+        env = envs.make(cfg.env.name, **cfg.env.overrides())
     except ValueError as err:
         raise UsageError(str(err).splitlines()[0]) from None
+    if tuple(env.action_shape) != (env.num_agents,):
+        raise UsageError(f"{cfg.env.name}: agents drive several joints each; the trainer "
+                         "needs one joint per agent (halfcheetah_6x1, hopper_3x1, walker2d_6x1, "
+                         "humanoid_17x1, ant_8x1)")
+    return env
 
 
 def prepare_run_dir(cfg: C.Config, run_dir: str | None, resume: bool, overwrite: bool) -> Path:

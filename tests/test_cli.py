@@ -22,6 +22,7 @@ def run(argv, capsys):
     "argv, needle",
     [
         (["--env", "cheetah"], "unknown scenario"),
+        (["--env", "ant_4x2"], "one joint per agent"),
         (["--algo", "dqn"], "unknown algorithm 'dqn'"),
         (["--set", "train.nope=1"], "unknown key train.nope"),
         (["--set", "train.lr=0"], "train.lr: must be > 0"),
