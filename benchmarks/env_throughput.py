@@ -67,8 +67,9 @@ def raw_loop(env, batch: int, steps: int):
             key, k = jax.random.split(key)
             ctrl = jax.random.uniform(k, (batch, nu), minval=-1.0, maxval=1.0)
             data = data.replace(ctrl=ctrl)
-            data = jax.lax.fori_loop(0, frame_skip, lambda _, d: jax.vmap(
-                lambda x: mjx.step(model, x))(d), data)
+            data = jax.lax.fori_loop(
+                0, frame_skip, lambda _, d: jax.vmap(lambda x: mjx.step(model, x))(d), data
+            )
             return (data, key), data.qpos[:, 0].sum()
 
         (_, _), out = jax.lax.scan(body, (data, key), None, length=steps)
@@ -83,8 +84,11 @@ def mamujoco_steps_per_s(scenario: str, steps: int = 2000) -> float | None:
         from gymnasium_robotics import mamujoco_v1
     except ImportError:
         return None
-    base, conf = {"halfcheetah_6x1": ("HalfCheetah", "6x1"), "hopper_3x1": ("Hopper", "3x1"),
-                  "halfcheetah_2x3": ("HalfCheetah", "2x3")}.get(scenario, (None, None))
+    base, conf = {
+        "halfcheetah_6x1": ("HalfCheetah", "6x1"),
+        "hopper_3x1": ("Hopper", "3x1"),
+        "halfcheetah_2x3": ("HalfCheetah", "2x3"),
+    }.get(scenario, (None, None))
     if base is None:
         return None
     env = mamujoco_v1.parallel_env(base, conf, agent_obsk=1)
@@ -92,8 +96,9 @@ def mamujoco_steps_per_s(scenario: str, steps: int = 2000) -> float | None:
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
     for _ in range(steps):
-        acts = {a: rng.uniform(-1, 1, env.action_space(a).shape).astype(np.float32)
-                for a in env.agents}
+        acts = {
+            a: rng.uniform(-1, 1, env.action_space(a).shape).astype(np.float32) for a in env.agents
+        }
         _, _, term, trunc, _ = env.step(acts)
         if any(term.values()) or any(trunc.values()):
             env.reset()
@@ -105,23 +110,38 @@ def main():
     p.add_argument("--scenarios", nargs="+", default=["halfcheetah_6x1"])
     p.add_argument("--profiles", nargs="+", default=["faithful", "fast"])
     p.add_argument("--batches", nargs="+", type=int, default=[8, 32, 128, 1024])
-    p.add_argument("--small-steps", type=int, default=1000,
-                   help="scan length for batches <= 256 (latency-bound)")
+    p.add_argument(
+        "--small-steps",
+        type=int,
+        default=1000,
+        help="scan length for batches <= 256 (latency-bound)",
+    )
     p.add_argument("--large-steps", type=int, default=100, help="scan length above 256")
     p.add_argument("--no-raw", action="store_true")
     p.add_argument("--mamujoco", action="store_true")
     p.add_argument("--json", help="write all rows here")
-    p.add_argument("--extra-profile", action="append", default=[], metavar="NAME:ITER:LS",
-                   help="also register a solver profile (iterations, line-search iterations)")
+    p.add_argument(
+        "--extra-profile",
+        action="append",
+        default=[],
+        metavar="NAME:ITER:LS",
+        help="also register a solver profile (iterations, line-search iterations)",
+    )
     args = p.parse_args()
     for spec in args.extra_profile:
         name, iters, ls = spec.split(":")
-        envs.PROFILES[name] = envs.PhysicsProfile(name, iterations=int(iters),
-                                                  ls_iterations=int(ls))
+        envs.PROFILES[name] = envs.PhysicsProfile(
+            name, iterations=int(iters), ls_iterations=int(ls)
+        )
 
     dev = jax.devices()[0]
-    header = {"device": dev.device_kind, "platform": dev.platform, "jax": jax.__version__,
-              "host": platform.node(), "date": time.strftime("%Y-%m-%d")}
+    header = {
+        "device": dev.device_kind,
+        "platform": dev.platform,
+        "jax": jax.__version__,
+        "host": platform.node(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
     print(json.dumps(header))
     rows = []
     for scenario in args.scenarios:
@@ -131,20 +151,28 @@ def main():
                 steps = args.small_steps if batch <= 256 else args.large_steps
                 key = jax.random.key(0)
                 t_suite = _time(suite_loop(env, batch, steps), key)
-                row = {"scenario": scenario, "profile": profile, "batch": batch,
-                       "suite_sps": batch * steps / t_suite,
-                       "suite_ms_per_step": 1e3 * t_suite / steps}
+                row = {
+                    "scenario": scenario,
+                    "profile": profile,
+                    "batch": batch,
+                    "suite_sps": batch * steps / t_suite,
+                    "suite_ms_per_step": 1e3 * t_suite / steps,
+                }
                 if not args.no_raw:
                     t_raw = _time(raw_loop(env, batch, steps), key)
-                    row.update(raw_sps=batch * steps / t_raw, raw_ms_per_step=1e3 * t_raw / steps,
-                               ratio=t_raw / t_suite)
+                    row.update(
+                        raw_sps=batch * steps / t_raw,
+                        raw_ms_per_step=1e3 * t_raw / steps,
+                        ratio=t_raw / t_suite,
+                    )
                 rows.append(row)
                 print(json.dumps(row), flush=True)
         if args.mamujoco:
             sps = mamujoco_steps_per_s(scenario)
             if sps is not None:
-                rows.append({"scenario": scenario, "profile": "mamujoco-cpu", "batch": 1,
-                             "suite_sps": sps})
+                rows.append(
+                    {"scenario": scenario, "profile": "mamujoco-cpu", "batch": 1, "suite_sps": sps}
+                )
                 print(json.dumps(rows[-1]), flush=True)
     print("\n| scenario | profile | batch | suite steps/s | ms/step | raw steps/s | suite/raw |")
     print("|---|---|---|---|---|---|---|")
@@ -152,8 +180,10 @@ def main():
         raw = f"{r['raw_sps']:,.0f}" if "raw_sps" in r else "-"
         ratio = f"{r['ratio']:.2f}" if "ratio" in r else "-"
         ms = f"{r['suite_ms_per_step']:.2f}" if "suite_ms_per_step" in r else "-"
-        print(f"| {r['scenario']} | {r['profile']} | {r['batch']} | {r['suite_sps']:,.0f} | {ms}"
-              f" | {raw} | {ratio} |")
+        print(
+            f"| {r['scenario']} | {r['profile']} | {r['batch']} | {r['suite_sps']:,.0f} | {ms}"
+            f" | {raw} | {ratio} |"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"header": header, "rows": rows}, f, indent=1)

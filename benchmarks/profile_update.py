@@ -11,6 +11,7 @@ update minus the optimizer, which is negligible).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import time
@@ -42,9 +43,20 @@ def random_batch(env, batch, key):
     return ep.replace(
         state=jax.random.normal(k1, ep.state.shape),
         actions=jax.random.randint(k2, ep.actions.shape, 0, env.num_actions).astype(
-            ep.actions.dtype),
+            ep.actions.dtype
+        ),
         filled=jnp.ones_like(ep.filled),
     )
+
+
+def _unroll(learner, params, batch):
+    return agent_forward(
+        learner, params["agent"], params["agent"], batch.state, batch.actions.astype(jnp.int32)
+    )
+
+
+def _total_loss(learner, hp, params, batch):
+    return loss_fn(params, params, batch, None, hp, jax.random.key(2), learner)[0]
 
 
 def main():
@@ -56,21 +68,23 @@ def main():
     args = p.parse_args()
     env = envs.make(args.env, episode_limit=args.episode_limit)
     batch = time_major(random_batch(env, args.batch, jax.random.key(0)))
-    rows = {"device": jax.devices()[0].device_kind, "env": args.env, "batch": args.batch,
-            "T": args.episode_limit}
+    rows = {
+        "device": jax.devices()[0].device_kind,
+        "env": args.env,
+        "batch": args.batch,
+        "T": args.episode_limit,
+    }
     for algo in ("qmix", "mbvd"):
         cfg = C.from_dict({"algo": algo, "env": {"name": args.env}})
         learner = build_learner(cfg, env)
         params = init_params(learner, env, jax.random.key(1))
         hp = hyper_from_config(cfg)
         if algo == "qmix":
-            fwd = jax.jit(lambda p, b: agent_forward(learner, p["agent"], p["agent"], b.state,
-                                                     b.actions.astype(jnp.int32)))
+            fwd = jax.jit(functools.partial(_unroll, learner))
             rows["agent_unroll_fwd_s"] = timed(fwd, params, batch)
-        loss = jax.jit(lambda p, b, lr=learner: loss_fn(p, p, b, None, hp, jax.random.key(2),
-                                                        lr)[0])
-        grad = jax.jit(jax.value_and_grad(
-            lambda p, b, lr=learner: loss_fn(p, p, b, None, hp, jax.random.key(2), lr)[0]))
+        total = functools.partial(_total_loss, learner, hp)
+        loss = jax.jit(total)
+        grad = jax.jit(jax.value_and_grad(total))
         rows[f"{algo}_loss_fwd_s"] = timed(loss, params, batch)
         rows[f"{algo}_value_and_grad_s"] = timed(grad, params, batch)
     rows["mbvd_over_qmix_grad"] = rows["mbvd_value_and_grad_s"] / rows["qmix_value_and_grad_s"]

@@ -40,12 +40,19 @@ def device_bytes_in_use() -> int | None:
 def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_dtype):
     env = envs.make(env_name, **({"physics": physics} if physics else {}))
     T = env.episode_limit
-    cfg = C.from_dict({
-        "algo": algo, "env": {"name": env_name},
-        "train": {"seeds": seeds, "envs_per_seed": E, "buffer_size": buffer_size,
-                  "state_dtype": state_dtype},
-        "run": {"log_every": iters * E * T},
-    })
+    cfg = C.from_dict(
+        {
+            "algo": algo,
+            "env": {"name": env_name},
+            "train": {
+                "seeds": seeds,
+                "envs_per_seed": E,
+                "buffer_size": buffer_size,
+                "state_dtype": state_dtype,
+            },
+            "run": {"log_every": iters * E * T},
+        }
+    )
     mem0 = device_bytes_in_use()
     trainer = make_train(cfg, env)
     ts = trainer.init()
@@ -73,10 +80,15 @@ def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_d
     update_s = (time.perf_counter() - t0) / 3
     one_buffer = jax.tree.map(lambda x: x[0], ts.buffer)
     row = {
-        "env": env_name, "algo": algo, "seeds": seeds, "envs_per_seed": E,
+        "env": env_name,
+        "algo": algo,
+        "seeds": seeds,
+        "envs_per_seed": E,
         "physics": env.physics.name,
-        "aggregate_sps": steps / run_s, "per_seed_sps": steps / run_s / seeds,
-        "compile_first_chunk_s": compile_s, "update_s": update_s,
+        "aggregate_sps": steps / run_s,
+        "per_seed_sps": steps / run_s / seeds,
+        "compile_first_chunk_s": compile_s,
+        "update_s": update_s,
         "iteration_s": run_s / (chunks * iters),
         "replay_bytes_per_step": bytes_per_step(one_buffer, T),
         "state_actions_reward_flags_bytes": env.state_size * 4 + env.num_agents + 4 + 2,
@@ -111,8 +123,17 @@ def main():
         for seeds in args.seeds:
             for algo in args.algos:
                 for E in args.envs_per_seed:
-                    row = bench(env_name, algo, seeds, E, args.chunks, args.iters,
-                                args.buffer_size, args.physics, args.state_dtype)
+                    row = bench(
+                        env_name,
+                        algo,
+                        seeds,
+                        E,
+                        args.chunks,
+                        args.iters,
+                        args.buffer_size,
+                        args.physics,
+                        args.state_dtype,
+                    )
                     rows.append(row)
                     print(json.dumps(row), flush=True)
                     if args.json:
@@ -121,9 +142,11 @@ def main():
     print("\n| env | algo | seeds | E | agg steps/s | update s | iter s | compile s | B/step |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['env']} | {r['algo']} | {r['seeds']} | {r['envs_per_seed']} | "
-              f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {r['iteration_s']:.2f} | "
-              f"{r['compile_first_chunk_s']:.0f} | {r['replay_bytes_per_step']:.1f} |")
+        print(
+            f"| {r['env']} | {r['algo']} | {r['seeds']} | {r['envs_per_seed']} | "
+            f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {r['iteration_s']:.2f} | "
+            f"{r['compile_first_chunk_s']:.0f} | {r['replay_bytes_per_step']:.1f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -29,12 +29,18 @@ class AlgoSpec:
 ALGOS: dict[str, AlgoSpec] = {
     "vdn": AlgoSpec("vdn", None, False, "VDN: sum of agent utilities"),
     "qmix": AlgoSpec("qmix", None, False, "QMIX: monotonic hypernetwork mixer on the state"),
-    "mbvd": AlgoSpec("qmix", "imagine", True,
-                     "MBVD: QMIX whose mixer also sees k imagined latent steps"),
-    "qmix_rs": AlgoSpec("qmix", "real_states", False,
-                        "ablation: aggregate the real next-k global states"),
-    "qmix_ls": AlgoSpec("qmix", "real_latents", True,
-                        "ablation: aggregate posterior latents of the real next k steps"),
+    "mbvd": AlgoSpec(
+        "qmix", "imagine", True, "MBVD: QMIX whose mixer also sees k imagined latent steps"
+    ),
+    "qmix_rs": AlgoSpec(
+        "qmix", "real_states", False, "ablation: aggregate the real next-k global states"
+    ),
+    "qmix_ls": AlgoSpec(
+        "qmix",
+        "real_latents",
+        True,
+        "ablation: aggregate posterior latents of the real next k steps",
+    ),
 }
 
 

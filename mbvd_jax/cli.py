@@ -41,8 +41,15 @@ def preset_files(env_name: str, algo: str) -> list[Path]:
     return [f for f in files if f.is_file()]
 
 
-def assemble_config(*, env_name: str | None, algo: str | None, config_file: str | None,
-                    sets: list[str], sweeps: list[str], extra: dict) -> C.Config:
+def assemble_config(
+    *,
+    env_name: str | None,
+    algo: str | None,
+    config_file: str | None,
+    sets: list[str],
+    sweeps: list[str],
+    extra: dict,
+) -> C.Config:
     """Defaults < algorithm and scenario presets < --config file < flags < --set < --sweep."""
     user = C.load_yaml(config_file) if config_file else {}
     algo = algo or user.get("algo") or C.Config().algo

@@ -85,8 +85,16 @@ def epsilon_greedy(key, q: jnp.ndarray, avail: jnp.ndarray, epsilon) -> jnp.ndar
     return jnp.where(explore, uniform, greedy).astype(jnp.int32)
 
 
-def collect(env, agent, agent_params: Any, norm: NormStats | None, epsilon, key,
-            num_envs: int, state_dtype=jnp.float32) -> tuple[Episode, EpisodeStats]:
+def collect(
+    env,
+    agent,
+    agent_params: Any,
+    norm: NormStats | None,
+    epsilon,
+    key,
+    num_envs: int,
+    state_dtype=jnp.float32,
+) -> tuple[Episode, EpisodeStats]:
     """Run ``num_envs`` episodes to their end.
 
     Args:
@@ -125,8 +133,9 @@ def collect(env, agent, agent_params: Any, norm: NormStats | None, epsilon, key,
         new_state = jnp.where(live[:, None], nxt.global_state, 0.0).astype(state_dtype)
         ep = ep.replace(
             state=ep.state.at[:, t + 1].set(new_state),
-            actions=ep.actions.at[:, t].set(jnp.where(live[:, None], actions, 0).astype(
-                ep.actions.dtype)),
+            actions=ep.actions.at[:, t].set(
+                jnp.where(live[:, None], actions, 0).astype(ep.actions.dtype)
+            ),
             reward=ep.reward.at[:, t].set(jnp.where(live, nxt.reward, 0.0)),
             terminated=ep.terminated.at[:, t].set(live & nxt.terminated),
             filled=ep.filled.at[:, t].set(live),

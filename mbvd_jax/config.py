@@ -26,8 +26,14 @@ class ConfigError(ValueError):
     """A config problem, reported to users as one line."""
 
 
-def _f(default, help: str, sweep: bool = False, choices: tuple | None = None, low=None,
-       low_open: bool = False):
+def _f(
+    default,
+    help: str,
+    sweep: bool = False,
+    choices: tuple | None = None,
+    low=None,
+    low_open: bool = False,
+):
     """A documented field. ``low`` is the smallest valid value (exclusive if ``low_open``)."""
     meta = {"help": help, "sweep": sweep, "choices": choices, "low": low, "low_open": low_open}
     return field(default=default, metadata=meta)
@@ -44,8 +50,7 @@ class EnvConfig:
     physics: str = _f("default", "physics profile: default (the scenario's), faithful or fast")
 
     def overrides(self) -> dict[str, Any]:
-        out = {"episode_limit": self.episode_limit, "num_bins": self.num_bins,
-               "obs_k": self.obs_k}
+        out = {"episode_limit": self.episode_limit, "num_bins": self.num_bins, "obs_k": self.obs_k}
         if self.physics != "default":
             out["physics"] = self.physics
         return out
@@ -68,8 +73,9 @@ class MBVDConfig:
     latent_per_agent: int = _f(8, "latent size per agent z (joint latent n*z)", low=1)
     mlp_dim: int = _f(128, "hidden width of the world-model MLPs (M)", low=1)
     kl_alpha: float = _f(0.3, "KL balancing: weight of the posterior side", sweep=True, low=0.0)
-    posterior_input: str = _f("target", "hidden states the posterior encodes",
-                              choices=("target", "online"))
+    posterior_input: str = _f(
+        "target", "hidden states the posterior encodes", choices=("target", "online")
+    )
     fa_head: bool = _f(False, "learn a feasible-action head and act on its mask in imagination")
     prior_action_loss: str = _f("ce", "prior action reconstruction loss", choices=("ce", "mse"))
     w_rc: float = _f(1.0, "weight of the posterior reconstruction loss", sweep=True, low=0.0)
@@ -85,8 +91,9 @@ class TrainConfig:
     seeds: int = _f(1, "independent seeds trained side by side (vmapped)", low=1)
     seed: int = _f(0, "first seed; seed i of the run uses seed + i", low=0)
     total_steps: int = _f(2_000_000, "env steps per seed", low=1)
-    envs_per_seed: int = _f(1, "parallel envs per seed (E); E episodes and E updates an iteration",
-                            low=1)
+    envs_per_seed: int = _f(
+        1, "parallel envs per seed (E); E episodes and E updates an iteration", low=1
+    )
     batch_size: int = _f(32, "episodes per gradient step", low=1)
     buffer_size: int = _f(5000, "replay capacity in episodes", low=1)
     lr: float = _f(5e-4, "RMSProp learning rate", sweep=True, low=0.0, low_open=True)
@@ -94,23 +101,23 @@ class TrainConfig:
     rms_eps: float = _f(1e-5, "RMSProp epsilon", low=0.0, low_open=True)
     grad_clip: float = _f(10.0, "global-norm gradient clip", sweep=True, low=0.0, low_open=True)
     gamma: float = _f(0.99, "discount", sweep=True, low=0.0)
-    target_update_episodes: int = _f(200, "hard target update interval in episodes",
-                                     sweep=True, low=1)
+    target_update_episodes: int = _f(
+        200, "hard target update interval in episodes", sweep=True, low=1
+    )
     eps_start: float = _f(1.0, "epsilon at the start of annealing", sweep=True, low=0.0)
     eps_finish: float = _f(0.05, "epsilon after annealing", sweep=True, low=0.0)
-    eps_anneal_steps: int = _f(50_000, "env steps of linear epsilon annealing", sweep=True,
-                               low=1)
+    eps_anneal_steps: int = _f(50_000, "env steps of linear epsilon annealing", sweep=True, low=1)
     normalize: bool = _f(False, "running mean/variance normalisation of state and observations")
-    state_dtype: str = _f("float32", "dtype of stored states in replay",
-                          choices=("float32", "bfloat16", "float16"))
+    state_dtype: str = _f(
+        "float32", "dtype of stored states in replay", choices=("float32", "bfloat16", "float16")
+    )
 
 
 @dataclass(frozen=True)
 class RunConfig:
     """Logging, evaluation and checkpoints (the Python side between chunks)."""
 
-    log_every: int = _f(10_000, "env steps per seed between log points (one jitted chunk)",
-                        low=1)
+    log_every: int = _f(10_000, "env steps per seed between log points (one jitted chunk)", low=1)
     eval_every: int = _f(50_000, "env steps per seed between greedy evaluations", low=1)
     eval_episodes: int = _f(8, "greedy episodes per seed at each evaluation", low=1)
     save_every: int = _f(200_000, "env steps per seed between checkpoints", low=1)
@@ -118,8 +125,9 @@ class RunConfig:
     save_buffer: bool = _f(True, "include the replay buffer in checkpoints (exact resume)")
     tensorboard: bool = _f(True, "write TensorBoard event files")
     progress: bool = _f(True, "show a progress bar")
-    compile_cache: str = _f("auto", "JAX persistent compilation cache: auto (user cache), none, "
-                            "or a directory")
+    compile_cache: str = _f(
+        "auto", "JAX persistent compilation cache: auto (user cache), none, or a directory"
+    )
     devices: int = _f(0, "devices to shard the run axis over (0 = all local devices)", low=0)
 
 
@@ -133,8 +141,9 @@ class Config:
     mbvd: MBVDConfig = field(default_factory=MBVDConfig, metadata={"help": "imagination"})
     train: TrainConfig = field(default_factory=TrainConfig, metadata={"help": "training"})
     run: RunConfig = field(default_factory=RunConfig, metadata={"help": "logging and saving"})
-    sweep: dict = field(default_factory=dict,
-                        metadata={"help": "dotted sweepable field -> list of values"})
+    sweep: dict = field(
+        default_factory=dict, metadata={"help": "dotted sweepable field -> list of values"}
+    )
 
 
 def _hints(cls) -> dict[str, Any]:
@@ -190,8 +199,9 @@ def _build(cls, data: dict, prefix: str = ""):
     unknown = sorted(set(data) - set(fields))
     if unknown:
         where = prefix.rstrip(".") or "config"
-        raise ConfigError(f"unknown key {prefix}{unknown[0]} in {where}; "
-                          f"valid keys: {', '.join(sorted(fields))}")
+        raise ConfigError(
+            f"unknown key {prefix}{unknown[0]} in {where}; valid keys: {', '.join(sorted(fields))}"
+        )
     kwargs = {}
     for name, value in data.items():
         tp = hints[name]
@@ -300,8 +310,10 @@ def _parse_sweep_mapping(value) -> dict:
         tp, meta = _field_at(key)
         if not meta.get("sweep"):
             sweepable = ", ".join(sweepable_fields())
-            raise ConfigError(f"{key} cannot be swept in one program (it changes shapes or "
-                              f"structure); sweepable: {sweepable}")
+            raise ConfigError(
+                f"{key} cannot be swept in one program (it changes shapes or "
+                f"structure); sweepable: {sweepable}"
+            )
         if not isinstance(values, list | tuple) or not values:
             raise ConfigError(f"sweep {key}: expected a non-empty list of values")
         out[key] = [_coerce(key, tp, v, meta) for v in values]
@@ -373,8 +385,10 @@ def validate(cfg: Config) -> None:
 def sweep_points(cfg: Config) -> list[dict[str, Any]]:
     """Every combination of swept values, as ``{dotted key: value}`` (one entry if no sweep)."""
     keys = list(cfg.sweep)
-    return [dict(zip(keys, combo, strict=True))
-            for combo in itertools.product(*(cfg.sweep[k] for k in keys))]
+    return [
+        dict(zip(keys, combo, strict=True))
+        for combo in itertools.product(*(cfg.sweep[k] for k in keys))
+    ]
 
 
 def describe(cls=Config, prefix: str = "") -> list[str]:
@@ -391,16 +405,20 @@ def describe(cls=Config, prefix: str = "") -> list[str]:
             choices = f.metadata.get("choices")
             if choices:
                 extra += f" {{{'|'.join(choices)}}}"
-            lines.append(f"{prefix}{f.name} ({tname}, default {getattr(default, f.name)!r})"
-                         f"{extra}: {f.metadata['help']}")
+            lines.append(
+                f"{prefix}{f.name} ({tname}, default {getattr(default, f.name)!r})"
+                f"{extra}: {f.metadata['help']}"
+            )
     return lines
-
 
 
 def default_yaml() -> str:
     """The documented default config as YAML (``configs/default.yaml``)."""
-    lines = ["# mbvd_jax: every config field with its default (paper hyperparameters).",
-             "# Override with --config FILE.yaml, --set section.key=value or --sweep.", ""]
+    lines = [
+        "# mbvd_jax: every config field with its default (paper hyperparameters).",
+        "# Override with --config FILE.yaml, --set section.key=value or --sweep.",
+        "",
+    ]
     default = Config()
     for f in dataclasses.fields(Config):
         if f.name == "sweep":
@@ -422,6 +440,10 @@ def default_yaml() -> str:
             lines.append(f"  # {meta['help']}{note}")
             lines.append(f"  {g.name}: {yaml.safe_dump(getattr(section, g.name)).splitlines()[0]}")
         lines.append("")
-    lines += ["# dotted sweepable field -> list of values, trained in one program, e.g.",
-              "#   sweep: {train.lr: [1.0e-4, 5.0e-4]}", "sweep: {}", ""]
+    lines += [
+        "# dotted sweepable field -> list of values, trained in one program, e.g.",
+        "#   sweep: {train.lr: [1.0e-4, 5.0e-4]}",
+        "sweep: {}",
+        "",
+    ]
     return "\n".join(lines)

@@ -78,14 +78,14 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
     resets = jnp.zeros((T1, B), jnp.bool_)
     h0 = jnp.zeros((B, n, learner.agent.hidden_dim))
     # One scan for both parameter sets halves the sequential depth of the unroll.
-    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, jax.lax.stop_gradient(
-        target_params))
+    both = jax.tree.map(
+        lambda a, b: jnp.stack([a, b]), params, jax.lax.stop_gradient(target_params)
+    )
     hs, qs = jax.vmap(lambda p: unroll_agent(learner.agent, p, inputs, resets, h0))(both)
     return hs[0], qs[0], hs[1], qs[1]
 
 
-def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key,
-            learner: Learner):
+def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, learner: Learner):
     """Total loss of one batch and its metrics.
 
     Args:
@@ -93,8 +93,9 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key,
     """
     states = normalize(norm, batch.state)
     actions = batch.actions.astype(jnp.int32)
-    hs, qs, target_hs, target_qs = agent_forward(learner, params["agent"],
-                                                 target_params["agent"], states, actions)
+    hs, qs, target_hs, target_qs = agent_forward(
+        learner, params["agent"], target_params["agent"], states, actions
+    )
     if learner.has_action_masks:
         avail = batch.avail.astype(jnp.float32)
     else:
@@ -107,20 +108,27 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key,
     aux_total = 0.0
     mixer_state = states
     if learner.algo.aggregate is not None:
-        s_roll, aux, wm_metrics = world_model_terms(learner, params, hs, target_hs, actions,
-                                                    avail, states, batch.filled, key, hp)
+        s_roll, aux, wm_metrics = world_model_terms(
+            learner, params, hs, target_hs, actions, avail, states, batch.filled, key, hp
+        )
         mixer_state = jnp.concatenate([states, s_roll], axis=-1)
         if learner.algo.world_model:
-            weights = {"rc": hp.w_rc, "rc_prior": hp.w_rc_prior, "kl_prior_std": hp.w_kl,
-                       "kl_balance": hp.w_kl, "fa": hp.w_fa}
+            weights = {
+                "rc": hp.w_rc,
+                "rc_prior": hp.w_rc_prior,
+                "kl_prior_std": hp.w_kl,
+                "kl_balance": hp.w_kl,
+                "fa": hp.w_fa,
+            }
             for name, value in aux.items():
                 aux_total = aux_total + weights[name] * value
                 metrics[f"loss_{name}"] = value
             metrics.update(wm_metrics)
 
     q_tot = learner.mixer.apply(params["mixer"], chosen, mixer_state[:-1])
-    next_q_tot = learner.mixer.apply(target_params["mixer"], target_chosen,
-                                     jax.lax.stop_gradient(mixer_state[1:]))
+    next_q_tot = learner.mixer.apply(
+        target_params["mixer"], target_chosen, jax.lax.stop_gradient(mixer_state[1:])
+    )
     y = td_targets(batch.reward, batch.terminated.astype(jnp.float32), next_q_tot, hp.gamma)
     mask = batch.filled.astype(jnp.float32)
     td = td_loss(q_tot, y, mask)
@@ -129,8 +137,9 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key,
     return td + aux_total, metrics
 
 
-def world_model_terms(learner: Learner, params, hs, target_hs, actions, avail, states, filled,
-                      key, hp: HyperParams):
+def world_model_terms(
+    learner: Learner, params, hs, target_hs, actions, avail, states, filled, key, hp: HyperParams
+):
     """Aggregated rollout state [T+1, B, S] and the world-model losses."""
     from mbvd_jax.imagination import world_model_forward
 
@@ -141,10 +150,20 @@ def world_model_terms(learner: Learner, params, hs, target_hs, actions, avail, s
 
     h_post = target_hs if learner.posterior_input == "target" else jax.lax.stop_gradient(hs)
     return world_model_forward(
-        learner.world_model, params["world_model"], q_fn,
-        h_post=h_post, h_online=hs, actions=actions, avail=avail, states=states,
-        valid=valid_states(filled), key=key, mode=learner.algo.aggregate,
-        horizon=learner.horizon, action_loss=learner.prior_action_loss, alpha=hp.kl_alpha,
+        learner.world_model,
+        params["world_model"],
+        q_fn,
+        h_post=h_post,
+        h_online=hs,
+        actions=actions,
+        avail=avail,
+        states=states,
+        valid=valid_states(filled),
+        key=key,
+        mode=learner.algo.aggregate,
+        horizon=learner.horizon,
+        action_loss=learner.prior_action_loss,
+        alpha=hp.kl_alpha,
     )
 
 
@@ -153,17 +172,26 @@ def update_step(ts: TrainState, tx: optax.GradientTransformation, learner: Learn
     key, k_sample, k_loss = jax.random.split(ts.key, 3)
     batch = time_major(buffer_sample(ts.buffer, k_sample, learner.batch_size))
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-    (loss, metrics), grads = grad_fn(ts.params, ts.target_params, batch, ts.norm, ts.hp, k_loss,
-                                     learner)
+    (loss, metrics), grads = grad_fn(
+        ts.params, ts.target_params, batch, ts.norm, ts.hp, k_loss, learner
+    )
     updates, opt_state = tx.update(grads, ts.opt_state, ts.params)
     params = optax.apply_updates(ts.params, updates)
     ready = buffer_can_sample(ts.buffer, learner.batch_size)
     # Under vmap a cond runs both branches anyway; a select says the same plainly.
     pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
-    metrics = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads),
-               "updated": ready.astype(jnp.float32)}
-    ts = ts.replace(params=pick(params, ts.params), opt_state=pick(opt_state, ts.opt_state),
-                    updates=ts.updates + ready.astype(jnp.int32), key=key)
+    metrics = {
+        **metrics,
+        "loss": loss,
+        "grad_norm": optax.tree.norm(grads),
+        "updated": ready.astype(jnp.float32),
+    }
+    ts = ts.replace(
+        params=pick(params, ts.params),
+        opt_state=pick(opt_state, ts.opt_state),
+        updates=ts.updates + ready.astype(jnp.int32),
+        key=key,
+    )
     return ts, metrics
 
 

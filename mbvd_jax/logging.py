@@ -11,8 +11,18 @@ from typing import Any
 import numpy as np
 
 # Columns that always lead metrics.csv, in this order; metric names follow.
-LEAD_COLUMNS = ["run", "seed", "env_steps", "episodes", "updates", "train_return",
-                "test_return", "test_return_std", "sps", "wall_time"]
+LEAD_COLUMNS = [
+    "run",
+    "seed",
+    "env_steps",
+    "episodes",
+    "updates",
+    "train_return",
+    "test_return",
+    "test_return_std",
+    "sps",
+    "wall_time",
+]
 
 
 def summarize_chunk(metrics: dict[str, np.ndarray]) -> list[dict[str, float]]:
@@ -40,8 +50,9 @@ def summarize_chunk(metrics: dict[str, np.ndarray]) -> list[dict[str, float]]:
 class MetricsWriter:
     """Appends one row per run per log point to ``metrics.csv`` (and TensorBoard)."""
 
-    def __init__(self, run_dir: Path, run_columns: list[str], tensorboard: bool,
-                 resume: bool = False):
+    def __init__(
+        self, run_dir: Path, run_columns: list[str], tensorboard: bool, resume: bool = False
+    ):
         self.path = run_dir / "metrics.csv"
         self.run_columns = run_columns
         self._fields: list[str] | None = None
@@ -56,15 +67,15 @@ class MetricsWriter:
 
                 self._tb = SummaryWriter(str(run_dir / "tensorboard"))
             except ImportError:
-                print("note: tensorboardX is not installed; no TensorBoard events",
-                      file=sys.stderr)
+                print("note: tensorboardX is not installed; no TensorBoard events", file=sys.stderr)
 
     def write(self, rows: list[dict[str, Any]], run_labels: list[str]) -> None:
         if not rows:
             return
         if self._fields is None:
-            names = sorted({k for row in rows for k in row} - set(LEAD_COLUMNS)
-                           - set(self.run_columns))
+            names = sorted(
+                {k for row in rows for k in row} - set(LEAD_COLUMNS) - set(self.run_columns)
+            )
             self._fields = LEAD_COLUMNS[:2] + self.run_columns + LEAD_COLUMNS[2:] + names
             with self.path.open("w", newline="") as f:
                 csv.writer(f).writerow(self._fields)
@@ -76,8 +87,11 @@ class MetricsWriter:
             for row, label in zip(rows, run_labels, strict=True):
                 step = int(row["env_steps"])
                 for key, value in row.items():
-                    if isinstance(value, int | float) and key not in ("run", "seed") and \
-                            not (isinstance(value, float) and math.isnan(value)):
+                    if (
+                        isinstance(value, int | float)
+                        and key not in ("run", "seed")
+                        and not (isinstance(value, float) and math.isnan(value))
+                    ):
                         self._tb.add_scalar(f"{label}/{key}", value, step)
             self._tb.flush()
 
@@ -100,8 +114,14 @@ class Progress:
         if enabled:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True,
-                             file=sys.stderr, smoothing=0.3)
+            self._bar = tqdm(
+                total=total,
+                initial=initial,
+                unit="step",
+                dynamic_ncols=True,
+                file=sys.stderr,
+                smoothing=0.3,
+            )
         self._last = initial
 
     def update(self, env_steps: int, sps: float, median_test: float | None) -> None:

@@ -24,8 +24,10 @@ def choose_device_count(num_runs: int, requested: int, available: int) -> int:
         raise ShardingError(f"run.devices={requested} but only {available} devices are visible")
     if requested:
         if num_runs % requested:
-            raise ShardingError(f"{num_runs} runs cannot be split evenly over {requested} "
-                                "devices; choose a seed count divisible by the device count")
+            raise ShardingError(
+                f"{num_runs} runs cannot be split evenly over {requested} "
+                "devices; choose a seed count divisible by the device count"
+            )
         return requested
     return max(d for d in range(1, available + 1) if num_runs % d == 0)
 

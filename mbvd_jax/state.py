@@ -35,9 +35,18 @@ class HyperParams:
 
 # Config section of each HyperParams field (its dotted name is SECTION.field).
 HYPER_SECTIONS = {
-    "lr": "train", "grad_clip": "train", "gamma": "train", "target_update_episodes": "train",
-    "eps_start": "train", "eps_finish": "train", "eps_anneal_steps": "train",
-    "kl_alpha": "mbvd", "w_rc": "mbvd", "w_rc_prior": "mbvd", "w_kl": "mbvd", "w_fa": "mbvd",
+    "lr": "train",
+    "grad_clip": "train",
+    "gamma": "train",
+    "target_update_episodes": "train",
+    "eps_start": "train",
+    "eps_finish": "train",
+    "eps_anneal_steps": "train",
+    "kl_alpha": "mbvd",
+    "w_rc": "mbvd",
+    "w_rc_prior": "mbvd",
+    "w_kl": "mbvd",
+    "w_fa": "mbvd",
 }
 
 

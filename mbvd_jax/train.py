@@ -28,8 +28,7 @@ def build_parser() -> OneLineParser:
         description="Train a value-decomposition learner on a multi-agent MuJoCo (MJX) task. "
         "Config precedence: defaults < configs/algo/ALGO.yaml < configs/env/ENV.yaml < "
         "--config < flags < --set < --sweep.",
-        epilog="Config fields (set with --set section.key=value):\n  "
-        + "\n  ".join(C.describe()),
+        epilog="Config fields (set with --set section.key=value):\n  " + "\n  ".join(C.describe()),
         formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
     )
     p.add_argument("--env", help="scenario, e.g. halfcheetah_6x1 (see envs.list_scenarios())")
@@ -37,15 +36,26 @@ def build_parser() -> OneLineParser:
     p.add_argument("--seeds", type=int, help="seeds trained side by side (train.seeds)")
     p.add_argument("--total-steps", type=int, help="env steps per seed (train.total_steps)")
     p.add_argument("--config", help="YAML file with config overrides")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override one config field (repeatable)")
-    p.add_argument("--sweep", action="append", default=[], metavar="SECTION.KEY=V1,V2",
-                   help="train every value of a sweepable field in the same program "
-                   "(repeatable; the product of all sweeps times the seeds is trained)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override one config field (repeatable)",
+    )
+    p.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=V1,V2",
+        help="train every value of a sweepable field in the same program "
+        "(repeatable; the product of all sweeps times the seeds is trained)",
+    )
     p.add_argument("--run-dir", help="output directory (default runs/<env>-<algo>-<time>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
-    p.add_argument("--overwrite", action="store_true",
-                   help="delete an existing --run-dir and start afresh")
+    p.add_argument(
+        "--overwrite", action="store_true", help="delete an existing --run-dir and start afresh"
+    )
     p.add_argument("--devices", type=int, help="devices to shard runs over (run.devices)")
     return p
 
@@ -58,9 +68,11 @@ def make_env(cfg: C.Config):
     except ValueError as err:
         raise UsageError(str(err).splitlines()[0]) from None
     if tuple(env.action_shape) != (env.num_agents,):
-        raise UsageError(f"{cfg.env.name}: agents drive several joints each; the trainer "
-                         "needs one joint per agent (halfcheetah_6x1, hopper_3x1, walker2d_6x1, "
-                         "humanoid_17x1, ant_8x1)")
+        raise UsageError(
+            f"{cfg.env.name}: agents drive several joints each; the trainer "
+            "needs one joint per agent (halfcheetah_6x1, hopper_3x1, walker2d_6x1, "
+            "humanoid_17x1, ant_8x1)"
+        )
     return env
 
 
@@ -79,13 +91,17 @@ def prepare_run_dir(cfg: C.Config, run_dir: str | None, resume: bool, overwrite:
             raise UsageError(f"--resume: {path} holds no run (no config.yaml)")
         saved = C.from_dict(C.load_yaml(path / "config.yaml"))
         if _comparable(saved) != _comparable(cfg):
-            raise UsageError(f"--resume: the config differs from the one saved in {path} "
-                             "(only train.total_steps may change)")
+            raise UsageError(
+                f"--resume: the config differs from the one saved in {path} "
+                "(only train.total_steps may change)"
+            )
         return path
     if path.exists() and any(path.iterdir()):
         if not overwrite:
-            raise UsageError(f"run directory {path} exists; pass --resume to continue it or "
-                             "--overwrite to replace it")
+            raise UsageError(
+                f"run directory {path} exists; pass --resume to continue it or "
+                "--overwrite to replace it"
+            )
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
     return path
@@ -132,8 +148,9 @@ def run_labels(runs) -> list[str]:
     return labels
 
 
-def train(cfg: C.Config, run_dir: Path, *, resume: bool = False, env=None,
-          max_chunks: int | None = None) -> TrainResult:
+def train(
+    cfg: C.Config, run_dir: Path, *, resume: bool = False, env=None, max_chunks: int | None = None
+) -> TrainResult:
     """Run training to ``cfg.train.total_steps`` env steps per run (Python API)."""
     import jax
 
@@ -205,19 +222,25 @@ def train(cfg: C.Config, run_dir: Path, *, resume: bool = False, env=None,
             for r, row in enumerate(rows):
                 row.update(run=r, seed=runs[r].seed, sps=sps, wall_time=wall, **runs[r].point)
                 if test is not None:
-                    row.update(test_return=float(test[r].mean()),
-                               test_return_std=float(test[r].std()))
+                    row.update(
+                        test_return=float(test[r].mean()), test_return_std=float(test[r].std())
+                    )
             writer.write(rows, labels)
-            median = float(np.median(test.mean(axis=1))) if test is not None else (
-                float(np.median(last_test.mean(axis=1))) if last_test is not None else None)
+            median = (
+                float(np.median(test.mean(axis=1)))
+                if test is not None
+                else (float(np.median(last_test.mean(axis=1))) if last_test is not None else None)
+            )
             progress.update(min(steps, cfg.train.total_steps), sps, median)
             if steps >= next_save:
-                manager.save(steps, ts, {"test_returns": last_test,
-                                         "eval_key": ckpt.key_to_json(eval_key)})
+                manager.save(
+                    steps, ts, {"test_returns": last_test, "eval_key": ckpt.key_to_json(eval_key)}
+                )
                 next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
         if steps > 0 and manager.latest_step() != steps:
-            manager.save(steps, ts, {"test_returns": last_test,
-                                     "eval_key": ckpt.key_to_json(eval_key)})
+            manager.save(
+                steps, ts, {"test_returns": last_test, "eval_key": ckpt.key_to_json(eval_key)}
+            )
     finally:
         manager.wait()
         manager.close()
@@ -225,9 +248,12 @@ def train(cfg: C.Config, run_dir: Path, *, resume: bool = False, env=None,
         writer.close()
     total = time.perf_counter() - t_start
     if cfg.run.progress and total > 0:
-        print(f"done: {steps:,} env steps per run, {len(runs)} runs, "
-              f"{(steps - steps_start) * len(runs) / total:,.0f} env steps/s overall; "
-              f"run directory {run_dir}", file=sys.stderr)
+        print(
+            f"done: {steps:,} env steps per run, {len(runs)} runs, "
+            f"{(steps - steps_start) * len(runs) / total:,.0f} env steps/s overall; "
+            f"run directory {run_dir}",
+            file=sys.stderr,
+        )
     return TrainResult(state=ts, run_dir=run_dir, env_steps=steps, test_returns=last_test)
 
 
@@ -250,8 +276,10 @@ def _stop_if_nonfinite(metrics, ts, runs, labels, manager) -> None:
     kept = manager.latest_step()
     kept = f"step {kept}" if kept is not None else "none yet"
     which = ", ".join([*(f"{k}={v}" for k, v in runs[r].point.items()), f"seed {runs[r].seed}"])
-    raise NonFiniteLoss(f"non-finite loss at env step {at} in run {r} ({which}); training "
-                        f"stopped, last good checkpoint: {kept}")
+    raise NonFiniteLoss(
+        f"non-finite loss at env step {at} in run {r} ({which}); training "
+        f"stopped, last good checkpoint: {kept}"
+    )
 
 
 def main(argv=None) -> int:
@@ -260,17 +288,30 @@ def main(argv=None) -> int:
         v = getattr(args, name)
         if v is not None and v < (0 if name == "devices" else 1):
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
-    extra = {"train.seeds": args.seeds, "train.total_steps": args.total_steps,
-             "run.devices": args.devices}
-    if args.resume and args.run_dir and (Path(args.run_dir) / "config.yaml").is_file() and \
-            not (args.env or args.algo or args.config or args.set or args.sweep):
+    extra = {
+        "train.seeds": args.seeds,
+        "train.total_steps": args.total_steps,
+        "run.devices": args.devices,
+    }
+    if (
+        args.resume
+        and args.run_dir
+        and (Path(args.run_dir) / "config.yaml").is_file()
+        and not (args.env or args.algo or args.config or args.set or args.sweep)
+    ):
         cfg = C.from_dict(C.load_yaml(Path(args.run_dir) / "config.yaml"))
         for key, value in extra.items():
             if value is not None:
                 cfg = C.replace_dotted(cfg, key, value)
     else:
-        cfg = assemble_config(env_name=args.env, algo=args.algo, config_file=args.config,
-                              sets=args.set, sweeps=args.sweep, extra=extra)
+        cfg = assemble_config(
+            env_name=args.env,
+            algo=args.algo,
+            config_file=args.config,
+            sets=args.set,
+            sweeps=args.sweep,
+            extra=extra,
+        )
     env = make_env(cfg)  # a bad scenario fails before the run directory is touched
     run_dir = prepare_run_dir(cfg, args.run_dir, args.resume, args.overwrite)
     setup_compile_cache(cfg)
@@ -279,7 +320,6 @@ def main(argv=None) -> int:
         med = float(np.median(result.test_returns.mean(axis=1)))
         print(f"median test return over runs: {med:.2f}", file=sys.stderr)
     return 0
-
 
 
 if __name__ == "__main__":

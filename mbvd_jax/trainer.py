@@ -56,22 +56,27 @@ def build_learner(cfg: Config, env) -> Learner:
     algo = get_algo(cfg.algo)
     shape = tuple(getattr(env, "action_shape", (env.num_agents,)))
     if shape != (env.num_agents,):
-        raise ValueError(f"{cfg.env.name}: agents drive {shape[1]} joints each; the trainer "
-                         "needs one joint per agent (e.g. halfcheetah_6x1, ant_8x1)")
+        raise ValueError(
+            f"{cfg.env.name}: agents drive {shape[1]} joints each; the trainer "
+            "needs one joint per agent (e.g. halfcheetah_6x1, ant_8x1)"
+        )
     world_model = None
     if algo.aggregate is not None:
         from mbvd_jax.imagination import WorldModel
 
         world_model = WorldModel(
-            num_agents=env.num_agents, num_actions=env.num_actions,
-            hidden_dim=cfg.model.hidden_dim, latent_dim=cfg.mbvd.latent_per_agent,
-            state_dim=env.state_size, mlp_dim=cfg.mbvd.mlp_dim, use_fa_head=cfg.mbvd.fa_head,
+            num_agents=env.num_agents,
+            num_actions=env.num_actions,
+            hidden_dim=cfg.model.hidden_dim,
+            latent_dim=cfg.mbvd.latent_per_agent,
+            state_dim=env.state_size,
+            mlp_dim=cfg.mbvd.mlp_dim,
+            use_fa_head=cfg.mbvd.fa_head,
             aggregate_states=algo.aggregate == "real_states",
         )
     mixer_kw = {}
     if algo.mixer == "qmix":
-        mixer_kw = {"embed_dim": cfg.model.mixer_embed_dim,
-                    "hypernet_dim": cfg.model.hypernet_dim}
+        mixer_kw = {"embed_dim": cfg.model.mixer_embed_dim, "hypernet_dim": cfg.model.hypernet_dim}
     return Learner(
         algo=algo,
         agent=AgentRNN(num_actions=env.num_actions, hidden_dim=cfg.model.hidden_dim),
@@ -132,8 +137,9 @@ def make_train(cfg: Config, env) -> Trainer:
     tx = learner.optimizer(tc.rms_decay, tc.rms_eps)
     state_dtype = STATE_DTYPES[tc.state_dtype]
     E = tc.envs_per_seed
-    hypers = jax.tree.map(lambda *xs: jnp.stack(xs),
-                          *[hyper_from_config(point_config(cfg, r.point)) for r in runs])
+    hypers = jax.tree.map(
+        lambda *xs: jnp.stack(xs), *[hyper_from_config(point_config(cfg, r.point)) for r in runs]
+    )
     keys = jnp.stack([jax.random.key(r.seed) for r in runs])
 
     def init_run(key, hp):
@@ -159,15 +165,19 @@ def make_train(cfg: Config, env) -> Trainer:
     def iteration(ts: TrainState, _):
         key, k_collect = jax.random.split(ts.key)
         eps = epsilon_at(ts.hp, ts.env_steps)
-        episodes, stats = collect(env, learner.agent, ts.params["agent"], ts.norm, eps, k_collect,
-                                  E, state_dtype)
+        episodes, stats = collect(
+            env, learner.agent, ts.params["agent"], ts.norm, eps, k_collect, E, state_dtype
+        )
         norm = ts.norm
         if norm is not None:
             valid = jax.vmap(valid_states)(episodes.filled)
             norm = norm_update(norm, episodes.state, valid)
         ts = ts.replace(
-            buffer=buffer_add(ts.buffer, episodes), norm=norm, key=key,
-            env_steps=ts.env_steps + stats.length.sum(), episodes=ts.episodes + E,
+            buffer=buffer_add(ts.buffer, episodes),
+            norm=norm,
+            key=key,
+            env_steps=ts.env_steps + stats.length.sum(),
+            episodes=ts.episodes + E,
         )
         ts, upd = jax.lax.scan(lambda s, _: update_step(s, tx, learner), ts, None, length=E)
         ts = target_sync(ts)
@@ -175,8 +185,12 @@ def make_train(cfg: Config, env) -> Trainer:
         metrics = {k: _mean_where(v, done) for k, v in upd.items()}
         metrics["nonfinite"] = jnp.any((done > 0) & ~jnp.isfinite(upd["loss"]))
         metrics.update(
-            train_return=stats.ret.mean(), episode_length=stats.length.mean().astype(jnp.float32),
-            epsilon=eps, env_steps=ts.env_steps, episodes=ts.episodes, updates=ts.updates,
+            train_return=stats.ret.mean(),
+            episode_length=stats.length.mean().astype(jnp.float32),
+            epsilon=eps,
+            env_steps=ts.env_steps,
+            episodes=ts.episodes,
+            updates=ts.updates,
         )
         return ts, metrics
 
@@ -187,8 +201,16 @@ def make_train(cfg: Config, env) -> Trainer:
         return jax.lax.scan(iteration, ts, None, length=iters)
 
     def eval_run(ts, key):
-        _, stats = collect(env, learner.agent, ts.params["agent"], ts.norm, 0.0, key,
-                           cfg.run.eval_episodes, state_dtype)
+        _, stats = collect(
+            env,
+            learner.agent,
+            ts.params["agent"],
+            ts.norm,
+            0.0,
+            key,
+            cfg.run.eval_episodes,
+            state_dtype,
+        )
         return stats.ret
 
     def init():
@@ -200,8 +222,15 @@ def make_train(cfg: Config, env) -> Trainer:
     def evaluate(ts, key):
         return evaluate_v(ts, jax.random.split(key, len(runs)))
 
-    return Trainer(init=init, chunk=chunk, evaluate=evaluate, runs=runs,
-                   iterations_per_chunk=iters, learner=learner, hypers=hypers)
+    return Trainer(
+        init=init,
+        chunk=chunk,
+        evaluate=evaluate,
+        runs=runs,
+        iterations_per_chunk=iters,
+        learner=learner,
+        hypers=hypers,
+    )
 
 
 def _mean_where(x, w):

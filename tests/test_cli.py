@@ -66,20 +66,46 @@ def test_existing_run_dir_is_never_overwritten(capsys, tmp_path):
 
 
 def test_subprocess_error_has_no_traceback(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "mbvd_jax.train", "--env", "nope"],
-                         capture_output=True, text=True, cwd=tmp_path)
+    out = subprocess.run(
+        [sys.executable, "-m", "mbvd_jax.train", "--env", "nope"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
 
 
 def _short_run_argv(run_dir, env="hopper_3x1"):
-    return ["--env", env, "--algo", "qmix", "--seeds", "2", "--total-steps", "60",
-            "--set", "env.episode_limit=15", "--set", "train.batch_size=2",
-            "--set", "train.buffer_size=8", "--set", "run.log_every=15",
-            "--set", "run.eval_every=30", "--set", "run.eval_episodes=2",
-            "--set", "run.progress=false", "--set", "run.compile_cache=none",
-            "--run-dir", str(run_dir)]
+    return [
+        "--env",
+        env,
+        "--algo",
+        "qmix",
+        "--seeds",
+        "2",
+        "--total-steps",
+        "60",
+        "--set",
+        "env.episode_limit=15",
+        "--set",
+        "train.batch_size=2",
+        "--set",
+        "train.buffer_size=8",
+        "--set",
+        "run.log_every=15",
+        "--set",
+        "run.eval_every=30",
+        "--set",
+        "run.eval_episodes=2",
+        "--set",
+        "run.progress=false",
+        "--set",
+        "run.compile_cache=none",
+        "--run-dir",
+        str(run_dir),
+    ]
 
 
 def test_short_run_leaves_a_run_directory(tmp_path, monkeypatch):
@@ -89,8 +115,9 @@ def test_short_run_leaves_a_run_directory(tmp_path, monkeypatch):
     sys.path.insert(0, str(Path(__file__).parent))
     from toy_env import CoordinationGame
 
-    monkeypatch.setattr(train_mod, "make_env", lambda cfg: CoordinationGame(
-        episode_limit=cfg.env.episode_limit))
+    monkeypatch.setattr(
+        train_mod, "make_env", lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
+    )
     run_dir = tmp_path / "run"
     assert main(_short_run_argv(run_dir)) == 0
     check_run_dir(run_dir)

@@ -48,9 +48,14 @@ def test_bad_values_name_the_field(data, needle):
 def test_dotted_set_and_precedence(tmp_path):
     f = tmp_path / "c.yaml"
     f.write_text("train:\n  lr: 0.001\n  gamma: 0.9\n")
-    cfg = assemble_config(env_name="hopper_3x1", algo="qmix", config_file=str(f),
-                          sets=["train.gamma=0.95", "env.episode_limit=100"], sweeps=[],
-                          extra={"train.seeds": 4})
+    cfg = assemble_config(
+        env_name="hopper_3x1",
+        algo="qmix",
+        config_file=str(f),
+        sets=["train.gamma=0.95", "env.episode_limit=100"],
+        sweeps=[],
+        extra={"train.seeds": 4},
+    )
     assert cfg.algo == "qmix" and cfg.env.name == "hopper_3x1"
     assert cfg.train.lr == 0.001 and cfg.train.gamma == 0.95
     assert cfg.env.episode_limit == 100 and cfg.train.seeds == 4
@@ -73,23 +78,53 @@ def test_malformed_yaml(tmp_path):
 
 
 def test_sweep_points_and_refusal_of_shape_fields():
-    cfg = assemble_config(env_name=None, algo=None, config_file=None, sets=[],
-                          sweeps=["train.lr=1e-4,5e-4", "mbvd.kl_alpha=0.3,0.5,0.7"], extra={})
+    cfg = assemble_config(
+        env_name=None,
+        algo=None,
+        config_file=None,
+        sets=[],
+        sweeps=["train.lr=1e-4,5e-4", "mbvd.kl_alpha=0.3,0.5,0.7"],
+        extra={},
+    )
     points = C.sweep_points(cfg)
     assert len(points) == 6
     assert {p["train.lr"] for p in points} == {1e-4, 5e-4}
     with pytest.raises(C.ConfigError, match=r"cannot be swept.*changes shapes"):
-        assemble_config(env_name=None, algo=None, config_file=None, sets=[],
-                        sweeps=["model.hidden_dim=32,64"], extra={})
+        assemble_config(
+            env_name=None,
+            algo=None,
+            config_file=None,
+            sets=[],
+            sweeps=["model.hidden_dim=32,64"],
+            extra={},
+        )
     with pytest.raises(C.ConfigError, match=r"train\.lr: must be > 0"):
-        assemble_config(env_name=None, algo=None, config_file=None, sets=[],
-                        sweeps=["train.lr=1e-4,0"], extra={})
+        assemble_config(
+            env_name=None,
+            algo=None,
+            config_file=None,
+            sets=[],
+            sweeps=["train.lr=1e-4,0"],
+            extra={},
+        )
     with pytest.raises(C.ConfigError, match="kl_alpha must be in"):
-        assemble_config(env_name=None, algo=None, config_file=None, sets=[],
-                        sweeps=["mbvd.kl_alpha=0.5,1.5"], extra={})
+        assemble_config(
+            env_name=None,
+            algo=None,
+            config_file=None,
+            sets=[],
+            sweeps=["mbvd.kl_alpha=0.5,1.5"],
+            extra={},
+        )
 
 
 def test_resolved_config_round_trips():
-    cfg = assemble_config(env_name="walker2d_6x1", algo="vdn", config_file=None,
-                          sets=["train.lr=0.002"], sweeps=["train.gamma=0.9,0.99"], extra={})
+    cfg = assemble_config(
+        env_name="walker2d_6x1",
+        algo="vdn",
+        config_file=None,
+        sets=["train.lr=0.002"],
+        sweeps=["train.gamma=0.9,0.99"],
+        extra={},
+    )
     assert C.from_dict(C.to_dict(cfg)) == cfg

@@ -10,10 +10,14 @@ from mbvd_jax.trainer import make_train
 
 
 def cfg_for(algo, **mbvd):
-    return C.from_dict({"algo": algo, "mbvd": mbvd,
-                        "train": {"seeds": 2, "buffer_size": 64, "batch_size": 8,
-                                  "eps_anneal_steps": 500},
-                        "run": {"log_every": 160}})
+    return C.from_dict(
+        {
+            "algo": algo,
+            "mbvd": mbvd,
+            "train": {"seeds": 2, "buffer_size": 64, "batch_size": 8, "eps_anneal_steps": 500},
+            "run": {"log_every": 160},
+        }
+    )
 
 
 @pytest.mark.parametrize("algo", ["mbvd", "qmix_ls", "qmix_rs"])
@@ -38,10 +42,19 @@ def test_aggregating_algorithms_train_with_finite_losses(algo):
 
 def test_mbvd_learns_the_coordination_game():
     env = CoordinationGame(episode_limit=4)
-    cfg = C.from_dict({"algo": "mbvd", "train": {"seeds": 2, "buffer_size": 200,
-                                                 "batch_size": 16, "eps_anneal_steps": 1500,
-                                                 "target_update_episodes": 50},
-                       "run": {"log_every": 400, "eval_episodes": 16}})
+    cfg = C.from_dict(
+        {
+            "algo": "mbvd",
+            "train": {
+                "seeds": 2,
+                "buffer_size": 200,
+                "batch_size": 16,
+                "eps_anneal_steps": 1500,
+                "target_update_episodes": 50,
+            },
+            "run": {"log_every": 400, "eval_episodes": 16},
+        }
+    )
     trainer = make_train(cfg, env)
     ts = trainer.init()
     for _ in range(8):

@@ -25,13 +25,21 @@ def test_device_count_choice():
 
 
 def test_four_devices_match_one(tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
-           "JAX_PLATFORMS": "cpu"}
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+        "JAX_PLATFORMS": "cpu",
+    }
     results = {}
     for devices in (1, 4):
         out = tmp_path / f"d{devices}.npz"
-        subprocess.run([sys.executable, str(SCRIPT), str(devices), str(out)], env=env,
-                       check=True, capture_output=True, text=True)
+        subprocess.run(
+            [sys.executable, str(SCRIPT), str(devices), str(out)],
+            env=env,
+            check=True,
+            capture_output=True,
+            text=True,
+        )
         results[devices] = np.load(out)
     assert int(results[1]["devices_used"]) == 1
     assert int(results[4]["devices_used"]) == 4

@@ -10,11 +10,17 @@ from mbvd_jax.trainer import make_train
 
 
 def small_config(algo="qmix", **train):
-    base = {"seeds": 2, "buffer_size": 200, "batch_size": 16, "eps_anneal_steps": 1500,
-            "target_update_episodes": 50}
+    base = {
+        "seeds": 2,
+        "buffer_size": 200,
+        "batch_size": 16,
+        "eps_anneal_steps": 1500,
+        "target_update_episodes": 50,
+    }
     base.update(train)
-    return C.from_dict({"algo": algo, "train": base,
-                        "run": {"log_every": 400, "eval_episodes": 16}})
+    return C.from_dict(
+        {"algo": algo, "train": base, "run": {"log_every": 400, "eval_episodes": 16}}
+    )
 
 
 def run_chunks(trainer, chunks):
@@ -53,12 +59,21 @@ def test_seeds_start_apart_and_same_seed_repeats():
 
 def test_sweep_runs_every_value_in_one_program():
     env = CoordinationGame()
-    cfg = C.from_dict({"algo": "qmix", "train": {"seeds": 2, "buffer_size": 64,
-                                                 "batch_size": 8},
-                       "run": {"log_every": 80}, "sweep": {"train.lr": [1e-4, 1e-3]}})
+    cfg = C.from_dict(
+        {
+            "algo": "qmix",
+            "train": {"seeds": 2, "buffer_size": 64, "batch_size": 8},
+            "run": {"log_every": 80},
+            "sweep": {"train.lr": [1e-4, 1e-3]},
+        }
+    )
     trainer = make_train(cfg, env)
     assert [(r.seed, r.point["train.lr"]) for r in trainer.runs] == [
-        (0, 1e-4), (1, 1e-4), (0, 1e-3), (1, 1e-3)]
+        (0, 1e-4),
+        (1, 1e-4),
+        (0, 1e-3),
+        (1, 1e-3),
+    ]
     ts = trainer.init()
     lr = np.asarray(ts.opt_state.hyperparams["learning_rate"])
     np.testing.assert_allclose(lr, [1e-4, 1e-4, 1e-3, 1e-3])
