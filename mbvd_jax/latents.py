@@ -88,8 +88,9 @@ def episode_latents(trainer, ts, env, key) -> EpisodeLatents:
     episode = time_major(episode)  # batch of one: [T+1, 1, ...]
     states = normalize(ts.norm, episode.state)
     actions = episode.actions.astype(jnp.int32)
-    hs, _, target_hs, _ = agent_forward(learner, agent_params, ts.target_params["agent"],
-                                        states, actions)
+    hs, _, target_hs, _ = agent_forward(
+        learner, agent_params, ts.target_params["agent"], states, actions
+    )
     h_post = target_hs if learner.posterior_input == "target" else hs
 
     wm, wm_params = learner.world_model, ts.params["world_model"]
@@ -136,16 +137,18 @@ def tsne_embed(real: np.ndarray, imagined: np.ndarray, seed: int = 0):
     try:
         from sklearn.manifold import TSNE
     except ImportError:
-        raise UsageError("the t-SNE picture needs scikit-learn: "
-                         "pip install 'mbvd_jax[latents]'") from None
+        raise UsageError(
+            "the t-SNE picture needs scikit-learn: pip install 'mbvd_jax[latents]'"
+        ) from None
     L, k, Z = imagined.shape
     points = np.concatenate([real, imagined.reshape(L * k, Z)]).astype(np.float64)
     if len(points) < 3:
         raise UsageError(f"the episode has {L} real states; t-SNE needs at least 3 points")
     # sklearn needs perplexity < number of points; 30 is its default for larger sets.
     perplexity = float(min(30.0, max(1.0, (len(points) - 1) / 3)))
-    emb = TSNE(n_components=2, perplexity=perplexity, init="pca", learning_rate="auto",
-               random_state=seed).fit_transform(points)
+    emb = TSNE(
+        n_components=2, perplexity=perplexity, init="pca", learning_rate="auto", random_state=seed
+    ).fit_transform(points)
     return emb[:L], emb[L:].reshape(L, k, 2)
 
 
@@ -164,12 +167,27 @@ def plot_latents(lat: EpisodeLatents, path: str | Path, title: str = "") -> Path
     ax = fig.add_subplot()
     # Each imagined rollout is drawn as a faint branch leaving the real state it started from.
     branches = np.concatenate([real_2d[:, None], imag_2d], axis=1)
-    ax.add_collection(LineCollection(list(branches), colors="tab:orange", alpha=0.25,
-                                     linewidths=0.6))
-    ax.scatter(imag_2d[..., 0].ravel(), imag_2d[..., 1].ravel(), marker="x", s=14,
-               color="tab:orange", alpha=0.8, label=f"imagined (1..{k} steps ahead)")
-    ax.plot(real_2d[:, 0], real_2d[:, 1], "-o", color="tab:blue", ms=3, lw=0.8,
-            label="real (posterior mean), in time order")
+    ax.add_collection(
+        LineCollection(list(branches), colors="tab:orange", alpha=0.25, linewidths=0.6)
+    )
+    ax.scatter(
+        imag_2d[..., 0].ravel(),
+        imag_2d[..., 1].ravel(),
+        marker="x",
+        s=14,
+        color="tab:orange",
+        alpha=0.8,
+        label=f"imagined (1..{k} steps ahead)",
+    )
+    ax.plot(
+        real_2d[:, 0],
+        real_2d[:, 1],
+        "-o",
+        color="tab:blue",
+        ms=3,
+        lw=0.8,
+        label="real (posterior mean), in time order",
+    )
     ax.scatter(*real_2d[0], marker="*", s=120, color="black", zorder=3, label="start")
     ax.set_xlabel("t-SNE 1")
     ax.set_ylabel("t-SNE 2")
@@ -191,10 +209,17 @@ def build_parser() -> OneLineParser:
     p.add_argument("--run", required=True, help="run directory (holds config.yaml, checkpoints/)")
     p.add_argument("--out", required=True, help="PNG file to write")
     p.add_argument("--step", type=int, help="checkpoint env step (default: the latest)")
-    p.add_argument("--seed-index", type=int, default=0,
-                   help="which run of the run directory (sweep points x seeds, in order)")
-    p.add_argument("--episode-steps", type=int,
-                   help="steps of the episode (default: the run's env.episode_limit)")
+    p.add_argument(
+        "--seed-index",
+        type=int,
+        default=0,
+        help="which run of the run directory (sweep points x seeds, in order)",
+    )
+    p.add_argument(
+        "--episode-steps",
+        type=int,
+        help="steps of the episode (default: the run's env.episode_limit)",
+    )
     p.add_argument("--episode-seed", type=int, default=0, help="PRNG seed of the episode")
     return p
 
@@ -206,8 +231,10 @@ def read_config(run_dir: Path) -> C.Config:
         raise UsageError(f"{run_dir} holds no run (no config.yaml)")
     cfg = C.from_dict(C.load_yaml(cfg_path))
     if not has_latents(cfg.algo):
-        raise UsageError(f"algorithm {cfg.algo!r} trains no world model, so it has no latents "
-                         "(use a mbvd or qmix_ls run)")
+        raise UsageError(
+            f"algorithm {cfg.algo!r} trains no world model, so it has no latents "
+            "(use a mbvd or qmix_ls run)"
+        )
     return cfg
 
 
@@ -250,16 +277,20 @@ def main(argv=None) -> int:
     step, ts = restore_runs(run_dir, cfg, trainer, args.step)
     runs = len(trainer.runs)
     if not 0 <= args.seed_index < runs:
-        raise UsageError(f"--seed-index must be in [0, {runs - 1}] (the run has {runs} runs), "
-                         f"got {args.seed_index}")
+        raise UsageError(
+            f"--seed-index must be in [0, {runs - 1}] (the run has {runs} runs), "
+            f"got {args.seed_index}"
+        )
     one = jax.tree.map(lambda x: x[args.seed_index], ts)
     fn = jax.jit(lambda s, key: episode_latents(trainer, s, env, key))
     lat = jax.device_get(fn(one, jax.random.key(args.episode_seed)))
     run = trainer.runs[args.seed_index]
     errs = ", ".join(f"{e:.3g}" for e in imagination_errors(lat))
-    title = (f"{cfg.env.name} {cfg.algo}, step {step}, run {args.seed_index} (seed {run.seed})\n"
-             f"return {float(lat.ret):.1f} over {int(lat.valid.sum()) - 1} steps; "
-             f"imagination error by horizon: {errs}")
+    title = (
+        f"{cfg.env.name} {cfg.algo}, step {step}, run {args.seed_index} (seed {run.seed})\n"
+        f"return {float(lat.ret):.1f} over {int(lat.valid.sum()) - 1} steps; "
+        f"imagination error by horizon: {errs}"
+    )
     path = plot_latents(lat, args.out, title)
     print(f"wrote {path}", file=sys.stderr)
     return 0

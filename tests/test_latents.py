@@ -26,14 +26,29 @@ def toy_env_for(cfg):
 
 def toy_config(algo="mbvd") -> C.Config:
     """Two seeds, chunks of 5 episodes (30 env steps), two chunks, a checkpoint at the end."""
-    return C.from_dict({
-        "algo": algo,
-        "env": {"episode_limit": EPISODE_LIMIT},
-        "train": {"seeds": 2, "total_steps": 60, "buffer_size": 16, "batch_size": 4,
-                  "eps_anneal_steps": 60, "target_update_episodes": 4},
-        "run": {"log_every": 30, "eval_every": 60, "eval_episodes": 2, "save_every": 60,
-                "progress": False, "tensorboard": False, "compile_cache": "none"},
-    })
+    return C.from_dict(
+        {
+            "algo": algo,
+            "env": {"episode_limit": EPISODE_LIMIT},
+            "train": {
+                "seeds": 2,
+                "total_steps": 60,
+                "buffer_size": 16,
+                "batch_size": 4,
+                "eps_anneal_steps": 60,
+                "target_update_episodes": 4,
+            },
+            "run": {
+                "log_every": 30,
+                "eval_every": 60,
+                "eval_episodes": 2,
+                "save_every": 60,
+                "progress": False,
+                "tensorboard": False,
+                "compile_cache": "none",
+            },
+        }
+    )
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +77,9 @@ def test_episode_latents_follow_the_learners_rollout(mbvd_run):
     trainer = make_train(cfg, env)
     _, ts = latents.restore_runs(run_dir, cfg, trainer, None)
     one = jax.tree.map(lambda x: x[1], ts)
-    lat = jax.device_get(jax.jit(lambda s, k: latents.episode_latents(trainer, s, env, k))(
-        one, jax.random.key(0)))
+    lat = jax.device_get(
+        jax.jit(lambda s, k: latents.episode_latents(trainer, s, env, k))(one, jax.random.key(0))
+    )
     T, n, k = EPISODE_LIMIT, env.num_agents, cfg.mbvd.horizon
     Z = n * cfg.mbvd.latent_per_agent
     assert lat.real.shape == (T + 1, Z)
@@ -77,16 +93,16 @@ def test_episode_latents_follow_the_learners_rollout(mbvd_run):
     wm = trainer.learner.world_model
     wm_params, agent_params = one.params["world_model"], one.params["agent"]
     onehot = jax.nn.one_hot(lat.actions, env.num_actions)
-    prior_mean, _ = wm.apply(wm_params, jnp.asarray(lat.real[:-1]), onehot,
-                             method=WorldModel.prior)
+    prior_mean, _ = wm.apply(wm_params, jnp.asarray(lat.real[:-1]), onehot, method=WorldModel.prior)
     np.testing.assert_allclose(lat.imagined[:-1, 0], prior_mean, rtol=1e-5, atol=1e-5)
 
     # Step 2 acts greedily on the hidden states decoded from the step-1 latent.
     first = jnp.asarray(lat.imagined[:, 0])
     h1 = wm.apply(wm_params, first.reshape(T + 1, n, -1), method=WorldModel.decode)
     u1 = jnp.argmax(trainer.learner.agent.apply(agent_params, h1, method=AgentRNN.q_values), -1)
-    second, _ = wm.apply(wm_params, first, jax.nn.one_hot(u1, env.num_actions),
-                         method=WorldModel.prior)
+    second, _ = wm.apply(
+        wm_params, first, jax.nn.one_hot(u1, env.num_actions), method=WorldModel.prior
+    )
     np.testing.assert_allclose(lat.imagined[:, 1], second, rtol=1e-5, atol=1e-5)
 
 
@@ -103,8 +119,9 @@ def test_writes_a_png_of_the_expected_size(mbvd_run, toy_make_env, tmp_path, cap
     assert image[..., :3].std() > 0.05  # something was drawn
 
     out2 = tmp_path / "short.png"
-    code, err = run_cli(["--run", str(run_dir), "--out", str(out2), "--step", "60",
-                         "--episode-steps", "3"], capsys)
+    code, err = run_cli(
+        ["--run", str(run_dir), "--out", str(out2), "--step", "60", "--episode-steps", "3"], capsys
+    )
     assert code == 0, err
     assert out2.is_file()
 

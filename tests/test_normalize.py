@@ -27,8 +27,10 @@ def test_first_update_from_the_placeholder_is_exact():
 
 def test_merges_match_the_moments_of_the_concatenated_data():
     rng = np.random.default_rng(0)
-    batches = [rng.normal(loc=3.0, scale=s, size=(m, 5)).astype(np.float32)
-               for m, s in ((7, 0.5), (1, 2.0), (40, 4.0), (3, 1.0))]
+    batches = [
+        rng.normal(loc=3.0, scale=s, size=(m, 5)).astype(np.float32)
+        for m, s in ((7, 0.5), (1, 2.0), (40, 4.0), (3, 1.0))
+    ]
     stats = norm_init(5)
     for i, b in enumerate(batches):
         stats = norm_update(stats, jnp.asarray(b), jnp.ones(len(b), bool))
@@ -63,8 +65,7 @@ def test_masked_rows_are_ignored_and_leading_axes_flatten():
 def test_normalize_standardises_and_clips():
     x = jnp.array([[0.0, 1.0], [4.0, -1e4], [2.0, 1e4]])
     np.testing.assert_array_equal(normalize(None, x), x)
-    stats = NormStats(mean=jnp.array([2.0, 0.0]), var=jnp.array([4.0, 1.0]),
-                      count=jnp.float32(10))
+    stats = NormStats(mean=jnp.array([2.0, 0.0]), var=jnp.array([4.0, 1.0]), count=jnp.float32(10))
     z = np.asarray(normalize(stats, x))
     np.testing.assert_allclose(z[:, 0], [-1.0, 1.0, 0.0], rtol=1e-6)
     np.testing.assert_allclose(z[:, 1], [1.0, -CLIP, CLIP], rtol=1e-6)
@@ -80,9 +81,19 @@ def test_trainer_carries_statistics_of_the_valid_states():
     entry's mean tends to 1/4; zero rows leaking in would pull it to 3/28.
     """
     env = CoordinationGame(num_actions=4, episode_limit=6, terminate_at=2)
-    cfg = C.from_dict({"algo": "qmix", "train": {"seeds": 2, "buffer_size": 64, "batch_size": 8,
-                                                 "eps_anneal_steps": 200, "normalize": True},
-                       "run": {"log_every": 120}})
+    cfg = C.from_dict(
+        {
+            "algo": "qmix",
+            "train": {
+                "seeds": 2,
+                "buffer_size": 64,
+                "batch_size": 8,
+                "eps_anneal_steps": 200,
+                "normalize": True,
+            },
+            "run": {"log_every": 120},
+        }
+    )
     trainer = make_train(cfg, env)
     ts = trainer.init()
     np.testing.assert_array_equal(ts.norm.count, 0.0)
