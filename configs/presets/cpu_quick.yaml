@@ -5,12 +5,12 @@
 env:
   name: halfcheetah_6x1
 train:
-  total_steps: 50000
+  total_steps: 150000
   batch_size: 16
   buffer_size: 1000
-  eps_anneal_steps: 20000
+  eps_anneal_steps: 50000
 run:
-  log_every: 5000
-  eval_every: 25000
+  log_every: 10000
+  eval_every: 50000
   eval_episodes: 2
-  save_every: 25000
+  save_every: 50000
