@@ -38,6 +38,11 @@ class Graph:
     edges: tuple[tuple[str, ...], ...]
     global_items: tuple[tuple[str, tuple[int, ...]], ...]
 
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """Node labels in graph order (the agent order of one-joint-per-agent scenarios)."""
+        return tuple(node.label for node in self.nodes)
+
     def node(self, label: str) -> Node:
         for node in self.nodes:
             if node.label == label:

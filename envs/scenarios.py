@@ -7,6 +7,7 @@ order of that agent's action slots.
 
 from dataclasses import dataclass, fields
 
+from envs import graphs
 from envs.physics import PROFILES
 from envs.robots import ROBOTS
 
@@ -50,25 +51,18 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario(
             "halfcheetah_6x1",
             "halfcheetah",
-            _one_each("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"),
+            _one_each(*graphs.HALFCHEETAH.labels),
         ),
         Scenario(
             "halfcheetah_2x3",
             "halfcheetah",
             (("bthigh", "bshin", "bfoot"), ("fthigh", "fshin", "ffoot")),
         ),
-        Scenario("hopper_3x1", "hopper", _one_each("thigh_joint", "leg_joint", "foot_joint")),
+        Scenario("hopper_3x1", "hopper", _one_each(*graphs.HOPPER.labels)),
         Scenario(
             "walker2d_6x1",
             "walker2d",
-            _one_each(
-                "thigh_joint",
-                "leg_joint",
-                "foot_joint",
-                "thigh_left_joint",
-                "leg_left_joint",
-                "foot_left_joint",
-            ),
+            _one_each(*graphs.WALKER2D.labels),
         ),
         Scenario(
             "walker2d_2x3",

@@ -112,8 +112,6 @@ def collect(
     ep = ep.replace(state=ep.state.at[:, 0].set(env_state.global_state.astype(state_dtype)))
     if env.has_action_masks:
         ep = ep.replace(avail=ep.avail.at[:, 0].set(env_state.avail_actions > 0))
-    obs_index = jnp.asarray(env.obs_index)
-    obs_mask = jnp.asarray(env.obs_mask)
 
     def cond(c):
         t, _, _, _, done, *_ = c
@@ -122,8 +120,7 @@ def collect(
     def body(c):
         t, env_state, h, last_a, done, key, ep, ret, length = c
         key, k_act = jax.random.split(key)
-        state = normalize(norm, env_state.global_state)
-        obs = state[..., obs_index] * obs_mask
+        obs = env.obs_from_state(normalize(norm, env_state.global_state))
         h, q = agent.apply(agent_params, h, agent_inputs(obs, last_a, env.num_actions))
         actions = epsilon_greedy(k_act, q, env_state.avail_actions, epsilon)
         nxt = jax.vmap(env.step)(env_state, actions)
