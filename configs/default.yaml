@@ -35,6 +35,8 @@ mbvd:  # imagination
   kl_alpha: 0.3
   # hidden states the posterior encodes (one of target, online)
   posterior_input: target
+  # posterior latent the prior learns from: sample (paper) or mean (what rollouts feed it) (one of sample, mean)
+  prior_input: sample
   # learn a feasible-action head and act on its mask in imagination
   fa_head: false
   # prior action reconstruction loss (one of ce, mse)
@@ -45,6 +47,10 @@ mbvd:  # imagination
   w_rc_prior: 1.0
   # weight of the KL terms (sweepable)
   w_kl: 1.0
+  # factor on KL(prior || N(0, I)) within the KL terms (it pulls imagined latents to 0) (sweepable)
+  w_kl_std: 1.0
+  # TD loss trains the prior through the rollout (paper); false keeps it a pure world model
+  td_through_prior: true
   # weight of the feasible-action loss (sweepable)
   w_fa: 1.0
 

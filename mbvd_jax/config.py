@@ -76,11 +76,26 @@ class MBVDConfig:
     posterior_input: str = _f(
         "target", "hidden states the posterior encodes", choices=("target", "online")
     )
+    prior_input: str = _f(
+        "sample",
+        "posterior latent the prior learns from: sample (paper) or mean (what rollouts feed it)",
+        choices=("sample", "mean"),
+    )
     fa_head: bool = _f(False, "learn a feasible-action head and act on its mask in imagination")
     prior_action_loss: str = _f("ce", "prior action reconstruction loss", choices=("ce", "mse"))
     w_rc: float = _f(1.0, "weight of the posterior reconstruction loss", sweep=True, low=0.0)
     w_rc_prior: float = _f(1.0, "weight of the prior reconstruction loss", sweep=True, low=0.0)
     w_kl: float = _f(1.0, "weight of the KL terms", sweep=True, low=0.0)
+    w_kl_std: float = _f(
+        1.0,
+        "factor on KL(prior || N(0, I)) within the KL terms (it pulls imagined latents to 0)",
+        sweep=True,
+        low=0.0,
+    )
+    td_through_prior: bool = _f(
+        True,
+        "TD loss trains the prior through the rollout (paper); false keeps it a pure world model",
+    )
     w_fa: float = _f(1.0, "weight of the feasible-action loss", sweep=True, low=0.0)
 
 

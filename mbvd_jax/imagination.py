@@ -286,6 +286,8 @@ def world_model_forward(
     horizon: int,
     action_loss: str = "ce",
     alpha=0.3,
+    prior_input: str = "sample",
+    td_through_prior: bool = True,
 ):
     """World-model losses and the aggregated rollout state of a batch of episodes.
 
@@ -303,6 +305,11 @@ def world_model_forward(
       horizon: k (static).
       action_loss: ``"ce"`` or ``"mse"`` for the prior's action decoders.
       alpha: KL-balancing weight, may be traced.
+      prior_input: what the prior reads as s_hat_{t-1} in its losses: ``"sample"`` (the
+        spec: a reparameterised posterior sample) or ``"mean"`` (the posterior mean, the
+        same input the rollout feeds it).
+      td_through_prior: whether gradients of ``s_roll`` reach the prior's weights through
+        the rollout (the spec: yes).
 
     Returns:
       ``s_roll [T+1, B, S]``; ``aux``: scalar loss terms ``rc``, ``rc_prior``,
@@ -332,8 +339,11 @@ def world_model_forward(
     h_rec = apply(post_sample, method=WorldModel.decode)
     rc = masked_mean(jnp.square(h_rec - sg(h_post)), valid)
 
-    # Prior at t reads (posterior sample of t-1, u_{t-1}); row t = 0 is a zero placeholder.
-    prev_latent = jnp.concatenate([jnp.zeros_like(joint(post_sample)[:1]), joint(post_sample)[:-1]])
+    if prior_input not in ("sample", "mean"):
+        raise ValueError(f"prior_input must be 'sample' or 'mean', got {prior_input!r}")
+    # Prior at t reads (posterior latent of t-1, u_{t-1}); row t = 0 is a zero placeholder.
+    prior_in = joint(post_sample if prior_input == "sample" else post_mean)
+    prev_latent = jnp.concatenate([jnp.zeros_like(prior_in[:1]), prior_in[:-1]])
     prev_actions = jnp.concatenate([jnp.zeros_like(actions[:1]), actions]).astype(jnp.int32)
     prev_onehot = jax.nn.one_hot(prev_actions, num_actions, dtype=prev_latent.dtype)
     prior_mask = valid & jnp.concatenate([jnp.zeros_like(valid[:1]), valid[:-1]])
@@ -358,16 +368,28 @@ def world_model_forward(
         "rc_prior_latent": rc_prior_latent,
         "rc_prior_action": rc_prior_action,
         "post_std": masked_mean(jnp.exp(0.5 * post_logvar), valid),
+        "latent_norm": masked_mean(jnp.linalg.norm(post_mean_j, axis=-1), valid),
+        # One-step model error on the real (latent, action) pairs, beside imagine_err_1.
+        "prior_err": masked_mean(
+            jnp.linalg.norm(sg(prior_mean - post_mean_j), axis=-1), prior_mask
+        ),
         "prior_std": masked_mean(jnp.exp(0.5 * prior_logvar), prior_mask),
     }
     if mode == "imagine":
-        seq = imagine(wm_params, wm_module, q_fn, post_mean_j, h_online, avail, horizon)
+        # Without td_through_prior the rollout sees frozen copies of the world-model
+        # weights: gradients still reach the encoder through latent0 and the aggregator
+        # through seq, but not the prior's weights.
+        roll_params = wm_params if td_through_prior else jax.tree.map(sg, wm_params)
+        seq = imagine(roll_params, wm_module, q_fn, post_mean_j, h_online, avail, horizon)
         # Imagined latent at t+i (rolled from t) vs the posterior mean of real step t+i.
         target = future_window(sg(post_mean_j), horizon, valid)
         pair = future_window(valid[..., None], horizon)[..., 0] & valid
         err = jnp.linalg.norm(sg(seq) - target, axis=-1)
+        # The error of predicting "nothing changes" (s_hat_{t+i} = s_hat_t) puts err in scale.
+        still = jnp.linalg.norm(target - target[0], axis=-1)
         for i in range(1, horizon + 1):
             metrics[f"imagine_err_{i}"] = masked_mean(err[i], pair[i])
+            metrics[f"imagine_still_{i}"] = masked_mean(still[i], pair[i])
     elif mode == "real_latents":
         seq = future_window(post_mean_j, horizon, valid)
     else:

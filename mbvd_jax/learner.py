@@ -35,6 +35,8 @@ class Learner:
     horizon: int
     posterior_input: str
     prior_action_loss: str
+    prior_input: str
+    td_through_prior: bool
 
     def optimizer(self, decay: float, eps: float) -> optax.GradientTransformation:
         """RMSProp (PyTorch's form: eps outside the root) after global-norm clipping.
@@ -116,7 +118,7 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
             weights = {
                 "rc": hp.w_rc,
                 "rc_prior": hp.w_rc_prior,
-                "kl_prior_std": hp.w_kl,
+                "kl_prior_std": hp.w_kl * hp.w_kl_std,
                 "kl_balance": hp.w_kl,
                 "fa": hp.w_fa,
             }
@@ -163,6 +165,8 @@ def world_model_terms(
         mode=learner.algo.aggregate,
         horizon=learner.horizon,
         action_loss=learner.prior_action_loss,
+        prior_input=learner.prior_input,
+        td_through_prior=learner.td_through_prior,
         alpha=hp.kl_alpha,
     )
 

@@ -30,6 +30,7 @@ class HyperParams:
     w_rc: jnp.ndarray
     w_rc_prior: jnp.ndarray
     w_kl: jnp.ndarray
+    w_kl_std: jnp.ndarray
     w_fa: jnp.ndarray
 
 
@@ -46,6 +47,7 @@ HYPER_SECTIONS = {
     "w_rc": "mbvd",
     "w_rc_prior": "mbvd",
     "w_kl": "mbvd",
+    "w_kl_std": "mbvd",
     "w_fa": "mbvd",
 }
 

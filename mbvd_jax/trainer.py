@@ -91,6 +91,8 @@ def build_learner(cfg: Config, env) -> Learner:
         horizon=cfg.mbvd.horizon,
         posterior_input=cfg.mbvd.posterior_input,
         prior_action_loss=cfg.mbvd.prior_action_loss,
+        prior_input=cfg.mbvd.prior_input,
+        td_through_prior=cfg.mbvd.td_through_prior,
     )
 
 

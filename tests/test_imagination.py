@@ -65,16 +65,33 @@ def make_batch():
     return dict(_batch())
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5))
-def _forward(wm, params, batch, mode, horizon, action_loss):
+@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5, 6, 7))
+def _forward(wm, params, batch, mode, horizon, action_loss, prior_input, td_through_prior):
     return world_model_forward(
-        wm, params, q_fn, **batch, mode=mode, horizon=horizon, action_loss=action_loss
+        wm,
+        params,
+        q_fn,
+        **batch,
+        mode=mode,
+        horizon=horizon,
+        action_loss=action_loss,
+        prior_input=prior_input,
+        td_through_prior=td_through_prior,
     )
 
 
-def forward(wm, params, batch, mode="imagine", horizon=3, action_loss="ce"):
+def forward(
+    wm,
+    params,
+    batch,
+    mode="imagine",
+    horizon=3,
+    action_loss="ce",
+    prior_input="sample",
+    td_through_prior=True,
+):
     # Positional statics: jit caches a defaulted and an explicit keyword apart.
-    return _forward(wm, params, batch, mode, horizon, action_loss)
+    return _forward(wm, params, batch, mode, horizon, action_loss, prior_input, td_through_prior)
 
 
 imagine = jax.jit(imagine_eager, static_argnums=(1, 2, 6))
@@ -221,12 +238,12 @@ def test_future_window_hand_built():
     np.testing.assert_array_equal(future_window(x, 2)[2, 1, :, 0], [30, 31])
 
 
-def td_like(wm, batch, mode, horizon=3):
+def td_like(wm, batch, mode, horizon=3, **opts):
     """Stand-in for the TD loss: a fixed nonlinear function of the mixer state concat(s, s_roll)."""
     w = rand(2 * S)
 
     def loss(params):
-        s_roll, _, _ = forward(wm, params, batch, mode=mode, horizon=horizon)
+        s_roll, _, _ = forward(wm, params, batch, mode=mode, horizon=horizon, **opts)
         mixer_state = jnp.concatenate([batch["states"], s_roll], -1)
         return jnp.sum(jnp.tanh(mixer_state @ w))
 
@@ -251,6 +268,21 @@ def test_td_gradient_reaches_aggregator_prior_encoder_only():
     assert len(zero) == 10
     for group in zero:
         assert norms[group] == 0.0, group
+
+
+def test_td_gradient_skips_the_prior_when_asked():
+    wm, p = make_wm()
+    loss = td_like(wm, make_batch(), "imagine", td_through_prior=False)
+    norms = grad_norms(jax.jit(jax.grad(loss))(p))
+    assert group_norm(norms, "aggregator") > 0.0 and norms["encoder/mean"] > 0.0
+    assert group_norm(norms, "prior") == 0.0 and group_norm(norms, "decoder") == 0.0
+    # The forward values are those of the default path: only gradients differ.
+    for a, b in zip(
+        jax.tree.leaves(forward(wm, p, make_batch())),
+        jax.tree.leaves(forward(wm, p, make_batch(), td_through_prior=False)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_td_gradient_in_real_modes():
@@ -341,3 +373,63 @@ def test_imagination_error_metric():
             if valid[t, b] and valid[t + i, b]
         ]
         np.testing.assert_allclose(metrics[f"imagine_err_{i}"], np.mean(errs), rtol=1e-5)
+
+
+def _prior_one_step(wm, p, batch):
+    """NumPy-side reference: prior mean of (posterior mean at t-1, u_{t-1}), posterior means."""
+    apply = jax.jit(wm.apply, static_argnames="method")
+    mean = np.asarray(apply(p, batch["h_post"], method=WorldModel.encode)[0]).reshape(T + 1, B, Z)
+    onehot = jax.nn.one_hot(batch["actions"], A)
+    pred = np.asarray(apply(p, jnp.asarray(mean[:-1]), onehot, method=WorldModel.prior)[0])
+    return mean, pred  # [T+1, B, Z], [T, B, Z]: pred[t - 1] predicts mean[t]
+
+
+def test_prior_error_and_still_baseline_metrics():
+    wm, p = make_wm()
+    batch = make_batch()
+    k = 2
+    mean, pred = _prior_one_step(wm, p, batch)
+    valid = np.asarray(batch["valid"])
+    _, _, m = forward(wm, p, batch, horizon=k, prior_input="mean")
+    pairs = [(t, b) for t in range(1, T + 1) for b in range(B) if valid[t, b] and valid[t - 1, b]]
+    want = np.mean([np.linalg.norm(pred[t - 1, b] - mean[t, b]) for t, b in pairs])
+    np.testing.assert_allclose(m["prior_err"], want, rtol=1e-5)
+    for i in range(1, k + 1):
+        still = [
+            np.linalg.norm(mean[t + i, b] - mean[t, b])
+            for t in range(T + 1 - i)
+            for b in range(B)
+            if valid[t, b] and valid[t + i, b]
+        ]
+        np.testing.assert_allclose(m[f"imagine_still_{i}"], np.mean(still), rtol=1e-5)
+
+
+def test_prior_input_mean_trains_the_prior_on_what_rollouts_feed_it():
+    wm, p = make_wm()
+    batch = make_batch()
+    mean, pred = _prior_one_step(wm, p, batch)
+    # Zero prior noise: the prior's own sample is its mean, so rc_prior_latent compares the
+    # latent decoder of pred[t - 1] with mean[t - 1], all computable here.
+    quiet = jax.tree.map(lambda x: x, p)
+    bias = quiet["params"]["prior_net"]["logvar"]["bias"]
+    quiet["params"]["prior_net"]["logvar"]["bias"] = jnp.full_like(bias, -60.0)
+    quiet["params"]["prior_net"]["logvar"]["kernel"] *= 0.0
+    dec = jax.jit(wm.apply, static_argnames="method")
+    rec = np.asarray(dec(quiet, jnp.asarray(pred), method=WorldModel.prior_decode)[0])
+    valid = np.asarray(batch["valid"])
+    mask = valid[1:] & valid[:-1]
+    want = np.square(rec - mean[:-1])[mask].mean()
+    by_key = [
+        forward(wm, quiet, {**batch, "key": jax.random.key(s)}, prior_input="mean")[2]
+        for s in (0, 1)
+    ]
+    for m in by_key:
+        np.testing.assert_allclose(m["rc_prior_latent"], want, rtol=1e-4)
+    # The paper's input is a posterior sample: the same term then depends on the noise.
+    sampled = [
+        forward(wm, quiet, {**batch, "key": jax.random.key(s)})[2]["rc_prior_latent"]
+        for s in (0, 1)
+    ]
+    assert abs(float(sampled[0]) - float(sampled[1])) > 1e-3
+    with pytest.raises(ValueError, match="prior_input"):
+        forward(wm, p, batch, prior_input="median")
