@@ -213,7 +213,7 @@ class WorldModel(nn.Module):
         return carry
 
 
-def imagine(params, module: WorldModel, q_fn, latent0, h0, avail, k: int):
+def imagine(params, module: WorldModel, q_fn, latent0, h0, avail, k: int, q0=None):
     """Deterministic k-step imagined rollout; ``-> latents [k+1, ..., Z]`` (latents[0] = latent0).
 
     Args:
@@ -224,36 +224,40 @@ def imagine(params, module: WorldModel, q_fn, latent0, h0, avail, k: int):
       h0: ``[..., n, H]`` online agent hidden states at t.
       avail: ``[..., n, A]`` real available actions at t (bool or 0/1).
       k: horizon (static).
+      q0: optional ``[..., n, A]``, ``q_fn(h0)`` when the caller has it already.
 
     Each step picks ``u_hat = argmax`` of the masked Q values under stop_gradient,
     takes the prior mean given (latent, one_hot(u_hat)) as the next latent and the
     decoded next latent as the next hidden states. Gradients flow along the latent
-    chain into the prior and (via latent0) the encoder, but not into ``q_fn``, and
-    the decoder only feeds the (non-differentiable) action choice.
+    chain into the prior and (via latent0) the encoder, but not into ``q_fn``; the
+    decoder only feeds the (non-differentiable) action choice, so it reads a
+    stop-gradient latent, and the last latent is not decoded at all.
 
     Masks: step 0 uses the real ``avail`` (that step is real). Later steps use the
     FA head's predicted mask when ``module.use_fa_head``, else the real mask of t
     again (on tasks without action masks it is all ones).
+
+    The k steps are unrolled (k is small and static): XLA then fuses across steps
+    instead of running a loop.
     """
     apply = functools.partial(module.apply, params)
+    sg = jax.lax.stop_gradient
     n, z = module.num_agents, module.latent_dim
+    per_agent = lambda lat: lat.reshape((*lat.shape[:-1], n, z))
     avail = avail.astype(bool)
-
-    def step(carry, i):
-        latent, h = carry
-        q = jax.lax.stop_gradient(q_fn(h))
+    q = sg(q_fn(h0) if q0 is None else q0)
+    latents = [latent0]
+    for i in range(k):
+        latent = latents[-1]
         mask = avail
-        if module.use_fa_head:
-            lat = jax.lax.stop_gradient(latent).reshape((*latent.shape[:-1], n, z))
-            mask = jnp.where(i == 0, avail, apply(lat, method=WorldModel.fa_mask))
+        if module.use_fa_head and i > 0:
+            mask = apply(per_agent(sg(latent)), method=WorldModel.fa_mask)
         u_hat = jnp.argmax(jnp.where(mask, q, -jnp.inf), axis=-1)
         onehot = jax.nn.one_hot(u_hat, module.num_actions, dtype=latent.dtype)
-        next_latent, _ = apply(latent, onehot, method=WorldModel.prior)
-        next_h = apply(next_latent.reshape((*latent.shape[:-1], n, z)), method=WorldModel.decode)
-        return (next_latent, next_h), next_latent
-
-    _, rolled = jax.lax.scan(step, (latent0, h0), jnp.arange(k))
-    return jnp.concatenate([latent0[None], rolled], axis=0)
+        latents.append(apply(latent, onehot, method=WorldModel.prior)[0])
+        if i + 1 < k:
+            q = sg(q_fn(apply(per_agent(sg(latents[-1])), method=WorldModel.decode)))
+    return jnp.stack(latents)
 
 
 def future_window(x, k: int, valid=None):
@@ -288,6 +292,7 @@ def world_model_forward(
     alpha=0.3,
     prior_input: str = "sample",
     td_through_prior: bool = True,
+    q_online=None,
 ):
     """World-model losses and the aggregated rollout state of a batch of episodes.
 
@@ -310,12 +315,18 @@ def world_model_forward(
         same input the rollout feeds it).
       td_through_prior: whether gradients of ``s_roll`` reach the prior's weights through
         the rollout (the spec: yes).
+      q_online: optional ``[T+1, B, n, A]`` online Q values at ``h_online`` (the learner
+        has them; the first imagined action reads them instead of recomputing).
 
     Returns:
       ``s_roll [T+1, B, S]``; ``aux``: scalar loss terms ``rc``, ``rc_prior``,
       ``kl_prior_std``, ``kl_balance``, ``fa`` (0 without the FA head), with
-      L_KL = kl_prior_std + kl_balance; ``metrics``: scalar diagnostics, including
-      ``imagine_err_{i}`` for i = 1..k in ``imagine`` mode.
+      L_KL = kl_prior_std + kl_balance; ``metrics``: scalar diagnostics: ``prior_err``
+      (one-step error of the prior mean on the real pairs), ``latent_norm``, ``post_std``,
+      ``prior_std`` and, for i = 1..k in ``imagine`` mode, ``imagine_err_{i}`` (mean
+      distance of the imagined latent at t+i to the posterior mean of t+i),
+      ``imagine_still_{i}`` (same for the guess s_hat_t) and ``imagine_rel_err_{i}``
+      (``imagine_err_{i}`` over the mean norm of those posterior means).
 
     Every loss is a masked mean over elements: posterior terms (rc, fa) over the
     filled steps, prior terms over filled steps t >= 1 whose step t-1 is filled.
@@ -380,16 +391,22 @@ def world_model_forward(
         # weights: gradients still reach the encoder through latent0 and the aggregator
         # through seq, but not the prior's weights.
         roll_params = wm_params if td_through_prior else jax.tree.map(sg, wm_params)
-        seq = imagine(roll_params, wm_module, q_fn, post_mean_j, h_online, avail, horizon)
+        seq = imagine(roll_params, wm_module, q_fn, post_mean_j, h_online, avail, horizon, q_online)
         # Imagined latent at t+i (rolled from t) vs the posterior mean of real step t+i.
         target = future_window(sg(post_mean_j), horizon, valid)
         pair = future_window(valid[..., None], horizon)[..., 0] & valid
         err = jnp.linalg.norm(sg(seq) - target, axis=-1)
-        # The error of predicting "nothing changes" (s_hat_{t+i} = s_hat_t) puts err in scale.
+        # Two scales for err: the error of predicting "nothing changes" (s_hat_{t+i} =
+        # s_hat_t), and the latents' own size, which training changes several-fold (the
+        # posterior's scale is tied to N(0, I) only through the prior).
         still = jnp.linalg.norm(target - target[0], axis=-1)
+        size = jnp.linalg.norm(target, axis=-1)
         for i in range(1, horizon + 1):
             metrics[f"imagine_err_{i}"] = masked_mean(err[i], pair[i])
             metrics[f"imagine_still_{i}"] = masked_mean(still[i], pair[i])
+            metrics[f"imagine_rel_err_{i}"] = metrics[f"imagine_err_{i}"] / jnp.maximum(
+                masked_mean(size[i], pair[i]), 1e-6
+            )
     elif mode == "real_latents":
         seq = future_window(post_mean_j, horizon, valid)
     else:

@@ -111,7 +111,7 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     mixer_state = states
     if learner.algo.aggregate is not None:
         s_roll, aux, wm_metrics = world_model_terms(
-            learner, params, hs, target_hs, actions, avail, states, batch.filled, key, hp
+            learner, params, hs, qs, target_hs, actions, avail, states, batch.filled, key, hp
         )
         mixer_state = jnp.concatenate([states, s_roll], axis=-1)
         if learner.algo.world_model:
@@ -140,7 +140,17 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
 
 
 def world_model_terms(
-    learner: Learner, params, hs, target_hs, actions, avail, states, filled, key, hp: HyperParams
+    learner: Learner,
+    params,
+    hs,
+    qs,
+    target_hs,
+    actions,
+    avail,
+    states,
+    filled,
+    key,
+    hp: HyperParams,
 ):
     """Aggregated rollout state [T+1, B, S] and the world-model losses."""
     from mbvd_jax.imagination import world_model_forward
@@ -167,6 +177,7 @@ def world_model_terms(
         action_loss=learner.prior_action_loss,
         prior_input=learner.prior_input,
         td_through_prior=learner.td_through_prior,
+        q_online=qs,
         alpha=hp.kl_alpha,
     )
 

@@ -198,6 +198,9 @@ def test_imagine_matches_python_reference(use_fa_head):
     np.testing.assert_allclose(got[0], latent0)
     want = imagine_reference(wm, p, latent0, h0, avail, 3)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # Q values of step 0 handed in by the caller give the same rollout.
+    given = imagine(p, wm, q_fn, latent0, h0, avail, 3, q_fn(h0))
+    np.testing.assert_allclose(given, got, rtol=1e-6)
     # The mask matters: forbidding the greedy first action changes the rollout.
     greedy = jax.nn.one_hot(jnp.argmax(q_fn(h0), -1), A, dtype=bool)
     other = imagine(p, wm, q_fn, latent0, h0, ~greedy, 3)
@@ -402,6 +405,15 @@ def test_prior_error_and_still_baseline_metrics():
             if valid[t, b] and valid[t + i, b]
         ]
         np.testing.assert_allclose(m[f"imagine_still_{i}"], np.mean(still), rtol=1e-5)
+        size = [
+            np.linalg.norm(mean[t + i, b])
+            for t in range(T + 1 - i)
+            for b in range(B)
+            if valid[t, b] and valid[t + i, b]
+        ]
+        np.testing.assert_allclose(
+            m[f"imagine_rel_err_{i}"], m[f"imagine_err_{i}"] / np.mean(size), rtol=1e-5
+        )
 
 
 def test_prior_input_mean_trains_the_prior_on_what_rollouts_feed_it():
