@@ -9,13 +9,43 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 
+import tempfile
+
 import jax
 import numpy as np
 from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
+from mbvd_jax.checkpoint import CheckpointManager
 from mbvd_jax.sharding import shard_runs
 from mbvd_jax.trainer import make_train
+
+
+def devices_of(tree) -> set:
+    return {d.id for leaf in jax.tree.leaves(tree) for d in leaf.sharding.device_set}
+
+
+def same(a, b) -> bool:
+    """Bitwise equal pytrees (PRNG keys compared through their data)."""
+    data = lambda x: (
+        jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    )
+    return all(
+        np.array_equal(np.asarray(data(x)), np.asarray(data(y)))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+def save_and_restore(cfg, ts):
+    """Round trip of a (sharded) carry through a checkpoint, restored into its own shardings."""
+    with tempfile.TemporaryDirectory() as run_dir:
+        with CheckpointManager(run_dir, cfg) as mngr:
+            mngr.save(1, ts, {"note": "sharded"})
+            mngr.wait()
+        with CheckpointManager(run_dir, cfg, read_only=True) as mngr:
+            _, restored, extra = mngr.restore(ts)
+    assert extra["note"] == "sharded"
+    return restored
 
 
 def main(devices: int, out: str) -> None:
@@ -28,18 +58,31 @@ def main(devices: int, out: str) -> None:
     )
     trainer = make_train(cfg, CoordinationGame())
     ts = shard_runs(trainer.init(), devices)
-    placed = {d.id for leaf in jax.tree.leaves(ts) for d in leaf.sharding.device_set}
+    placed = devices_of(ts)
     for _ in range(2):
         ts, metrics = trainer.chunk(ts)
     returns = trainer.evaluate(ts, jax.random.key(0))
+    # A checkpoint of the sharded carry restores onto the same devices, bit for bit,
+    # and training goes on from it exactly as from the live carry.
+    restored = save_and_restore(cfg, ts)
+    restored_equal = same(restored, ts)
+    restored_devices = len(devices_of(restored))
     kernel = ts.params["agent"]["params"]["encoder"]["kernel"]
+    out_devices = len(kernel.sharding.device_set)
+    kernel = np.asarray(kernel)
+    # chunk donates its input carry: each continuation consumes its own copy.
+    next_live, _ = trainer.chunk(ts)
+    next_restored, _ = trainer.chunk(restored)
     np.savez(
         out,
         devices_used=len(placed),
-        kernel=np.asarray(kernel),
+        kernel=kernel,
         loss=np.asarray(metrics["loss_td"]),
         returns=np.asarray(returns),
-        out_devices=len(kernel.sharding.device_set),
+        out_devices=out_devices,
+        restored_equal=restored_equal,
+        restored_devices=restored_devices,
+        resumed_equal=same(next_live, next_restored),
     )
 
 

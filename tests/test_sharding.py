@@ -44,6 +44,10 @@ def test_four_devices_match_one(tmp_path):
     assert int(results[1]["devices_used"]) == 1
     assert int(results[4]["devices_used"]) == 4
     assert int(results[4]["out_devices"]) == 4  # the carry stays sharded across chunks
+    for devices, r in results.items():
+        # Checkpoints restore into the run's shardings and resume exactly.
+        assert bool(r["restored_equal"]) and bool(r["resumed_equal"]), devices
+        assert int(r["restored_devices"]) == devices
     # One run per device instead of four vmapped on one changes XLA's batching of
     # the float32 kernels, so values agree to rounding (amplified a little by
     # training), not bit for bit; greedy returns are identical.
