@@ -26,7 +26,7 @@ case "${1:-env}" in
   key)
     # The most important figures in one call of about 6 minutes.
     python3 benchmarks/env_throughput.py --profiles fast p1_4 --extra-profile p1_4:1:4 \
-      --batches 8 128 8192 --small-steps 200 --large-steps 20 \
+      --batches 8 32 128 8192 --small-steps 200 --large-steps 20 \
       --json "$OUT/env.json" 2>&1 | grep -v "warp" | tee "$OUT/env.log"
     python3 benchmarks/train_throughput.py --algos qmix mbvd --seeds 8 --chunks 1 --iters 1 \
       --physics fast --json "$OUT/train.json" 2>&1 | grep -v warp | tee "$OUT/train.log"
