@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
 
@@ -133,7 +134,11 @@ def main():
     parser.add_argument("--profiles", nargs="*", default=list(envs.PROFILES))
     parser.add_argument("--states", type=int, default=8)
     parser.add_argument("--drift-steps", type=int, default=1000)
+    add_extra_profile_arg(parser)
     args = parser.parse_args()
+    args.profiles += [
+        n for n in register_extra_profiles(args.extra_profile) if n not in args.profiles
+    ]
     for robot in args.robots:
         for profile in args.profiles:
             print(json.dumps(measure(robot, profile, args.states, args.drift_steps)), flush=True)

@@ -21,6 +21,7 @@ import time
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
+from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
 
@@ -120,19 +121,9 @@ def main():
     p.add_argument("--no-raw", action="store_true")
     p.add_argument("--mamujoco", action="store_true")
     p.add_argument("--json", help="write all rows here")
-    p.add_argument(
-        "--extra-profile",
-        action="append",
-        default=[],
-        metavar="NAME:ITER:LS",
-        help="also register a solver profile (iterations, line-search iterations)",
-    )
+    add_extra_profile_arg(p)
     args = p.parse_args()
-    for spec in args.extra_profile:
-        name, iters, ls = spec.split(":")
-        envs.PROFILES[name] = envs.PhysicsProfile(
-            name, iterations=int(iters), ls_iterations=int(ls)
-        )
+    register_extra_profiles(args.extra_profile)
 
     dev = jax.devices()[0]
     header = {

@@ -16,6 +16,7 @@ steady state.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 
@@ -26,6 +27,7 @@ import envs
 from mbvd_jax import config as C
 from mbvd_jax.learner import update_step
 from mbvd_jax.replay import bytes_per_step
+from mbvd_jax.sharding import shard_runs
 from mbvd_jax.trainer import make_train
 
 
@@ -37,7 +39,7 @@ def device_bytes_in_use() -> int | None:
     return None if not stats else int(stats.get("bytes_in_use", 0))
 
 
-def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_dtype):
+def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_dtype, devices=1):
     env = envs.make(env_name, **({"physics": physics} if physics else {}))
     T = env.episode_limit
     cfg = C.from_dict(
@@ -50,12 +52,12 @@ def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_d
                 "buffer_size": buffer_size,
                 "state_dtype": state_dtype,
             },
-            "run": {"log_every": iters * E * T},
+            "run": {"log_every": iters * E * T, "devices": devices},
         }
     )
     mem0 = device_bytes_in_use()
     trainer = make_train(cfg, env)
-    ts = trainer.init()
+    ts = shard_runs(trainer.init(), devices)
     jax.block_until_ready(ts)
     mem1 = device_bytes_in_use()
     t0 = time.perf_counter()
@@ -79,11 +81,18 @@ def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_d
     jax.block_until_ready(out)
     update_s = (time.perf_counter() - t0) / 3
     one_buffer = jax.tree.map(lambda x: x[0], ts.buffer)
+    # Per-seed fingerprint of the trained weights: runs of the same seeds on
+    # different device counts must agree to float32 rounding.
+    fingerprint = sum(
+        np.abs(np.asarray(x, np.float64)).reshape(seeds, -1).sum(1)
+        for x in jax.tree.leaves(ts.params)
+    )
     row = {
         "env": env_name,
         "algo": algo,
         "seeds": seeds,
         "envs_per_seed": E,
+        "devices": devices,
         "physics": env.physics.name,
         "aggregate_sps": steps / run_s,
         "per_seed_sps": steps / run_s / seeds,
@@ -94,6 +103,7 @@ def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_d
         "state_actions_reward_flags_bytes": env.state_size * 4 + env.num_agents + 4 + 2,
         "mem_per_seed_gb": None if mem0 is None else (mem1 - mem0) / seeds / 1e9,
         "peak_gb": None,
+        "param_abs_sum_per_seed": [float(v) for v in fingerprint],
     }
     try:
         row["peak_gb"] = jax.devices()[0].memory_stats()["peak_bytes_in_use"] / 1e9
@@ -113,6 +123,9 @@ def main():
     p.add_argument("--buffer-size", type=int, default=5000)
     p.add_argument("--physics", default=None)
     p.add_argument("--state-dtype", default="float32")
+    p.add_argument(
+        "--devices", nargs="+", type=int, default=[1], help="device counts to shard the seeds over"
+    )
     p.add_argument("--json")
     args = p.parse_args()
     dev = jax.devices()[0]
@@ -122,7 +135,7 @@ def main():
     for env_name in args.envs:
         for seeds in args.seeds:
             for algo in args.algos:
-                for E in args.envs_per_seed:
+                for E, devices in itertools.product(args.envs_per_seed, args.devices):
                     row = bench(
                         env_name,
                         algo,
@@ -133,17 +146,20 @@ def main():
                         args.buffer_size,
                         args.physics,
                         args.state_dtype,
+                        devices,
                     )
                     rows.append(row)
                     print(json.dumps(row), flush=True)
                     if args.json:
                         with open(args.json, "w") as f:
                             json.dump({"header": header, "rows": rows}, f, indent=1)
-    print("\n| env | algo | seeds | E | agg steps/s | update s | iter s | compile s | B/step |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(
+        "\n| env | algo | seeds | E | dev | agg steps/s | update s | iter s | compile s | B/step |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['env']} | {r['algo']} | {r['seeds']} | {r['envs_per_seed']} | "
+            f"| {r['env']} | {r['algo']} | {r['seeds']} | {r['envs_per_seed']} | {r['devices']} | "
             f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {r['iteration_s']:.2f} | "
             f"{r['compile_first_chunk_s']:.0f} | {r['replay_bytes_per_step']:.1f} |"
         )
