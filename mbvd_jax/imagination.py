@@ -322,7 +322,8 @@ def world_model_forward(
       ``s_roll [T+1, B, S]``; ``aux``: scalar loss terms ``rc``, ``rc_prior``,
       ``kl_prior_std``, ``kl_balance``, ``fa`` (0 without the FA head), with
       L_KL = kl_prior_std + kl_balance; ``metrics``: scalar diagnostics: ``prior_err``
-      (one-step error of the prior mean on the real pairs), ``latent_norm``, ``post_std``,
+      (distance of the prior mean, given the real action and the ``prior_input`` latent
+      of t-1, to the posterior mean of t), ``latent_norm``, ``post_std``,
       ``prior_std`` and, for i = 1..k in ``imagine`` mode, ``imagine_err_{i}`` (mean
       distance of the imagined latent at t+i to the posterior mean of t+i),
       ``imagine_still_{i}`` (same for the guess s_hat_t) and ``imagine_rel_err_{i}``
@@ -380,7 +381,8 @@ def world_model_forward(
         "rc_prior_action": rc_prior_action,
         "post_std": masked_mean(jnp.exp(0.5 * post_logvar), valid),
         "latent_norm": masked_mean(jnp.linalg.norm(post_mean_j, axis=-1), valid),
-        # One-step model error on the real (latent, action) pairs, beside imagine_err_1.
+        # One-step model error on the real (latent, action) pairs, beside imagine_err_1
+        # (which uses the greedy action instead of the real one).
         "prior_err": masked_mean(
             jnp.linalg.norm(sg(prior_mean - post_mean_j), axis=-1), prior_mask
         ),
