@@ -45,13 +45,15 @@ def assemble_config(
     *,
     env_name: str | None,
     algo: str | None,
-    config_file: str | None,
+    config_files: list[str],
     sets: list[str],
     sweeps: list[str],
     extra: dict,
 ) -> C.Config:
-    """Defaults < algorithm and scenario presets < --config file < flags < --set < --sweep."""
-    user = C.load_yaml(config_file) if config_file else {}
+    """Defaults < algo and scenario presets < --config files, in order < flags < --set < --sweep."""
+    user: dict = {}
+    for path in config_files:
+        user = C.merge(user, C.load_yaml(path))
     algo = algo or user.get("algo") or C.Config().algo
     env_name = env_name or (user.get("env") or {}).get("name") or C.EnvConfig().name
     data: dict = {}

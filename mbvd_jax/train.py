@@ -35,7 +35,12 @@ def build_parser() -> OneLineParser:
     p.add_argument("--algo", help="mbvd (default), qmix, vdn, qmix_rs or qmix_ls")
     p.add_argument("--seeds", type=int, help="seeds trained side by side (train.seeds)")
     p.add_argument("--total-steps", type=int, help="env steps per seed (train.total_steps)")
-    p.add_argument("--config", help="YAML file with config overrides")
+    p.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        help="YAML file with config overrides (repeatable; later files win)",
+    )
     p.add_argument(
         "--set",
         action="append",
@@ -307,7 +312,7 @@ def main(argv=None) -> int:
         cfg = assemble_config(
             env_name=args.env,
             algo=args.algo,
-            config_file=args.config,
+            config_files=args.config,
             sets=args.set,
             sweeps=args.sweep,
             extra=extra,

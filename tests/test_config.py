@@ -51,7 +51,7 @@ def test_dotted_set_and_precedence(tmp_path):
     cfg = assemble_config(
         env_name="hopper_3x1",
         algo="qmix",
-        config_file=str(f),
+        config_files=[str(f)],
         sets=["train.gamma=0.95", "env.episode_limit=100"],
         sweeps=[],
         extra={"train.seeds": 4},
@@ -59,6 +59,23 @@ def test_dotted_set_and_precedence(tmp_path):
     assert cfg.algo == "qmix" and cfg.env.name == "hopper_3x1"
     assert cfg.train.lr == 0.001 and cfg.train.gamma == 0.95
     assert cfg.env.episode_limit == 100 and cfg.train.seeds == 4
+
+
+def test_config_files_merge_in_order(tmp_path):
+    """Two --config files: the second overrides the first field by field, not wholesale."""
+    first, second = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    first.write_text("env:\n  episode_limit: 20\ntrain:\n  total_steps: 200\n  lr: 0.001\n")
+    second.write_text("algo: mbvd\nmbvd:\n  td_through_prior: false\ntrain:\n  lr: 0.002\n")
+    cfg = assemble_config(
+        env_name="hopper_3x1",
+        algo=None,
+        config_files=[str(first), str(second)],
+        sets=[],
+        sweeps=[],
+        extra={},
+    )
+    assert cfg.env.episode_limit == 20 and cfg.train.total_steps == 200
+    assert cfg.train.lr == 0.002 and cfg.mbvd.td_through_prior is False
 
 
 def test_set_unknown_key_is_refused():
@@ -81,7 +98,7 @@ def test_sweep_points_and_refusal_of_shape_fields():
     cfg = assemble_config(
         env_name=None,
         algo=None,
-        config_file=None,
+        config_files=[],
         sets=[],
         sweeps=["train.lr=1e-4,5e-4", "mbvd.kl_alpha=0.3,0.5,0.7"],
         extra={},
@@ -93,7 +110,7 @@ def test_sweep_points_and_refusal_of_shape_fields():
         assemble_config(
             env_name=None,
             algo=None,
-            config_file=None,
+            config_files=[],
             sets=[],
             sweeps=["model.hidden_dim=32,64"],
             extra={},
@@ -102,7 +119,7 @@ def test_sweep_points_and_refusal_of_shape_fields():
         assemble_config(
             env_name=None,
             algo=None,
-            config_file=None,
+            config_files=[],
             sets=[],
             sweeps=["train.lr=1e-4,0"],
             extra={},
@@ -111,7 +128,7 @@ def test_sweep_points_and_refusal_of_shape_fields():
         assemble_config(
             env_name=None,
             algo=None,
-            config_file=None,
+            config_files=[],
             sets=[],
             sweeps=["mbvd.kl_alpha=0.5,1.5"],
             extra={},
@@ -122,7 +139,7 @@ def test_resolved_config_round_trips():
     cfg = assemble_config(
         env_name="walker2d_6x1",
         algo="vdn",
-        config_file=None,
+        config_files=[],
         sets=["train.lr=0.002"],
         sweeps=["train.gamma=0.9,0.99"],
         extra={},
