@@ -5,11 +5,10 @@ Run as a script so XLA_FLAGS can create the devices before JAX starts:
 """
 
 import sys
+import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-
-import tempfile
 
 import jax
 import numpy as np

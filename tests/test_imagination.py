@@ -398,21 +398,14 @@ def test_prior_error_and_still_baseline_metrics():
     want = np.mean([np.linalg.norm(pred[t - 1, b] - mean[t, b]) for t, b in pairs])
     np.testing.assert_allclose(m["prior_err"], want, rtol=1e-5)
     for i in range(1, k + 1):
-        still = [
-            np.linalg.norm(mean[t + i, b] - mean[t, b])
-            for t in range(T + 1 - i)
-            for b in range(B)
-            if valid[t, b] and valid[t + i, b]
+        pairs = [
+            (t, b) for t in range(T + 1 - i) for b in range(B) if valid[t, b] and valid[t + i, b]
         ]
-        np.testing.assert_allclose(m[f"imagine_still_{i}"], np.mean(still), rtol=1e-5)
-        size = [
-            np.linalg.norm(mean[t + i, b])
-            for t in range(T + 1 - i)
-            for b in range(B)
-            if valid[t, b] and valid[t + i, b]
-        ]
+        still = np.mean([np.linalg.norm(mean[t + i, b] - mean[t, b]) for t, b in pairs])
+        size = np.mean([np.linalg.norm(mean[t + i, b]) for t, b in pairs])
+        np.testing.assert_allclose(m[f"imagine_still_{i}"], still, rtol=1e-5)
         np.testing.assert_allclose(
-            m[f"imagine_rel_err_{i}"], m[f"imagine_err_{i}"] / np.mean(size), rtol=1e-5
+            m[f"imagine_rel_err_{i}"], m[f"imagine_err_{i}"] / size, rtol=1e-5
         )
 
 

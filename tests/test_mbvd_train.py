@@ -1,11 +1,14 @@
 """MBVD and its ablations inside the compiled trainer."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
+from mbvd_jax.learner import loss_fn, time_major
+from mbvd_jax.replay import buffer_sample
 from mbvd_jax.trainer import make_train
 
 
@@ -38,6 +41,33 @@ def test_aggregating_algorithms_train_with_finite_losses(algo):
             assert np.isfinite(m[key][:, -1]).all(), key
     if algo == "mbvd":
         assert {"imagine_err_1", "imagine_err_2", "imagine_err_3"} <= set(m)
+
+
+def test_loss_weights_scale_their_terms():
+    """Total = L_TD + sum of weight x term; w_kl_std scales KL(prior || N(0, I)) alone."""
+    trainer = make_train(cfg_for("mbvd"), CoordinationGame(episode_limit=4))
+    ts, _ = trainer.chunk(trainer.init())
+    one = jax.tree.map(lambda x: x[0], ts)
+    batch = time_major(buffer_sample(one.buffer, jax.random.key(0), 8))
+    loss = jax.jit(
+        lambda hp: loss_fn(
+            one.params, one.target_params, batch, one.norm, hp, jax.random.key(1), trainer.learner
+        )
+    )
+
+    def total(**weights):
+        hp = one.hp.replace(**{k: jnp.asarray(v, jnp.float32) for k, v in weights.items()})
+        value, metrics = loss(hp)
+        return float(value), jax.device_get(metrics)
+
+    base, m = total()
+    terms = ("loss_td", "loss_rc", "loss_rc_prior", "loss_kl_prior_std", "loss_kl_balance")
+    assert m["loss_kl_prior_std"] > 1e-3 and m["loss_kl_balance"] > 1e-3
+    assert base == pytest.approx(sum(m[t] for t in terms), rel=1e-5)
+    no_std, _ = total(w_kl_std=0.0)
+    assert no_std == pytest.approx(base - m["loss_kl_prior_std"], rel=1e-5)
+    half_kl, _ = total(w_kl=0.5, w_kl_std=2.0)
+    assert half_kl == pytest.approx(base - 0.5 * m["loss_kl_balance"], rel=1e-5)
 
 
 def test_mbvd_learns_the_coordination_game():
