@@ -13,6 +13,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from envs.contact import c_capsule_frames
 from envs.layout import StateLayout
 from envs.obs_index import actuator_of, build_obs_index
 from envs.physics import PROFILES, apply_profile, prune_to_foot_contacts
@@ -161,7 +162,9 @@ class MultiAgentMujocoEnv:
         data = self._data0.replace(
             qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32)
         )
-        return self._initial_state(key, self._forward(mjx.forward(self.mjx_model, data)))
+        with self._c_frames():
+            data = mjx.forward(self.mjx_model, data)
+        return self._initial_state(key, self._forward(data))
 
     def from_mujoco(self, key: jax.Array, data: mujoco.MjData) -> EnvState:
         """A new episode from a MuJoCo C MjData of `mj_model` (after mj_forward).
@@ -190,6 +193,11 @@ class MultiAgentMujocoEnv:
             final_global_state=global_state,
         )
 
+    def _c_frames(self):
+        # Only the JAX backend has the frame difference (envs/contact.py).
+        use_c = self.physics.capsule_frames == "c" and self.physics.impl == "jax"
+        return c_capsule_frames(use_c)
+
     def _forward(self, data: mjx.Data) -> mjx.Data:
         # cfrc_ext is only computed by rne_postconstraint (as in Gymnasium's
         # MujocoEnv, which calls mj_rnePostConstraint after mj_step).
@@ -205,9 +213,10 @@ class MultiAgentMujocoEnv:
         """One env step under raw controls float32 [nu] (actuator order)."""
         prev = state.data
         data = prev.replace(ctrl=jnp.asarray(ctrl, jnp.float32))
-        data = jax.lax.fori_loop(
-            0, self.robot.frame_skip, lambda _, d: mjx.step(self.mjx_model, d), data
-        )
+        with self._c_frames():
+            data = jax.lax.fori_loop(
+                0, self.robot.frame_skip, lambda _, d: mjx.step(self.mjx_model, d), data
+            )
         data = self._forward(data)
         reward, terminated = self._task(self.mjx_model, prev, data, self.dt)
         reward = reward.astype(jnp.float32)

@@ -6,7 +6,8 @@ batch (docs/envs.md has the parity each costs). A profile is data; add one by
 adding an entry to `PROFILES`.
 
 Always changed, whatever the profile: MJX has no PGS solver, so a model that
-asks for PGS (the humanoid) runs Newton.
+asks for PGS (the humanoid) runs Newton. Plane/capsule contacts take MuJoCo
+C's tangent frames unless a profile asks for MJX's (envs/contact.py).
 """
 
 import copy
@@ -23,6 +24,8 @@ class PhysicsProfile:
     ls_iterations: line-search iterations of the Newton/CG solver (default 50).
     tolerance: early-exit tolerance of the solver (default 1e-8).
     impl: MJX backend passed to `mjx.put_model` ("jax"; "warp" on GPUs that have it).
+    capsule_frames: tangent frames of plane/capsule contacts on the JAX backend:
+      "c" (MuJoCo C's, the reference; envs/contact.py) or "mjx" (MJX's own).
     """
 
     name: str
@@ -30,6 +33,11 @@ class PhysicsProfile:
     ls_iterations: int | None = None
     tolerance: float | None = None
     impl: str = "jax"
+    capsule_frames: str = "c"
+
+    def __post_init__(self):
+        if self.capsule_frames not in ("c", "mjx"):
+            raise ValueError(f"capsule_frames {self.capsule_frames!r}: choose 'c' or 'mjx'")
 
 
 PROFILES: dict[str, PhysicsProfile] = {

@@ -95,9 +95,8 @@ def test_one_step_parity_with_mamujoco(compiled, name):
     rng = np.random.default_rng(0)
     pairs = random_states(ref, B, seed=2)
     if env.robot.name == "ant":
-        # Off the floor: MJX and MuJoCo C give capsule/plane contacts different
-        # tangent frames, so under the pyramidal cone a sliding foot gets a
-        # different friction force (test_ant_contact_frames_differ, docs/envs.md).
+        # Off the floor, so that the 1e-3 absolute tolerance holds (in contact:
+        # test_ant_in_contact_one_step_parity).
         pairs = [(np.concatenate([q[:2], [q[2] + 1.0], q[3:]]), v) for q, v in pairs]
     bins = rng.integers(0, env.num_actions, (B, *env.action_shape))
     # Humanoid's state holds cinert / cfrc_ext entries in the hundreds, where
@@ -169,17 +168,32 @@ def test_planar_walkers_terminate_when_unhealthy(compiled, name, changes, expect
     np.testing.assert_allclose(out.reward, x_velocity + healthy, atol=1e-4)
 
 
-@pytest.mark.xfail(reason="MJX picks other contact tangent frames than MuJoCo C", strict=False)
 def test_ant_in_contact_one_step_parity(compiled):
+    # In contact the ant needs MuJoCo C's capsule frames (envs/contact.py); with
+    # MJX's own frames about a third of such states differ by 0.1 to 1.0.
     c = compiled("ant_4x2")
     env = c.env
     ref = reference(env)
     u = ref.single_agent_env.unwrapped
-    pairs = random_states(ref, B, seed=2)
-    bins = np.random.default_rng(0).integers(0, env.num_actions, (B, *env.action_shape))
-    out = c.step(from_qpos_qvel(env, pairs), jnp.asarray(bins, jnp.int32))
-    for b, (qpos, qvel) in enumerate(pairs):
-        ref.reset(seed=0)
-        u.set_state(qpos, qvel)
-        ref.step(ref_actions(ref, np.asarray(env.controls(bins[b]), np.float64)))
-        np.testing.assert_allclose(out.global_state[b], ref.state(), rtol=0, atol=1e-3)
+    rng = np.random.default_rng(0)
+    in_contact, errors = 0, []
+    for seed in range(2, 10):
+        pairs = random_states(ref, B, seed=seed, steps=40)  # landed
+        bins = rng.integers(0, env.num_actions, (B, *env.action_shape))
+        out = c.step(from_qpos_qvel(env, pairs), jnp.asarray(bins, jnp.int32))
+        for b, (qpos, qvel) in enumerate(pairs):
+            ref.reset(seed=0)
+            u.set_state(qpos, qvel)  # runs mj_forward: ncon is this state's
+            touching = u.data.ncon > 0
+            ctrl = np.asarray(env.controls(bins[b]), np.float64)
+            _, reward, *_ = ref.step(ref_actions(ref, ctrl))
+            in_contact += touching or u.data.ncon > 0
+            reward_error = abs(float(out.reward[b]) - reward[ref.possible_agents[0]])
+            errors.append(max(np.abs(out.global_state[b] - ref.state()).max(), reward_error))
+    errors = np.array(errors)
+    assert in_contact >= 6, in_contact  # the floor is really touched
+    # 15 of 16 within 1e-3 here; with MJX's frames 12. One state crosses the
+    # contact margin within the step on one side only (float32 against float64)
+    # and differs by 0.13: such bifurcations are inherent, so one is allowed.
+    assert (errors < 1e-3).sum() >= 14, errors
+    assert (errors > 1e-2).sum() <= 1, errors
