@@ -16,6 +16,7 @@ from flax import struct
 
 from mbvd_jax.networks import agent_inputs
 from mbvd_jax.normalize import NormStats, normalize
+from mbvd_jax.slots import ActionSlots
 
 
 @struct.dataclass
@@ -26,7 +27,8 @@ class Episode:
 
     Attributes:
       state: [T+1, S] global state before each step and after the last one.
-      actions: [T, n] joint action (uint8 when K <= 256).
+      actions: [T, m] joint action, one entry per action slot (m = n with one
+        joint per agent; mbvd_jax/slots.py), uint8 when K <= 256.
       reward: [T] shared reward.
       terminated: [T] the step ended the episode by termination (not truncation).
       filled: [T] the step was taken (False after the episode ended).
@@ -59,9 +61,10 @@ def empty_episode(env, state_dtype, lead: tuple[int, ...] = ()) -> Episode:
     avail = None
     if env.has_action_masks:
         avail = jnp.zeros((*lead, T + 1, n, env.num_actions), jnp.bool_)
+    m = ActionSlots.from_env(env).num_slots
     return Episode(
         state=jnp.zeros((*lead, T + 1, env.state_size), state_dtype),
-        actions=jnp.zeros((*lead, T, n), action_dtype(env.num_actions)),
+        actions=jnp.zeros((*lead, T, m), action_dtype(env.num_actions)),
         reward=jnp.zeros((*lead, T), jnp.float32),
         terminated=jnp.zeros((*lead, T), jnp.bool_),
         filled=jnp.zeros((*lead, T), jnp.bool_),
@@ -70,12 +73,12 @@ def empty_episode(env, state_dtype, lead: tuple[int, ...] = ()) -> Episode:
 
 
 def epsilon_greedy(key, q: jnp.ndarray, avail: jnp.ndarray, epsilon) -> jnp.ndarray:
-    """Per agent: a uniform available action with probability ``epsilon``, else the argmax.
+    """Per slot: a uniform available action with probability ``epsilon``, else the argmax.
 
     Args:
-      q: [..., n, A] utilities; avail: [..., n, A] (nonzero = available).
+      q: [..., m, A] slot Qs; avail: [..., m, A] (nonzero = available).
     Returns:
-      int32 [..., n].
+      int32 [..., m].
     """
     k_explore, k_random = jax.random.split(key)
     ok = avail > 0
@@ -83,6 +86,22 @@ def epsilon_greedy(key, q: jnp.ndarray, avail: jnp.ndarray, epsilon) -> jnp.ndar
     uniform = jax.random.categorical(k_random, jnp.where(ok, 0.0, -jnp.inf), axis=-1)
     explore = jax.random.uniform(k_explore, greedy.shape) < epsilon
     return jnp.where(explore, uniform, greedy).astype(jnp.int32)
+
+
+def policy_step(env, agent, agent_params, h, obs, last_actions, avail, epsilon, key):
+    """One step of the epsilon-greedy policy for every agent.
+
+    Args:
+      h: [..., n, H] hidden states; obs: [..., n, O] (normalised) observations.
+      last_actions: [..., m] slot actions of the previous step (-1 at t = 0).
+      avail: [..., n, K] the env's available actions.
+    Returns:
+      ``(h [..., n, H], slot actions int32 [..., m], env actions [..., *action_shape])``.
+    """
+    slots = ActionSlots.from_env(env)
+    h, q = agent.apply(agent_params, h, agent_inputs(obs, last_actions, env.num_actions))
+    actions = epsilon_greedy(key, slots.slot_q(q), slots.slot_avail(avail), epsilon)
+    return h, actions, slots.env_actions(actions)
 
 
 def collect(
@@ -121,9 +140,10 @@ def collect(
         t, env_state, h, last_a, done, key, ep, ret, length = c
         key, k_act = jax.random.split(key)
         obs = env.obs_from_state(normalize(norm, env_state.global_state))
-        h, q = agent.apply(agent_params, h, agent_inputs(obs, last_a, env.num_actions))
-        actions = epsilon_greedy(k_act, q, env_state.avail_actions, epsilon)
-        nxt = jax.vmap(env.step)(env_state, actions)
+        h, actions, env_actions = policy_step(
+            env, agent, agent_params, h, obs, last_a, env_state.avail_actions, epsilon, k_act
+        )
+        nxt = jax.vmap(env.step)(env_state, env_actions)
         live = ~done
         # Steps after an episode's end are recorded as zeros: masked everywhere,
         # and never a source of non-finite values in masked arithmetic.
@@ -148,7 +168,7 @@ def collect(
         jnp.int32(0),
         env_state,
         jnp.zeros((num_envs, n, H)),
-        jnp.full((num_envs, n), -1, jnp.int32),
+        jnp.full((num_envs, ActionSlots.from_env(env).num_slots), -1, jnp.int32),
         jnp.zeros(num_envs, jnp.bool_),
         key,
         ep,

@@ -80,14 +80,15 @@ class _Prior(nn.Module):
 class _PriorDecoder(nn.Module):
     """Reconstructs the prior's inputs (s_hat_{t-1}, u_{t-1}) from a prior sample.
 
-    The n action decoders have distinct parameters (``nn.vmap`` over a leading
-    agent axis of every kernel, e.g. ``hidden.kernel [n, Z, M]``); all read the
-    same joint sample.
+    The m action decoders (one per action slot: per agent, or per joint of an
+    agent that drives several, mbvd_jax/slots.py) have distinct parameters
+    (``nn.vmap`` over a leading slot axis of every kernel, e.g. ``hidden.kernel
+    [m, Z, M]``); all read the same joint sample.
     """
 
     mlp_dim: int
     joint_latent_dim: int
-    num_agents: int
+    num_slots: int
     num_actions: int
 
     @nn.compact
@@ -99,7 +100,7 @@ class _PriorDecoder(nn.Module):
             split_rngs={"params": True},
             in_axes=None,
             out_axes=-2,
-            axis_size=self.num_agents,
+            axis_size=self.num_slots,
         )
         logits = per_agent(self.mlp_dim, self.num_actions, name="action_decoders")(sample)
         return latent_rec, logits
@@ -139,6 +140,11 @@ class WorldModel(nn.Module):
     action_embed_dim: int = 4
     use_fa_head: bool = False
     aggregate_states: bool = False
+    num_action_slots: int = 0  # m; 0 means one per agent
+
+    @property
+    def num_slots(self) -> int:
+        return self.num_action_slots or self.num_agents
 
     @property
     def joint_latent_dim(self) -> int:
@@ -149,7 +155,7 @@ class WorldModel(nn.Module):
         self.decoder = _MLP(self.mlp_dim, self.hidden_dim)
         self.prior_net = _Prior(self.mlp_dim, self.joint_latent_dim, self.action_embed_dim)
         self.prior_decoder = _PriorDecoder(
-            self.mlp_dim, self.joint_latent_dim, self.num_agents, self.num_actions
+            self.mlp_dim, self.joint_latent_dim, self.num_slots, self.num_actions
         )
         if self.use_fa_head:
             self.fa_head = _MLP(self.mlp_dim, self.num_actions)
@@ -159,7 +165,7 @@ class WorldModel(nn.Module):
         """Touches every submodule, so ``init(key, zeros([n, H]))`` creates all parameters."""
         mean, _ = self.encode(h)
         joint = mean.reshape((*mean.shape[:-2], self.joint_latent_dim))
-        onehot = jnp.zeros((*h.shape[:-1], self.num_actions), h.dtype)
+        onehot = jnp.zeros((*h.shape[:-2], self.num_slots, self.num_actions), h.dtype)
         prior_mean, _ = self.prior(joint, onehot)
         out = {"h_rec": self.decode(mean), "prior": self.prior_decode(prior_mean)}
         if self.use_fa_head:
@@ -177,14 +183,14 @@ class WorldModel(nn.Module):
         return jnp.tanh(self.decoder(lat))
 
     def prior(self, prev_latent, prev_action_onehot):
-        """``(prev_latent [..., Z], prev_action_onehot [..., n, A]) -> (mean, logvar) [..., Z]``.
+        """``(prev_latent [..., Z], prev_action_onehot [..., m, A]) -> (mean, logvar) [..., Z]``.
 
         The caller passes zeros for both at t = 0 (no previous step).
         """
         return self.prior_net(prev_latent, prev_action_onehot)
 
     def prior_decode(self, prior_sample):
-        """``prior_sample [..., Z] -> (latent_rec [..., Z], action_logits [..., n, A])``."""
+        """``prior_sample [..., Z] -> (latent_rec [..., Z], action_logits [..., m, A])``."""
         return self.prior_decoder(prior_sample)
 
     def fa_logits(self, lat):
@@ -219,12 +225,13 @@ def imagine(params, module: WorldModel, q_fn, latent0, h0, avail, k: int, q0=Non
     Args:
       params: ``WorldModel`` variables.
       module: the ``WorldModel``.
-      q_fn: online agent Q head, ``[..., n, H] -> [..., n, A]``.
+      q_fn: online agent Q head in slot form, ``[..., n, H] -> [..., m, A]``
+        (m action slots, m = n with one joint per agent; mbvd_jax/slots.py).
       latent0: ``[..., Z]`` posterior mean at t.
       h0: ``[..., n, H]`` online agent hidden states at t.
-      avail: ``[..., n, A]`` real available actions at t (bool or 0/1).
+      avail: ``[..., m, A]`` real available actions of each slot at t (bool or 0/1).
       k: horizon (static).
-      q0: optional ``[..., n, A]``, ``q_fn(h0)`` when the caller has it already.
+      q0: optional ``[..., m, A]``, ``q_fn(h0)`` when the caller has it already.
 
     Each step picks ``u_hat = argmax`` of the masked Q values under stop_gradient,
     takes the prior mean given (latent, one_hot(u_hat)) as the next latent and the
@@ -298,11 +305,11 @@ def world_model_forward(
 
     Args:
       wm_module, wm_params: the ``WorldModel`` and its variables.
-      q_fn: online agent Q head ``[..., n, H] -> [..., n, A]`` (used in ``imagine`` mode).
+      q_fn: online agent Q head in slot form ``[..., n, H] -> [..., m, A]`` (``imagine`` mode).
       h_post: ``[T+1, B, n, H]`` encoder input (target-net hidden or sg(online); caller's choice).
       h_online: ``[T+1, B, n, H]`` online hidden states that start the rollouts.
-      actions: ``[T, B, n]`` int, the joint action taken at each step.
-      avail: ``[T+1, B, n, A]`` available actions (bool or 0/1).
+      actions: ``[T, B, m]`` int, the joint action taken at each step (one per slot).
+      avail: ``[T+1, B, m, A]`` available actions of each slot (bool or 0/1).
       states: ``[T+1, B, S]`` global states (``real_states`` mode).
       valid: ``[T+1, B]`` bool, filled steps.
       key: PRNG key for the two reparameterised samples.
@@ -315,7 +322,7 @@ def world_model_forward(
         same input the rollout feeds it).
       td_through_prior: whether gradients of ``s_roll`` reach the prior's weights through
         the rollout (the spec: yes).
-      q_online: optional ``[T+1, B, n, A]`` online Q values at ``h_online`` (the learner
+      q_online: optional ``[T+1, B, m, A]`` online Q values at ``h_online`` (the learner
         has them; the first imagined action reads them instead of recomputing).
 
     Returns:

@@ -46,7 +46,7 @@ class EpisodeLatents:
       real: [T+1, Z] posterior mean of every state of the episode.
       imagined: [T+1, k, Z]; ``imagined[t, i - 1]`` is the latent of step ``t + i``
         imagined from ``real[t]`` (the learner's deterministic rollout).
-      actions: [T, n] int32 greedy joint action taken at each step.
+      actions: [T, m] int32 greedy joint action taken at each step (one per slot).
       valid: [T+1] bool, state t was reached (rows past the episode's end are padding).
       ret: [] the episode's return.
     """
@@ -96,13 +96,14 @@ def episode_latents(trainer, ts, env, key) -> EpisodeLatents:
     wm, wm_params = learner.world_model, ts.params["world_model"]
     mean, _ = wm.apply(wm_params, h_post, method=WorldModel.encode)
     real = mean.reshape((*mean.shape[:-2], wm.joint_latent_dim))
+    slots = learner.slots
     if learner.has_action_masks:
-        avail = episode.avail
+        avail = slots.slot_avail(episode.avail)
     else:
-        avail = jnp.ones((*hs.shape[:-1], learner.num_actions), jnp.bool_)
+        avail = slots.slot_avail(jnp.ones((*hs.shape[:-1], learner.num_actions), jnp.bool_))
 
     def q_fn(h):
-        return learner.agent.apply(agent_params, h, method=AgentRNN.q_values)
+        return slots.slot_q(learner.agent.apply(agent_params, h, method=AgentRNN.q_values))
 
     seq = imagine(wm_params, wm, q_fn, real, hs, avail, learner.horizon)  # [k+1, T+1, 1, Z]
     return EpisodeLatents(

@@ -15,6 +15,7 @@ from mbvd_jax.losses import double_q_next_actions, gather_q, td_loss, td_targets
 from mbvd_jax.networks import AgentRNN, agent_inputs, unroll_agent
 from mbvd_jax.normalize import normalize
 from mbvd_jax.replay import buffer_can_sample, buffer_sample
+from mbvd_jax.slots import ActionSlots
 from mbvd_jax.state import HyperParams, TrainState
 
 
@@ -37,6 +38,7 @@ class Learner:
     prior_action_loss: str
     prior_input: str
     td_through_prior: bool
+    slots: ActionSlots  # one discrete choice per joint (mbvd_jax/slots.py)
 
     def optimizer(self, decay: float, eps: float) -> optax.GradientTransformation:
         """RMSProp (PyTorch's form: eps outside the root) after global-norm clipping.
@@ -68,14 +70,15 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
     """Online and target agent networks over whole episodes in one time scan.
 
     Args:
-      states: [T+1, B, S] (normalised) global states; actions: [T, B, n] int.
+      states: [T+1, B, S] (normalised) global states; actions: [T, B, m] int slot actions.
     Returns:
-      (hs, qs, target_hs, target_qs), each [T+1, B, n, H or A].
+      (hs, qs, target_hs, target_qs): hidden states [T+1, B, n, H] and slot Qs
+      [T+1, B, m, A].
     """
     T1, B = states.shape[:2]
-    n, A = learner.num_agents, learner.num_actions
+    n, A, m = learner.num_agents, learner.num_actions, learner.slots.num_slots
     obs = states[..., jnp.asarray(learner.obs_index)] * jnp.asarray(learner.obs_mask)
-    last = jnp.concatenate([jnp.full((1, B, n), -1, jnp.int32), actions.astype(jnp.int32)], 0)
+    last = jnp.concatenate([jnp.full((1, B, m), -1, jnp.int32), actions.astype(jnp.int32)], 0)
     inputs = agent_inputs(obs, last, A)
     resets = jnp.zeros((T1, B), jnp.bool_)
     h0 = jnp.zeros((B, n, learner.agent.hidden_dim))
@@ -84,6 +87,7 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
         lambda a, b: jnp.stack([a, b]), params, jax.lax.stop_gradient(target_params)
     )
     hs, qs = jax.vmap(lambda p: unroll_agent(learner.agent, p, inputs, resets, h0))(both)
+    qs = learner.slots.slot_q(qs)
     return hs[0], qs[0], hs[1], qs[1]
 
 
@@ -91,20 +95,22 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     """Total loss of one batch and its metrics.
 
     Args:
-      batch: sampled episodes, time-major: state [T+1, B, S], actions [T, B, n], ...
+      batch: sampled episodes, time-major: state [T+1, B, S], actions [T, B, m], ...
     """
     states = normalize(norm, batch.state)
     actions = batch.actions.astype(jnp.int32)
     hs, qs, target_hs, target_qs = agent_forward(
         learner, params["agent"], target_params["agent"], states, actions
     )
+    slots = learner.slots
     if learner.has_action_masks:
-        avail = batch.avail.astype(jnp.float32)
+        avail = slots.slot_avail(batch.avail.astype(jnp.float32))
     else:
-        avail = jnp.ones(qs.shape, jnp.float32)
-    chosen = gather_q(qs[:-1], actions)
+        ones = jnp.ones((*qs.shape[:-2], learner.num_agents, qs.shape[-1]), jnp.float32)
+        avail = slots.slot_avail(ones)
+    chosen = slots.utilities(gather_q(qs[:-1], actions))
     next_actions = double_q_next_actions(jax.lax.stop_gradient(qs[1:]), avail[1:])
-    target_chosen = gather_q(target_qs[1:], next_actions)
+    target_chosen = slots.utilities(gather_q(target_qs[1:], next_actions))
 
     metrics = {}
     aux_total = 0.0
@@ -158,7 +164,7 @@ def world_model_terms(
     agent, agent_params = learner.agent, params["agent"]
 
     def q_fn(h):
-        return agent.apply(agent_params, h, method=AgentRNN.q_values)
+        return learner.slots.slot_q(agent.apply(agent_params, h, method=AgentRNN.q_values))
 
     h_post = target_hs if learner.posterior_input == "target" else jax.lax.stop_gradient(hs)
     return world_model_forward(

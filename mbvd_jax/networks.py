@@ -14,6 +14,9 @@ import jax.numpy as jnp
 class AgentRNN(nn.Module):
     """Per-agent recurrent Q network: Dense(H) -> ReLU -> GRUCell(H) -> Dense(A).
 
+    `num_actions` is the head's width: K per joint times the joints per agent
+    (one Q per action of each of the agent's slots, mbvd_jax/slots.py).
+
     Parameters are shared by all agents: agents are only a leading batch axis of
     `h` and `x`. Submodules are named in `setup` so that `q_values` reuses the
     exact head of `__call__` (the imagination rollout reads Q from decoded
@@ -43,15 +46,18 @@ def agent_inputs(obs: jax.Array, last_actions: jax.Array, num_actions: int) -> j
 
     Args:
       obs: `[..., n, O]` float.
-      last_actions: `[..., n]` int; -1 means "no action yet" (t = 0) and maps to
-        an all-zero one-hot, because `jax.nn.one_hot` zeroes out-of-range ids.
-      num_actions: A.
+      last_actions: `[..., m]` int, one per action slot (`m = n * J`, agent-major;
+        `m = n` with one joint per agent, mbvd_jax/slots.py); -1 means "no action
+        yet" (t = 0) and maps to an all-zero one-hot, because `jax.nn.one_hot`
+        zeroes out-of-range ids.
+      num_actions: A, actions per slot.
 
     Returns:
-      `[..., n, O + A + n]`, dtype of `obs`.
+      `[..., n, O + J * A + n]`, dtype of `obs`.
     """
     n = obs.shape[-2]
     act = jax.nn.one_hot(last_actions.astype(jnp.int32), num_actions, dtype=obs.dtype)
+    act = act.reshape(*obs.shape[:-1], -1)  # an agent's slots side by side
     ids = jnp.broadcast_to(jnp.eye(n, dtype=obs.dtype), (*obs.shape[:-1], n))
     return jnp.concatenate([obs, act, ids], axis=-1)
 

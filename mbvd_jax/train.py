@@ -20,6 +20,7 @@ import yaml
 
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, UsageError, assemble_config, run_main
+from mbvd_jax.slots import ActionSlots
 
 
 def build_parser() -> OneLineParser:
@@ -72,11 +73,11 @@ def make_env(cfg: C.Config):
         env = envs.make(cfg.env.name, **cfg.env.overrides())
     except ValueError as err:
         raise UsageError(str(err).splitlines()[0]) from None
-    if tuple(env.action_shape) != (env.num_agents,):
+    joints = ActionSlots.from_env(env).joints
+    if cfg.mbvd.fa_head and joints > 1:
         raise UsageError(
-            f"{cfg.env.name}: agents drive several joints each; the trainer "
-            "needs one joint per agent (halfcheetah_6x1, hopper_3x1, walker2d_6x1, "
-            "humanoid_17x1, ant_8x1)"
+            f"{cfg.env.name}: mbvd.fa_head predicts one mask per agent; it needs one "
+            f"joint per agent (agents here drive up to {joints})"
         )
     return env
 

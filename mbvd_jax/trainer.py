@@ -23,6 +23,7 @@ from mbvd_jax.learner import Learner, target_sync, update_step, valid_states
 from mbvd_jax.networks import AgentRNN, make_mixer
 from mbvd_jax.normalize import norm_init, norm_update
 from mbvd_jax.replay import buffer_add, buffer_init
+from mbvd_jax.slots import ActionSlots
 from mbvd_jax.state import TrainState, epsilon_at, hyper_from_config
 
 STATE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
@@ -54,11 +55,11 @@ def point_config(cfg: Config, point: dict[str, Any]) -> Config:
 
 def build_learner(cfg: Config, env) -> Learner:
     algo = get_algo(cfg.algo)
-    shape = tuple(getattr(env, "action_shape", (env.num_agents,)))
-    if shape != (env.num_agents,):
+    slots = ActionSlots.from_env(env)
+    if cfg.mbvd.fa_head and slots.joints > 1:
         raise ValueError(
-            f"{cfg.env.name}: agents drive {shape[1]} joints each; the trainer "
-            "needs one joint per agent (e.g. halfcheetah_6x1, ant_8x1)"
+            f"{cfg.env.name}: mbvd.fa_head predicts one mask per agent; it needs one "
+            f"joint per agent (agents here drive up to {slots.joints})"
         )
     world_model = None
     if algo.aggregate is not None:
@@ -73,13 +74,15 @@ def build_learner(cfg: Config, env) -> Learner:
             mlp_dim=cfg.mbvd.mlp_dim,
             use_fa_head=cfg.mbvd.fa_head,
             aggregate_states=algo.aggregate == "real_states",
+            num_action_slots=slots.num_slots,
         )
     mixer_kw = {}
     if algo.mixer == "qmix":
         mixer_kw = {"embed_dim": cfg.model.mixer_embed_dim, "hypernet_dim": cfg.model.hypernet_dim}
     return Learner(
         algo=algo,
-        agent=AgentRNN(num_actions=env.num_actions, hidden_dim=cfg.model.hidden_dim),
+        # One Q head per joint of an agent (mbvd_jax/slots.py).
+        agent=AgentRNN(num_actions=slots.joints * env.num_actions, hidden_dim=cfg.model.hidden_dim),
         mixer=make_mixer(algo.mixer, **mixer_kw),
         world_model=world_model,
         num_agents=env.num_agents,
@@ -93,6 +96,7 @@ def build_learner(cfg: Config, env) -> Learner:
         prior_action_loss=cfg.mbvd.prior_action_loss,
         prior_input=cfg.mbvd.prior_input,
         td_through_prior=cfg.mbvd.td_through_prior,
+        slots=slots,
     )
 
 
@@ -120,8 +124,8 @@ class Trainer:
 def init_params(learner: Learner, env, key):
     """Fresh parameters ``{"agent", "mixer"[, "world_model"]}`` of one run."""
     k_agent, k_mixer, k_wm = jax.random.split(key, 3)
-    n, A = env.num_agents, env.num_actions
-    in_dim = env.obs_size + A + n
+    n = env.num_agents
+    in_dim = env.obs_size + learner.slots.joints * env.num_actions + n
     h = jnp.zeros((1, n, learner.agent.hidden_dim))
     params = {"agent": learner.agent.init(k_agent, h, jnp.zeros((1, n, in_dim)))}
     mixer_state = env.state_size * (2 if learner.algo.aggregate is not None else 1)

@@ -32,9 +32,9 @@ import numpy as np
 from flax import struct
 
 from mbvd_jax.cli import UsageError
-from mbvd_jax.collect import epsilon_greedy
-from mbvd_jax.networks import agent_inputs
+from mbvd_jax.collect import policy_step
 from mbvd_jax.normalize import normalize
+from mbvd_jax.slots import ActionSlots
 
 # Frames per second of a video when the env does not say its control step.
 DEFAULT_FPS = 20.0
@@ -81,9 +81,12 @@ def greedy_episode(env, agent, agent_params, norm, key) -> PhysicsTrace:
     def body(carry, k_act):
         state, h, last_a, done = carry
         obs = normalize(norm, state.global_state)[..., obs_index] * obs_mask
-        h, q = agent.apply(agent_params, h, agent_inputs(obs[None], last_a[None], env.num_actions))
-        actions = epsilon_greedy(k_act, q[0], state.avail_actions, 0.0)
-        nxt = env.step(state, actions)
+        avail = state.avail_actions[None]
+        h, actions, env_actions = policy_step(
+            env, agent, agent_params, h, obs[None], last_a[None], avail, 0.0, k_act
+        )
+        actions = actions[0]
+        nxt = env.step(state, env_actions[0])
         state = jax.tree.map(lambda old, new: jnp.where(done, old, new), state, nxt)
         reward = jnp.where(done, 0.0, nxt.reward)
         live = ~done
@@ -93,7 +96,7 @@ def greedy_episode(env, agent, agent_params, norm, key) -> PhysicsTrace:
     carry = (
         first,
         jnp.zeros((1, n, agent.hidden_dim)),
-        jnp.full((n,), -1, jnp.int32),
+        jnp.full((ActionSlots.from_env(env).num_slots,), -1, jnp.int32),
         jnp.bool_(False),
     )
     _, (qpos, qvel, reward, live) = jax.lax.scan(body, carry, jax.random.split(k_steps, T))

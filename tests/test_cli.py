@@ -22,7 +22,7 @@ def run(argv, capsys):
     "argv, needle",
     [
         (["--env", "cheetah"], "unknown scenario"),
-        (["--env", "ant_4x2"], "one joint per agent"),
+        (["--env", "ant_4x2", "--set", "mbvd.fa_head=true"], "fa_head predicts one mask"),
         (["--algo", "dqn"], "unknown algorithm 'dqn'"),
         (["--set", "train.nope=1"], "unknown key train.nope"),
         (["--set", "train.lr=0"], "train.lr: must be > 0"),
