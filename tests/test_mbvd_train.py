@@ -43,6 +43,22 @@ def test_aggregating_algorithms_train_with_finite_losses(algo):
         assert {"imagine_err_1", "imagine_err_2", "imagine_err_3"} <= set(m)
 
 
+def test_mbvd_with_several_joints_per_agent():
+    """One action decoder and one action code per slot (joint), not per agent."""
+    env = CoordinationGame(num_actions=3, episode_limit=4, joints=2, pad_last=True)
+    trainer = make_train(cfg_for("mbvd"), env)
+    ts = trainer.init()
+    wm = ts.params["world_model"]["params"]
+    decoders = wm["prior_decoder"]["action_decoders"]
+    assert decoders["out"]["kernel"].shape[1] == 4  # [R, m, M, A]: m = 2 agents x 2 joints
+    assert decoders["out"]["kernel"].shape[-1] == 3
+    for _ in range(2):
+        ts, m = trainer.chunk(ts)
+    m = jax.device_get(m)
+    for key in ("loss_td", "loss_rc_prior", "rc_prior_action", "imagine_err_3"):
+        assert np.isfinite(m[key][:, -1]).all(), key
+
+
 def test_loss_weights_scale_their_terms():
     """Total = L_TD + sum of weight x term; w_kl_std scales KL(prior || N(0, I)) alone."""
     trainer = make_train(cfg_for("mbvd"), CoordinationGame(episode_limit=4))

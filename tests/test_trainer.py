@@ -105,3 +105,23 @@ def test_terminated_episodes_end_collection_early():
     assert stored.filled[0, 0].tolist() == [True, True, False, False, False, False]
     assert stored.terminated[0, 0].tolist() == [False, True, False, False, False, False]
     assert int(ts.env_steps[0]) == 2 * trainer.iterations_per_chunk
+
+
+def test_agents_with_several_joints_learn_the_joint_optimum():
+    """Each agent drives 2 joints (the second agent 1 real + 1 padding slot): random
+    play hits all 3 real joints with probability 1/27 per step; the optimum is 4."""
+    env = CoordinationGame(num_actions=3, episode_limit=4, joints=2, pad_last=True)
+    trainer = make_train(small_config("qmix"), env)
+    ts = trainer.init()
+    # One Q head per joint: the agent head is J * K wide.
+    assert ts.params["agent"]["params"]["head"]["kernel"].shape[-1] == 2 * 3
+    before = np.asarray(trainer.evaluate(ts, jax.random.key(0))).mean()
+    for _ in range(12):
+        ts, _ = trainer.chunk(ts)
+    after = np.asarray(trainer.evaluate(ts, jax.random.key(1))).mean(axis=1)
+    assert before < 2.0
+    np.testing.assert_allclose(after, 4.0)
+    # Stored episodes hold one action per slot; the padding slot only ever takes 0.
+    actions = np.asarray(ts.buffer.data.actions)
+    assert actions.shape[-1] == 4
+    assert np.all(actions[..., 3] == 0) and np.any(actions[..., 2] != 0)

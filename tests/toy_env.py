@@ -4,6 +4,11 @@ Two agents see a target symbol (one-hot) and are paid 1 only when both pick
 it: the joint optimum is the only rewarded joint action, so independent random
 play earns 1/K^2 per step. The target is redrawn every step, so the policy
 must read its observation; episodes last ``episode_limit`` steps.
+
+With ``joints > 1`` each agent drives that many joints (``action_shape`` (2, J),
+as the envs' multi-joint partitions) and all real joints must pick the target;
+``pad_last`` gives the second agent one joint fewer (a padding slot, -1 in
+``agent_actuators``, whose action is ignored).
 """
 
 from __future__ import annotations
@@ -30,8 +35,19 @@ class ToyState:
 class CoordinationGame:
     has_action_masks = False
 
-    def __init__(self, num_actions: int = 4, episode_limit: int = 4, terminate_at: int = 0):
+    def __init__(
+        self,
+        num_actions: int = 4,
+        episode_limit: int = 4,
+        terminate_at: int = 0,
+        joints: int = 1,
+        pad_last: bool = False,
+    ):
         self.num_agents = 2
+        self.action_shape = (2,) if joints == 1 else (2, joints)
+        self.agent_actuators = np.arange(2 * joints, dtype=np.int32).reshape(2, joints)
+        if pad_last:
+            self.agent_actuators[1, -1] = -1
         self.num_actions = num_actions
         self.episode_limit = episode_limit
         self.state_size = num_actions
@@ -64,7 +80,8 @@ class CoordinationGame:
 
     def step(self, state, actions):
         target = jnp.argmax(state.global_state)
-        reward = jnp.all(actions == target).astype(jnp.float32)
+        hit = actions.reshape(self.agent_actuators.shape) == target
+        reward = jnp.all(hit | (self.agent_actuators < 0)).astype(jnp.float32)
         step = state.step + 1
         terminated = (self.terminate_at > 0) & (step >= self.terminate_at)
         truncated = (step >= self.episode_limit) & ~terminated
