@@ -8,6 +8,8 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+# MuJoCo Warp cannot travel (its wheel is over the carry limit); use it if the machine has it.
+python3 -c "import warp, mujoco_warp; print('warp', warp.__version__)" 2>&1 | tail -1
 case "${1:-env}" in
   env)
     python3 benchmarks/env_throughput.py --profiles fast p1_4 --extra-profile p1_4:1:4 \
