@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import time
 
 import jax
@@ -100,7 +101,9 @@ def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_d
         "update_s": update_s,
         "iteration_s": run_s / (chunks * iters),
         "replay_bytes_per_step": bytes_per_step(one_buffer, T),
-        "state_actions_reward_flags_bytes": env.state_size * 4 + env.num_agents + 4 + 2,
+        "state_actions_reward_flags_bytes": (
+            env.state_size * 4 + math.prod(env.action_shape) + 4 + 2
+        ),
         "mem_per_seed_gb": None if mem0 is None else (mem1 - mem0) / seeds / 1e9,
         "peak_gb": None,
         "param_abs_sum_per_seed": [float(v) for v in fingerprint],
