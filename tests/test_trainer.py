@@ -30,18 +30,23 @@ def run_chunks(trainer, chunks):
     return ts, jax.device_get(metrics)
 
 
-@pytest.mark.parametrize("algo", ["qmix", "vdn"])
-def test_learns_the_joint_optimum(algo):
-    """Random play earns 4/16 = 0.25 per episode; the optimum is 4 (both pick the target)."""
-    env = CoordinationGame(num_actions=4, episode_limit=4)
+def train_to_optimum(env, algo, chunks):
+    """Train; greedy returns start below 2 and end at the optimum 4 in every seed."""
     trainer = make_train(small_config(algo), env)
     ts = trainer.init()
     before = np.asarray(trainer.evaluate(ts, jax.random.key(0))).mean()
-    for _ in range(8):
+    for _ in range(chunks):
         ts, _ = trainer.chunk(ts)
     after = np.asarray(trainer.evaluate(ts, jax.random.key(1))).mean(axis=1)
     assert before < 2.0
     np.testing.assert_allclose(after, 4.0)
+    return ts
+
+
+@pytest.mark.parametrize("algo", ["qmix", "vdn"])
+def test_learns_the_joint_optimum(algo):
+    """Random play earns 4/16 = 0.25 per episode; the optimum is 4 (both pick the target)."""
+    train_to_optimum(CoordinationGame(num_actions=4, episode_limit=4), algo, 8)
 
 
 def test_seeds_start_apart_and_same_seed_repeats():
@@ -111,16 +116,9 @@ def test_agents_with_several_joints_learn_the_joint_optimum():
     """Each agent drives 2 joints (the second agent 1 real + 1 padding slot): random
     play hits all 3 real joints with probability 1/27 per step; the optimum is 4."""
     env = CoordinationGame(num_actions=3, episode_limit=4, joints=2, pad_last=True)
-    trainer = make_train(small_config("qmix"), env)
-    ts = trainer.init()
+    ts = train_to_optimum(env, "qmix", 12)
     # One Q head per joint: the agent head is J * K wide.
     assert ts.params["agent"]["params"]["head"]["kernel"].shape[-1] == 2 * 3
-    before = np.asarray(trainer.evaluate(ts, jax.random.key(0))).mean()
-    for _ in range(12):
-        ts, _ = trainer.chunk(ts)
-    after = np.asarray(trainer.evaluate(ts, jax.random.key(1))).mean(axis=1)
-    assert before < 2.0
-    np.testing.assert_allclose(after, 4.0)
     # Stored episodes hold one action per slot; the padding slot only ever takes 0.
     actions = np.asarray(ts.buffer.data.actions)
     assert actions.shape[-1] == 4
