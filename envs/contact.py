@@ -8,8 +8,9 @@ capsule within 30 degrees of the plane normal. With a pyramidal friction cone
 the tangent frame orients the pyramid, so a foot at its friction limit gets a
 different force: on the ant (diagonal legs, feet often steep) one env step
 from the same state differed from C by up to 1.0 in the state before this
-fix and by about 1e-3 after (docs/envs.md). Planar robots are unaffected in
-effect: their capsules lie in one plane, and the two frames differ by a
+fix, and within 1.5e-3 on 48 sampled states after, barring a contact that
+switches on within the step on one side only (docs/envs.md). Planar robots
+are unaffected in effect: their capsules lie in one plane, and the two frames differ by a
 quarter turn, a symmetry of the four-sided pyramid.
 
 MJX picks collision functions from a table while tracing, so `c_capsule_frames`
@@ -20,6 +21,7 @@ traced with.
 """
 
 import contextlib
+import warnings
 from collections.abc import Iterator
 
 import jax
@@ -36,6 +38,12 @@ try:  # MJX internals: if they move, the env keeps MJX's own frames.
         _TABLE = None
 except ImportError:  # pragma: no cover - depends on the installed MJX
     _TABLE = None
+if _TABLE is None:  # pragma: no cover - depends on the installed MJX
+    warnings.warn(
+        "envs: this mujoco-mjx has no plane/capsule entry in its collision table; "
+        "contacts keep MJX's tangent frames (ant parity in contact is then off, docs/envs.md)",
+        stacklevel=2,
+    )
 
 # Below this length the projected axis has no direction; C's fallback applies.
 _DEGENERATE = 1e-6
