@@ -193,7 +193,7 @@ def test_ant_in_contact_one_step_parity(compiled):
     errors = np.array(errors)
     assert in_contact >= 6, in_contact  # the floor is really touched
     # 15 of 16 within 1e-3 here; with MJX's frames 12. One state differs by 0.13
-    # while each of its substeps, re-synced to C, stays within 4e-4: most likely
+    # while each of its substeps, re-synced to C, stays within 4.1e-4: most likely
     # a contact at its switching distance mid-step (docs/envs.md), so one is allowed.
     assert (errors < 1e-3).sum() >= 14, errors
     assert (errors > 1e-2).sum() <= 1, errors
