@@ -20,7 +20,7 @@ def test_one_joint_per_agent_is_the_identity():
     slots = ActionSlots.from_env(types.SimpleNamespace(num_agents=3))
     q = jnp.arange(12.0).reshape(3, 4)
     assert slots.num_slots == 3 and slots.joints == 1
-    assert slots.slot_q(q) is not None and np.array_equal(slots.slot_q(q), q)
+    np.testing.assert_array_equal(slots.slot_q(q), q)
     assert slots.slot_avail(q) is q
     np.testing.assert_array_equal(slots.utilities(q[:, 0]), q[:, 0])
 
