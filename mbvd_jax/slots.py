@@ -81,9 +81,8 @@ class ActionSlots:
             return avail
         a = avail.shape[-1]
         per_slot = jnp.repeat(avail[..., :, None, :], self.joints, axis=-2)
-        pad = (np.arange(a) == 0)[None, None, :] & ~self.valid[..., None]
-        keep = np.broadcast_to(self.valid[..., None], pad.shape)
-        per_slot = jnp.where(keep, per_slot, jnp.asarray(pad, per_slot.dtype))
+        only_first = jnp.asarray(np.arange(a) == 0, avail.dtype)
+        per_slot = jnp.where(self.valid[..., None], per_slot, only_first)
         return per_slot.reshape(*avail.shape[:-2], self.num_slots, a)
 
     def utilities(self, slot_values: jnp.ndarray) -> jnp.ndarray:

@@ -20,7 +20,6 @@ import yaml
 
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, UsageError, assemble_config, run_main
-from mbvd_jax.slots import ActionSlots
 
 
 def build_parser() -> OneLineParser:
@@ -68,17 +67,13 @@ def build_parser() -> OneLineParser:
 
 def make_env(cfg: C.Config):
     import envs
+    from mbvd_jax.trainer import check_supported
 
     try:
         env = envs.make(cfg.env.name, **cfg.env.overrides())
+        check_supported(cfg, env)
     except ValueError as err:
         raise UsageError(str(err).splitlines()[0]) from None
-    joints = ActionSlots.from_env(env).joints
-    if cfg.mbvd.fa_head and joints > 1:
-        raise UsageError(
-            f"{cfg.env.name}: mbvd.fa_head predicts one mask per agent; it needs one "
-            f"joint per agent (agents here drive up to {joints})"
-        )
     return env
 
 

@@ -53,14 +53,20 @@ def point_config(cfg: Config, point: dict[str, Any]) -> Config:
     return dataclasses.replace(cfg, sweep={})
 
 
-def build_learner(cfg: Config, env) -> Learner:
-    algo = get_algo(cfg.algo)
-    slots = ActionSlots.from_env(env)
-    if cfg.mbvd.fa_head and slots.joints > 1:
+def check_supported(cfg: Config, env) -> None:
+    """ValueError (one line) for a configuration the trainer cannot run on ``env``."""
+    joints = ActionSlots.from_env(env).joints
+    if cfg.mbvd.fa_head and joints > 1:
         raise ValueError(
             f"{cfg.env.name}: mbvd.fa_head predicts one mask per agent; it needs one "
-            f"joint per agent (agents here drive up to {slots.joints})"
+            f"joint per agent (agents here drive up to {joints})"
         )
+
+
+def build_learner(cfg: Config, env) -> Learner:
+    check_supported(cfg, env)
+    algo = get_algo(cfg.algo)
+    slots = ActionSlots.from_env(env)
     world_model = None
     if algo.aggregate is not None:
         from mbvd_jax.imagination import WorldModel
