@@ -2,7 +2,7 @@
 
 Both MuJoCo C and MJX align a plane/capsule contact's first tangent with the
 capsule axis projected onto the plane. C falls back to a fixed tangent only
-when the axis is (numerically) normal to the plane; MJX (3.x, JAX backend)
+when the axis is (numerically) normal to the plane; MJX (mujoco-mjx 3.17, JAX backend)
 falls back as soon as the projection is shorter than 0.5, i.e. for every
 capsule within 30 degrees of the plane normal. With a pyramidal friction cone
 the tangent frame orients the pyramid, so a foot at its friction limit gets a
