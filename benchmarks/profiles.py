@@ -1,7 +1,8 @@
-"""`--extra-profile NAME:ITER:LS[:FRAMES]`: benchmark-only profiles beside `envs.PROFILES`.
+"""`--extra-profile NAME:ITER:LS[:FRAMES[:LOOP]]`: benchmark-only profiles beside `envs.PROFILES`.
 
 ITER / LS: solver and line-search iterations ("-" keeps the model's value);
-FRAMES: plane/capsule contact frames, "c" (default) or "mjx".
+FRAMES: plane/capsule contact frames, "c" (default) or "mjx";
+LOOP: the solver's loop, "while" (default) or "scan" (envs/solver_loop.py).
 """
 
 import argparse
@@ -14,14 +15,14 @@ def add_extra_profile_arg(parser: argparse.ArgumentParser) -> None:
         "--extra-profile",
         action="append",
         default=[],
-        metavar="NAME:ITER:LS[:FRAMES]",
+        metavar="NAME:ITER:LS[:FRAMES[:LOOP]]",
         help="also register a profile: solver iterations, line-search iterations "
-        "('-': the model's), contact frames (c or mjx)",
+        "('-': the model's), contact frames (c or mjx), solver loop (while or scan)",
     )
 
 
 def register_extra_profiles(specs: list[str]) -> list[str]:
-    """Add each ``NAME:ITER:LS[:FRAMES]`` to ``envs.PROFILES``; returns the names."""
+    """Add each ``NAME:ITER:LS[:FRAMES[:LOOP]]`` to ``envs.PROFILES``; returns the names."""
 
     def count(text: str) -> int | None:
         return None if text == "-" else int(text)
@@ -29,19 +30,22 @@ def register_extra_profiles(specs: list[str]) -> list[str]:
     names = []
     for spec in specs:
         try:
-            name, iters, ls, *frames = spec.split(":")
-            if len(frames) > 1:
+            name, iters, ls, *rest = spec.split(":")
+            if len(rest) > 2:
                 raise ValueError(spec)
+            frames, loop = (rest + ["c", "while"][len(rest) :])[:2]
             profile = envs.PhysicsProfile(
                 name,
                 iterations=count(iters),
                 ls_iterations=count(ls),
-                capsule_frames=frames[0] if frames else "c",
+                capsule_frames=frames or "c",
+                solver_loop=loop or "while",
             )
         except ValueError:
             raise SystemExit(
-                f"--extra-profile {spec!r}: expected NAME:ITER:LS[:FRAMES] with FRAMES "
-                "c or mjx, e.g. p1_4:1:4 or mjx_frames:-:-:mjx"
+                f"--extra-profile {spec!r}: expected NAME:ITER:LS[:FRAMES[:LOOP]] with FRAMES "
+                "c or mjx and LOOP while or scan, e.g. p1_4:1:4, mjx_frames:-:-:mjx or "
+                "p3_4s:3:4:c:scan"
             ) from None
         envs.PROFILES[name] = profile
         names.append(name)

@@ -23,6 +23,7 @@ import time
 
 import jax
 import numpy as np
+from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
 from mbvd_jax import config as C
@@ -124,13 +125,17 @@ def main():
     p.add_argument("--chunks", type=int, default=2)
     p.add_argument("--iters", type=int, default=2, help="iterations per chunk")
     p.add_argument("--buffer-size", type=int, default=5000)
-    p.add_argument("--physics", default=None)
+    p.add_argument(
+        "--physics", nargs="+", default=[None], help="profiles (default: the robot's own)"
+    )
     p.add_argument("--state-dtype", default="float32")
     p.add_argument(
         "--devices", nargs="+", type=int, default=[1], help="device counts to shard the seeds over"
     )
     p.add_argument("--json")
+    add_extra_profile_arg(p)
     args = p.parse_args()
+    register_extra_profiles(args.extra_profile)
     dev = jax.devices()[0]
     header = {"device": dev.device_kind, "jax": jax.__version__, "date": time.strftime("%F")}
     print(json.dumps(header), flush=True)
@@ -138,7 +143,9 @@ def main():
     for env_name in args.envs:
         for seeds in args.seeds:
             for algo in args.algos:
-                for E, devices in itertools.product(args.envs_per_seed, args.devices):
+                for E, devices, physics in itertools.product(
+                    args.envs_per_seed, args.devices, args.physics
+                ):
                     row = bench(
                         env_name,
                         algo,
@@ -147,7 +154,7 @@ def main():
                         args.chunks,
                         args.iters,
                         args.buffer_size,
-                        args.physics,
+                        physics,
                         args.state_dtype,
                         devices,
                     )
@@ -157,12 +164,14 @@ def main():
                         with open(args.json, "w") as f:
                             json.dump({"header": header, "rows": rows}, f, indent=1)
     print(
-        "\n| env | algo | seeds | E | dev | agg steps/s | update s | iter s | compile s | B/step |"
+        "\n| env | physics | algo | seeds | E | dev | agg steps/s | update s | iter s | compile s "
+        "| B/step |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['env']} | {r['algo']} | {r['seeds']} | {r['envs_per_seed']} | {r['devices']} | "
+            f"| {r['env']} | {r['physics']} | {r['algo']} | {r['seeds']} | "
+            f"{r['envs_per_seed']} | {r['devices']} | "
             f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {r['iteration_s']:.2f} | "
             f"{r['compile_first_chunk_s']:.0f} | {r['replay_bytes_per_step']:.1f} |"
         )

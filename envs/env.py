@@ -4,6 +4,7 @@ Shapes: n agents, J joints per agent (max), K bins per joint, O padded
 observation size, S global state size, nu actuators.
 """
 
+import contextlib
 from pathlib import Path
 
 import jax
@@ -19,6 +20,7 @@ from envs.obs_index import actuator_of, build_obs_index
 from envs.physics import PROFILES, apply_profile, prune_to_foot_contacts
 from envs.robots import ROBOTS
 from envs.scenarios import Overrides, Scenario
+from envs.solver_loop import bounded_solver_loop
 from envs.tasks import TASKS
 
 ASSETS = Path(__file__).parent / "assets"
@@ -162,7 +164,7 @@ class MultiAgentMujocoEnv:
         data = self._data0.replace(
             qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32)
         )
-        with self._c_frames():
+        with self._physics_tracing():
             data = mjx.forward(self.mjx_model, data)
         return self._initial_state(key, self._forward(data))
 
@@ -193,10 +195,18 @@ class MultiAgentMujocoEnv:
             final_global_state=global_state,
         )
 
-    def _c_frames(self):
-        # Only the JAX backend has the frame difference (envs/contact.py).
-        use_c = self.physics.capsule_frames == "c" and self.physics.impl == "jax"
-        return c_capsule_frames(use_c)
+    @contextlib.contextmanager
+    def _physics_tracing(self):
+        # MJX internals swapped in while this env's physics is traced; both are
+        # JAX-backend only (envs/contact.py, envs/solver_loop.py).
+        jax_impl = self.physics.impl == "jax"
+        use_c = self.physics.capsule_frames == "c" and jax_impl
+        scan = self.physics.solver_loop == "scan" and jax_impl
+        with (
+            c_capsule_frames(use_c),
+            bounded_solver_loop(int(self.mj_model.opt.iterations) if scan else None),
+        ):
+            yield
 
     def _forward(self, data: mjx.Data) -> mjx.Data:
         # cfrc_ext is only computed by rne_postconstraint (as in Gymnasium's
@@ -213,7 +223,7 @@ class MultiAgentMujocoEnv:
         """One env step under raw controls float32 [nu] (actuator order)."""
         prev = state.data
         data = prev.replace(ctrl=jnp.asarray(ctrl, jnp.float32))
-        with self._c_frames():
+        with self._physics_tracing():
             data = jax.lax.fori_loop(
                 0, self.robot.frame_skip, lambda _, d: mjx.step(self.mjx_model, d), data
             )

@@ -26,6 +26,10 @@ class PhysicsProfile:
     impl: MJX backend passed to `mjx.put_model` ("jax"; "warp" on GPUs that have it).
     capsule_frames: tangent frames of plane/capsule contacts on the JAX backend:
       "c" (MuJoCo C's, the reference; envs/contact.py) or "mjx" (MJX's own).
+    solver_loop: how the JAX backend's solver iterates: "while" (MJX's loop,
+      which stops at convergence but syncs the GPU with the host every trip)
+      or "scan" (a fixed `iterations` trips, masked after convergence, no
+      syncs; same results, envs/solver_loop.py).
     """
 
     name: str
@@ -34,10 +38,13 @@ class PhysicsProfile:
     tolerance: float | None = None
     impl: str = "jax"
     capsule_frames: str = "c"
+    solver_loop: str = "while"
 
     def __post_init__(self):
         if self.capsule_frames not in ("c", "mjx"):
             raise ValueError(f"capsule_frames {self.capsule_frames!r}: choose 'c' or 'mjx'")
+        if self.solver_loop not in ("while", "scan"):
+            raise ValueError(f"solver_loop {self.solver_loop!r}: choose 'while' or 'scan'")
 
 
 PROFILES: dict[str, PhysicsProfile] = {

@@ -1,0 +1,103 @@
+"""MJX's constraint-solver loop as a fixed-length scan (no per-iteration host sync).
+
+MJX's Newton/CG solver iterates in a `lax.while_loop` that stops at the
+iteration cap or once the cost stops improving. On a GPU, XLA runs a
+while loop whose trip count is unknown by copying its predicate to the host
+after every trip and waiting for it: one device-to-host sync per solver
+iteration, per substep, per env step. At small batch, where a substep is a
+few hundred microseconds of small kernels, those syncs are a large part of the
+step's latency (docs/benchmarks.md).
+
+Under `vmap` (every batched env here) MJX's loop already runs until the
+slowest env of the batch stops and keeps each env's state where its own
+condition said stop, by a select. `bounded_solver_loop` traces the same
+condition and body as a scan of exactly `iterations` trips, applying the same
+select: the result is the same function of the inputs (up to XLA's
+reassociation), and XLA knows the trip count, so no predicate leaves the GPU.
+The price: converged envs keep computing (masked) until the cap, which is
+cheap at small batch and bounded by the profile's iteration cap.
+
+Only MJX's solver module sees the change, and only while the env's physics
+is traced (like envs/contact.py); a jitted function keeps the loop it was
+traced with.
+"""
+
+import contextlib
+import warnings
+from collections.abc import Iterator
+
+import jax
+import jax.numpy as jnp
+
+try:  # MJX internals: if they move, the solver keeps its while loop.
+    from mujoco.mjx._src import solver as _solver
+
+    if getattr(_solver, "jax", None) is not jax or not callable(getattr(_solver, "solve", None)):
+        _solver = None
+except ImportError:  # pragma: no cover - depends on the installed MJX
+    _solver = None
+if _solver is None:  # pragma: no cover - depends on the installed MJX
+    warnings.warn(
+        "envs: this mujoco-mjx's solver module has moved; solver_loop='scan' runs "
+        "MJX's while loop instead",
+        stacklevel=2,
+    )
+
+AVAILABLE = _solver is not None
+"""Whether the installed MJX can take the scan loop (False: its while loop runs)."""
+
+
+def bounded_while_loop(cond_fun, body_fun, init_val, max_trips: int):
+    """`lax.while_loop(cond_fun, body_fun, init_val)` for loops that stop within `max_trips`.
+
+    Each of the `max_trips` trips computes the body and keeps it only where
+    the condition holds, so a loop that would stop earlier is left unchanged
+    from then on. Correct only when the condition is false after `max_trips`
+    trips (MJX's solver: its iteration cap).
+    """
+
+    def trip(val, _):
+        go = cond_fun(val)
+        new = body_fun(val)
+        return jax.tree.map(lambda n, o: jnp.where(go, n, o), new, val), None
+
+    return jax.lax.scan(trip, init_val, None, length=max_trips)[0]
+
+
+class _Delegate:
+    """Attribute access falls through to `target` unless overridden here."""
+
+    def __init__(self, target, **overrides):
+        self._target = target
+        self.__dict__.update(overrides)
+
+    def __getattr__(self, name):
+        return getattr(self._target, name)
+
+
+def _jax_with_bounded_while(max_trips: int) -> _Delegate:
+    """A stand-in for the `jax` module whose `lax.while_loop` is bounded."""
+
+    def while_loop(cond_fun, body_fun, init_val):
+        return bounded_while_loop(cond_fun, body_fun, init_val, max_trips)
+
+    return _Delegate(jax, lax=_Delegate(jax.lax, while_loop=while_loop))
+
+
+@contextlib.contextmanager
+def bounded_solver_loop(max_trips: int | None) -> Iterator[None]:
+    """Within the block, MJX's solver loop traces as a scan of `max_trips` trips.
+
+    max_trips: the model's `opt.iterations` (the solver's own cap); None
+    leaves MJX's while loop in place.
+    """
+    if max_trips is None or _solver is None:
+        yield
+        return
+    if max_trips < 1:
+        raise ValueError(f"max_trips must be >= 1, got {max_trips}")
+    _solver.jax = _jax_with_bounded_while(max_trips)
+    try:
+        yield
+    finally:
+        _solver.jax = jax

@@ -1,0 +1,106 @@
+"""MJX's solver loop as a fixed-length scan (envs/solver_loop.py): same results, no while."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import envs
+from envs import solver_loop
+
+pytestmark = pytest.mark.skipif(not solver_loop.AVAILABLE, reason="MJX internals moved")
+
+# A capsule lying in the floor and one across it, pressed into it: several contacts,
+# so Newton needs more than one iteration, and envs converge after different counts.
+XML = """
+<mujoco>
+  <option iterations="6" ls_iterations="6"/>
+  <worldbody>
+    <geom name="floor" type="plane" size="5 5 0.1"/>
+    <body pos="0 0 0.04" euler="0 90 0"><freejoint/><geom type="capsule" size="0.05 0.2"/></body>
+    <body pos="0.05 0 0.12" euler="90 0 0"><freejoint/><geom type="capsule" size="0.05 0.2"/></body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_bounded_while_loop_by_hand():
+    def cond(x):
+        return x < 5
+
+    def body(x):
+        return x + 2
+
+    # 0 -> 2 -> 4 -> 6 stops after 3 trips; the remaining 7 leave it at 6.
+    assert int(solver_loop.bounded_while_loop(cond, body, jnp.int32(0), 10)) == 6
+    # Batched: each element stops at its own trip, as vmap of lax.while_loop does.
+    starts = jnp.array([0, 3, 4, 7], jnp.int32)
+    expected = [6, 5, 6, 7]
+    bounded = jax.vmap(lambda x: solver_loop.bounded_while_loop(cond, body, x, 10))(starts)
+    reference = jax.vmap(lambda x: jax.lax.while_loop(cond, body, x))(starts)
+    assert bounded.tolist() == expected == reference.tolist()
+
+
+def _batched_step(mx, dx, loop):
+    def step(d):
+        return mjx.step(mx, d)
+
+    with solver_loop.bounded_solver_loop(6 if loop == "scan" else None):
+        # The swap acts while tracing, so each variant gets a fresh trace.
+        jaxpr = str(jax.make_jaxpr(jax.vmap(step))(dx))
+        out = jax.jit(jax.vmap(step))(dx)
+    return out, jaxpr
+
+
+def test_scan_loop_matches_mjx_while_loop_in_contact():
+    m = mujoco.MjModel.from_xml_string(XML)
+    mx = mjx.put_model(m)
+    d0 = mjx.make_data(m)
+    # Four envs: the same bodies with different downward speeds (different contact forces).
+    vz = jnp.array([0.0, -0.5, -1.0, -2.0])
+    qvel = jnp.zeros((4, m.nv)).at[:, 2].set(vz).at[:, 8].set(vz)
+    dx = jax.vmap(lambda v: d0.replace(qvel=v))(qvel)
+    dx = jax.vmap(lambda d: mjx.forward(mx, d))(dx)
+    assert int(np.min(np.sum(np.asarray(dx._impl.contact.dist) < 0, axis=1))) >= 3
+    ref, ref_jaxpr = _batched_step(mx, dx, "while")
+    out, jaxpr = _batched_step(mx, dx, "scan")
+    assert "while[" in ref_jaxpr and "while[" not in jaxpr
+    for name in ("qpos", "qvel", "qacc"):
+        np.testing.assert_allclose(getattr(out, name), getattr(ref, name), rtol=0, atol=1e-6)
+    assert float(jnp.abs(ref.qacc).max()) > 1.0  # the contacts do act
+    assert solver_loop._solver.jax is jax  # MJX's module is left as it was
+
+
+def test_solver_module_restored_after_an_error():
+    with pytest.raises(RuntimeError), solver_loop.bounded_solver_loop(4):
+        assert solver_loop._solver.jax is not jax
+        raise RuntimeError
+    assert solver_loop._solver.jax is jax
+    with pytest.raises(ValueError, match="max_trips"), solver_loop.bounded_solver_loop(0):
+        pass
+
+
+def test_env_profile_selects_the_loop():
+    # Wiring only (no compile): the profile's loop is what the env's step traces.
+    # The two loops' results are compared above, on MJX itself.
+    envs.PROFILES["_fast_scan"] = envs.PhysicsProfile(
+        "_fast_scan", iterations=4, ls_iterations=8, solver_loop="scan"
+    )
+    try:
+        jaxprs = {}
+        for physics in ("fast", "_fast_scan"):
+            env = envs.make("halfcheetah_6x1", physics=physics)
+            s = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 2))
+            a = jnp.zeros((2, env.num_agents), jnp.int32)
+            jaxprs[physics] = str(jax.make_jaxpr(jax.vmap(env.step))(s, a))
+    finally:
+        del envs.PROFILES["_fast_scan"]
+    assert "while[" in jaxprs["fast"] and "while[" not in jaxprs["_fast_scan"]
+    assert solver_loop._solver.jax is jax
+
+
+def test_profile_rejects_unknown_loop():
+    with pytest.raises(ValueError, match="solver_loop 'for'"):
+        envs.PhysicsProfile("bad", solver_loop="for")
