@@ -1,9 +1,11 @@
 """Collect whole episodes with an epsilon-greedy GRU policy.
 
 One call runs ``E`` envs from reset until every one of them has terminated or
-reached the episode limit (a ``lax.while_loop``, so a batch of early
-terminations ends early) and returns them as :class:`Episode` records ready for
-replay.
+reached the episode limit and returns them as :class:`Episode` records ready
+for replay. The loop checks for the end every ``check_every`` steps, not every
+step: on a GPU each check of a `lax.while_loop` condition is a device-to-host
+sync, while steps taken after every env has ended are masked and cost only
+their compute (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -88,6 +90,14 @@ def epsilon_greedy(key, q: jnp.ndarray, avail: jnp.ndarray, epsilon) -> jnp.ndar
     return jnp.where(explore, uniform, greedy).astype(jnp.int32)
 
 
+def check_interval(episode_limit: int, at_most: int = 50) -> int:
+    """The largest divisor of ``episode_limit`` that is at most ``at_most``.
+
+    A divisor, so that a whole number of fixed-length chunks ends exactly at the limit.
+    """
+    return max(c for c in range(1, min(at_most, episode_limit) + 1) if episode_limit % c == 0)
+
+
 def policy_step(env, agent, agent_params, h, obs, last_actions, avail, epsilon, key):
     """One step of the epsilon-greedy policy for every agent.
 
@@ -113,6 +123,7 @@ def collect(
     key,
     num_envs: int,
     state_dtype=jnp.float32,
+    check_every: int | None = None,
 ) -> tuple[Episode, EpisodeStats]:
     """Run ``num_envs`` episodes to their end.
 
@@ -121,10 +132,15 @@ def collect(
       agent: the ``AgentRNN`` module; ``agent_params`` its parameters.
       norm: state statistics used for the agent's inputs (None: raw).
       epsilon: exploration rate (0 for greedy evaluation); may be traced.
+      check_every: steps between checks for the end of every episode; must
+        divide the episode limit (default: ``check_interval(T)``, 50 for T = 1000).
     Returns:
       ``Episode`` records with leading axis [E] and their returns and lengths.
     """
     T, n, H = env.episode_limit, env.num_agents, agent.hidden_dim
+    check_every = check_interval(T) if check_every is None else check_every
+    if check_every < 1 or T % check_every:
+        raise ValueError(f"check_every must divide the episode limit {T}, got {check_every}")
     key, k_reset = jax.random.split(key)
     env_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
     ep = empty_episode(env, state_dtype, (num_envs,))
@@ -136,7 +152,7 @@ def collect(
         t, _, _, _, done, *_ = c
         return (t < T) & ~jnp.all(done)
 
-    def body(c):
+    def step(c):
         t, env_state, h, last_a, done, key, ep, ret, length = c
         key, k_act = jax.random.split(key)
         obs = env.obs_from_state(normalize(norm, env_state.global_state))
@@ -163,6 +179,10 @@ def collect(
         length = length + live.astype(jnp.int32)
         done = done | nxt.terminated | nxt.truncated
         return t + 1, nxt, h, actions, done, key, ep, ret, length
+
+    def body(c):
+        # A fixed-length chunk: XLA runs it without reading anything back.
+        return jax.lax.fori_loop(0, check_every, lambda _, c: step(c), c)
 
     carry = (
         jnp.int32(0),

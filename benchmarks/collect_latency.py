@@ -1,0 +1,93 @@
+"""Milliseconds per env step of whole-episode collection (policy + env + records).
+
+    python benchmarks/collect_latency.py --physics fast --batches 8 128 --check-every 1 50
+
+Against `env_throughput.py` (env alone) this is the policy's and the episode
+records' share of a collection step; `--check-every` compares the end check
+every step (a device-to-host sync per step on a GPU) with the chunked default.
+Untrained agent, epsilon 0.5; the batch is the number of envs collected at once
+(seeds x envs per seed in training).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+from profiles import add_extra_profile_arg, register_extra_profiles
+
+import envs
+from mbvd_jax.collect import collect
+from mbvd_jax.networks import AgentRNN, agent_inputs
+from mbvd_jax.slots import ActionSlots
+
+
+def bench(scenario, physics, batch, check_every, repeats):
+    env = envs.make(scenario, **({"physics": physics} if physics else {}))
+    slots = ActionSlots.from_env(env)
+    agent = AgentRNN(num_actions=env.num_actions * env.joints_per_agent)
+    n = env.num_agents
+    x = agent_inputs(
+        jnp.zeros((n, env.obs_size)), jnp.zeros(slots.num_slots, jnp.int32), env.num_actions
+    )
+    params = agent.init(jax.random.key(0), jnp.zeros((n, agent.hidden_dim)), x)
+    fn = jax.jit(
+        lambda k: collect(env, agent, params, None, 0.5, k, batch, check_every=check_every)[1]
+    )
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(jax.random.key(0)))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        stats = jax.block_until_ready(fn(jax.random.key(r + 1)))
+        times.append(time.perf_counter() - t0)
+    steps = int(stats.length.max())
+    best = min(times)
+    return {
+        "scenario": scenario,
+        "profile": env.physics.name,
+        "batch": batch,
+        "check_every": check_every,
+        "ms_per_step": 1e3 * best / steps,
+        "env_steps_per_s": batch * steps / best,
+        "episode_steps": steps,
+        "compile_s": compile_s,
+    }
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", default="halfcheetah_6x1")
+    p.add_argument("--physics", nargs="+", default=[None])
+    p.add_argument("--batches", nargs="+", type=int, default=[8])
+    p.add_argument("--check-every", nargs="+", type=int, default=[50])
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--json")
+    add_extra_profile_arg(p)
+    args = p.parse_args()
+    register_extra_profiles(args.extra_profile)
+    header = {"device": jax.devices()[0].device_kind, "jax": jax.__version__}
+    print(json.dumps(header), flush=True)
+    rows = []
+    for physics, batch, every in itertools.product(args.physics, args.batches, args.check_every):
+        rows.append(bench(args.scenario, physics, batch, every, args.repeats))
+        print(json.dumps(rows[-1]), flush=True)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump({"header": header, "rows": rows}, f, indent=1)
+    print("\n| profile | batch | check every | ms/step | env steps/s | compile s |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['profile']} | {r['batch']} | {r['check_every']} | {r['ms_per_step']:.2f} | "
+            f"{r['env_steps_per_s']:,.0f} | {r['compile_s']:.0f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,50 @@
+"""Episode collection: the chunked end check records exactly what a per-step check does."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from toy_env import CoordinationGame
+
+from mbvd_jax.collect import check_interval, collect
+from mbvd_jax.networks import AgentRNN, agent_inputs
+
+
+def test_check_interval_divides_the_limit():
+    assert check_interval(1000) == 50
+    assert check_interval(12) == 12
+    assert check_interval(120) == 40
+    assert check_interval(97) == 1  # a prime limit falls back to checking every step
+
+
+@pytest.mark.parametrize("terminate_at", [0, 5])
+def test_chunked_check_records_the_same_episodes(terminate_at):
+    env = CoordinationGame(episode_limit=12, terminate_at=terminate_at)
+    agent = AgentRNN(num_actions=env.num_actions, hidden_dim=8)
+    x = agent_inputs(jnp.zeros((2, env.obs_size)), jnp.zeros(2, jnp.int32), env.num_actions)
+    params = agent.init(jax.random.key(0), jnp.zeros((2, 8)), x)
+
+    def run(check_every):
+        fn = jax.jit(
+            lambda k: collect(env, agent, params, None, 0.5, k, 3, check_every=check_every)
+        )
+        return jax.device_get(fn(jax.random.key(7)))
+
+    (ep1, stats1), (ep4, stats4) = run(1), run(4)
+    for a, b in zip(jax.tree.leaves((ep1, stats1)), jax.tree.leaves((ep4, stats4)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    length = terminate_at or 12
+    assert stats4.length.tolist() == [length] * 3
+    assert ep4.filled.sum(axis=1).tolist() == [length] * 3
+    # Steps after the end are zeros, also those the chunk ran past the end.
+    assert not ep4.state[:, length + 1 :].any() and not ep4.reward[:, length:].any()
+    # Rewards are the toy's hits under a half-random policy: some, not all.
+    assert 0 < ep4.reward.sum() < 3 * length
+    np.testing.assert_allclose(stats4.ret, ep4.reward.sum(axis=1))
+
+
+def test_check_every_must_divide_the_limit():
+    env = CoordinationGame(episode_limit=12)
+    agent = AgentRNN(num_actions=env.num_actions, hidden_dim=8)
+    with pytest.raises(ValueError, match="check_every must divide the episode limit 12, got 5"):
+        collect(env, agent, {}, None, 0.0, jax.random.key(0), 2, check_every=5)
