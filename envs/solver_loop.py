@@ -5,8 +5,8 @@ iteration cap or once the cost stops improving. On a GPU, XLA runs a
 while loop whose trip count is unknown by copying its predicate to the host
 after every trip and waiting for it: one device-to-host sync per solver
 iteration, per substep, per env step. At small batch, where a substep is a
-few hundred microseconds of small kernels, those syncs are a large part of the
-step's latency (docs/benchmarks.md).
+few hundred microseconds of small kernels, those syncs are expected to be a
+visible share of the step's latency (not yet measured; docs/benchmarks.md).
 
 Under `vmap` (every batched env here) MJX's loop already runs until the
 slowest env of the batch stops and keeps each env's state where its own
