@@ -17,24 +17,20 @@ import json
 import time
 
 import jax
-import jax.numpy as jnp
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
+from mbvd_jax import config as C
 from mbvd_jax.collect import collect
-from mbvd_jax.networks import AgentRNN, agent_inputs
-from mbvd_jax.slots import ActionSlots
+from mbvd_jax.trainer import build_learner, init_params
 
 
 def bench(scenario, physics, batch, check_every, repeats):
     env = envs.make(scenario, **({"physics": physics} if physics else {}))
-    slots = ActionSlots.from_env(env)
-    agent = AgentRNN(num_actions=env.num_actions * env.joints_per_agent)
-    n = env.num_agents
-    x = agent_inputs(
-        jnp.zeros((n, env.obs_size)), jnp.zeros(slots.num_slots, jnp.int32), env.num_actions
-    )
-    params = agent.init(jax.random.key(0), jnp.zeros((n, agent.hidden_dim)), x)
+    # The trainer's own agent network and initialisation (qmix: no world model).
+    learner = build_learner(C.from_dict({"algo": "qmix", "env": {"name": scenario}}), env)
+    agent = learner.agent
+    params = init_params(learner, env, jax.random.key(0))["agent"]
     fn = jax.jit(
         lambda k: collect(env, agent, params, None, 0.5, k, batch, check_every=check_every)[1]
     )

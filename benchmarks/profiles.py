@@ -33,7 +33,8 @@ def register_extra_profiles(specs: list[str]) -> list[str]:
             name, iters, ls, *rest = spec.split(":")
             if len(rest) > 2:
                 raise ValueError(spec)
-            frames, loop = (rest + ["c", "while"][len(rest) :])[:2]
+            frames = rest[0] if rest else ""
+            loop = rest[1] if len(rest) > 1 else ""
             profile = envs.PhysicsProfile(
                 name,
                 iterations=count(iters),
