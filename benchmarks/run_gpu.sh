@@ -15,19 +15,22 @@ X="--extra-profile fast_scan:4:8:c:scan --extra-profile p3_4:3:4 --extra-profile
 G="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"
 case "${1:-env}" in
   loop)
-    # About 9 minutes: MJX's solver while loop against the scan (envs/solver_loop.py),
-    # 3 against 4 iterations, whole-loop CUDA graphs, collection's end check, E envs per seed.
+    # About 9.5 minutes: MJX's solver while loop against the scan (envs/solver_loop.py),
+    # 3 against 4 iterations, 8 seeds with 16 and 32 envs per seed on the quickest of
+    # them at batch 128, collection's end check, whole-loop CUDA graphs.
     timeout 190 python3 benchmarks/env_throughput.py --profiles fast fast_scan p3_4 p3_4s $X \
       --batches 8 128 --small-steps 200 --no-raw --json "$OUT/env_loop.json" 2>&1 | grep -v warp \
       | tee "$OUT/env_loop.log"
-    timeout 110 python3 benchmarks/collect_latency.py --physics fast p3_4s $X --check-every 50 1 \
+    best=$(python3 benchmarks/quickest_profile.py "$OUT/env_loop.json" --batch 128 || echo fast)
+    echo "quickest at batch 128: $best"
+    timeout 200 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 32 \
+      --chunks 1 --iters 1 --physics "$best" $X --json "$OUT/train_e.json" 2>&1 | grep -v warp \
+      | tee "$OUT/train_e.log"
+    timeout 90 python3 benchmarks/collect_latency.py --physics fast p3_4s $X --check-every 50 1 \
       --json "$OUT/collect.json" 2>&1 | grep -v warp | tee "$OUT/collect.log"
-    XLA_FLAGS="$G" timeout 90 python3 benchmarks/env_throughput.py --profiles fast_scan p3_4s $X \
+    XLA_FLAGS="$G" timeout 80 python3 benchmarks/env_throughput.py --profiles fast_scan p3_4s $X \
       --batches 8 --small-steps 200 --no-raw --json "$OUT/env_graphs.json" 2>&1 | grep -v warp \
       | tee "$OUT/env_graphs.log"
-    timeout 150 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 \
-      --chunks 1 --iters 1 --physics p3_4s $X --json "$OUT/train_e.json" 2>&1 | grep -v warp \
-      | tee "$OUT/train_e.log"
     ;;
   env)
     python3 benchmarks/env_throughput.py --profiles fast p1_4 --extra-profile p1_4:1:4 \
