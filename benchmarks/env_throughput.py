@@ -26,15 +26,17 @@ from profiles import add_extra_profile_arg, register_extra_profiles
 import envs
 
 
-def _time(fn, *args, repeats: int = 2) -> float:
-    """Seconds of the fastest of ``repeats`` calls after one warm-up (compile) call."""
+def _time(fn, *args, repeats: int = 2) -> tuple[float, float]:
+    """Seconds of the fastest of ``repeats`` calls, and of the first (compile) call."""
+    t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
         best = min(best, time.perf_counter() - t0)
-    return best
+    return best, first
 
 
 def suite_loop(env, batch: int, steps: int):
@@ -106,6 +108,12 @@ def mamujoco_steps_per_s(scenario: str, steps: int = 2000) -> float | None:
     return steps / (time.perf_counter() - t0)
 
 
+def write_json(path: str | None, header: dict, rows: list[dict]) -> None:
+    if path:
+        with open(path, "w") as f:
+            json.dump({"header": header, "rows": rows}, f, indent=1)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenarios", nargs="+", default=["halfcheetah_6x1"])
@@ -141,16 +149,17 @@ def main():
             for batch in args.batches:
                 steps = args.small_steps if batch <= 256 else args.large_steps
                 key = jax.random.key(0)
-                t_suite = _time(suite_loop(env, batch, steps), key)
+                t_suite, first = _time(suite_loop(env, batch, steps), key)
                 row = {
                     "scenario": scenario,
                     "profile": profile,
                     "batch": batch,
                     "suite_sps": batch * steps / t_suite,
                     "suite_ms_per_step": 1e3 * t_suite / steps,
+                    "suite_first_call_s": first,
                 }
                 if not args.no_raw:
-                    t_raw = _time(raw_loop(env, batch, steps), key)
+                    t_raw, _ = _time(raw_loop(env, batch, steps), key)
                     row.update(
                         raw_sps=batch * steps / t_raw,
                         raw_ms_per_step=1e3 * t_raw / steps,
@@ -158,6 +167,8 @@ def main():
                     )
                 rows.append(row)
                 print(json.dumps(row), flush=True)
+                # Written after every row: a run cut off by a time limit keeps what it measured.
+                write_json(args.json, header, rows)
         if args.mamujoco:
             sps = mamujoco_steps_per_s(scenario)
             if sps is not None:
@@ -175,9 +186,7 @@ def main():
             f"| {r['scenario']} | {r['profile']} | {r['batch']} | {r['suite_sps']:,.0f} | {ms}"
             f" | {raw} | {ratio} |"
         )
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"header": header, "rows": rows}, f, indent=1)
+    write_json(args.json, header, rows)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ case "${1:-env}" in
     # About 9.5 minutes: MJX's solver while loop against the scan (envs/solver_loop.py),
     # 3 against 4 iterations, 8 seeds with 16 and 32 envs per seed on the quickest of
     # them at batch 128, collection's end check, whole-loop CUDA graphs.
-    timeout 190 python3 benchmarks/env_throughput.py --profiles fast fast_scan p3_4 p3_4s $X \
+    timeout 200 python3 benchmarks/env_throughput.py --profiles fast fast_scan p3_4s p3_4 $X \
       --batches 8 128 --small-steps 200 --no-raw --json "$OUT/env_loop.json" 2>&1 | grep -v warp \
       | tee "$OUT/env_loop.log"
     best=$(python3 benchmarks/quickest_profile.py "$OUT/env_loop.json" --batch 128 || echo fast)
