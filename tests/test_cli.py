@@ -1,6 +1,7 @@
 """The training command line: bad input gives one line and exit code 2; a real short run."""
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -139,3 +140,44 @@ def check_run_dir(run_dir):
     assert any(r["test_return"] for r in rows)
     assert list((run_dir / "tensorboard").iterdir())
     assert (run_dir / "checkpoints").is_dir()
+
+
+CACHE_SCRIPT = """
+import json, sys
+from collections import Counter
+import jax.monitoring
+sys.path.insert(0, {tests!r})
+import mbvd_jax.train as train_mod
+from toy_env import CoordinationGame
+
+events = Counter()
+jax.monitoring.register_event_listener(lambda name, **kw: events.update([name]))
+train_mod.make_env = lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
+argv = {argv!r}
+assert train_mod.main(argv) == 0
+print(json.dumps(dict(events)))
+"""
+
+
+def test_second_run_of_a_config_reuses_the_compilation_cache(tmp_path):
+    """`run.compile_cache` (default: a user cache) persists compiled programs across runs."""
+    cache = tmp_path / "cache"
+
+    def train_once(name):
+        argv = _short_run_argv(tmp_path / name)
+        argv[argv.index("run.compile_cache=none")] = f"run.compile_cache={cache}"
+        script = CACHE_SCRIPT.format(tests=str(Path(__file__).parent), argv=argv)
+        out = subprocess.run(
+            [sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path
+        )
+        assert out.returncode == 0, out.stderr[-2000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first = train_once("a")
+    entries = sorted(p.name for p in cache.iterdir())
+    assert first.get("/jax/compilation_cache/cache_misses", 0) > 0 and entries
+    second = train_once("b")
+    # Every program written by the first run (compile >= 1 s) is read back, none is missed.
+    assert second.get("/jax/compilation_cache/cache_hits", 0) == len(entries)
+    assert second.get("/jax/compilation_cache/cache_misses", 0) == 0
+    assert sorted(p.name for p in cache.iterdir()) == entries
