@@ -173,11 +173,14 @@ def test_second_run_of_a_config_reuses_the_compilation_cache(tmp_path):
         assert out.returncode == 0, out.stderr[-2000:]
         return json.loads(out.stdout.strip().splitlines()[-1])
 
+    def programs():  # one file per program (access-time files only with a size limit)
+        return sorted(p.name for p in cache.iterdir() if not p.name.endswith("-atime"))
+
     first = train_once("a")
-    entries = sorted(p.name for p in cache.iterdir())
+    entries = programs()
     assert first.get("/jax/compilation_cache/cache_misses", 0) > 0 and entries
     second = train_once("b")
     # Every program written by the first run (compile >= 1 s) is read back, none is missed.
     assert second.get("/jax/compilation_cache/cache_hits", 0) == len(entries)
     assert second.get("/jax/compilation_cache/cache_misses", 0) == 0
-    assert sorted(p.name for p in cache.iterdir()) == entries
+    assert programs() == entries
