@@ -1,8 +1,9 @@
-"""`--extra-profile NAME:ITER:LS[:FRAMES[:LOOP]]`: benchmark-only profiles beside `envs.PROFILES`.
+"""`--extra-profile NAME:ITER:LS[:FRAMES[:LOOP[:IMPL]]]`: benchmark-only physics profiles.
 
 ITER / LS: solver and line-search iterations ("-" keeps the model's value);
 FRAMES: plane/capsule contact frames, "c" (default) or "mjx";
-LOOP: the solver's loop, "while" (default) or "scan" (envs/solver_loop.py).
+LOOP: the solver's loop, "while" (default) or "scan" (envs/solver_loop.py);
+IMPL: MJX's backend, "jax" (default) or "warp" (needs warp-lang).
 """
 
 import argparse
@@ -15,14 +16,15 @@ def add_extra_profile_arg(parser: argparse.ArgumentParser) -> None:
         "--extra-profile",
         action="append",
         default=[],
-        metavar="NAME:ITER:LS[:FRAMES[:LOOP]]",
+        metavar="NAME:ITER:LS[:FRAMES[:LOOP[:IMPL]]]",
         help="also register a profile: solver iterations, line-search iterations "
-        "('-': the model's), contact frames (c or mjx), solver loop (while or scan)",
+        "('-': the model's), contact frames (c or mjx), solver loop (while or scan), "
+        "backend (jax or warp)",
     )
 
 
 def register_extra_profiles(specs: list[str]) -> list[str]:
-    """Add each ``NAME:ITER:LS[:FRAMES[:LOOP]]`` to ``envs.PROFILES``; returns the names."""
+    """Add each ``NAME:ITER:LS[:FRAMES[:LOOP[:IMPL]]]`` to ``envs.PROFILES``; returns the names."""
 
     def count(text: str) -> int | None:
         return None if text == "-" else int(text)
@@ -31,22 +33,24 @@ def register_extra_profiles(specs: list[str]) -> list[str]:
     for spec in specs:
         try:
             name, iters, ls, *rest = spec.split(":")
-            if len(rest) > 2:
+            if len(rest) > 3:
                 raise ValueError(spec)
-            frames = rest[0] if rest else ""
-            loop = rest[1] if len(rest) > 1 else ""
+            frames, loop, impl = [*rest, "", "", ""][:3]
+            if impl not in ("", "jax", "warp"):
+                raise ValueError(spec)
             profile = envs.PhysicsProfile(
                 name,
                 iterations=count(iters),
                 ls_iterations=count(ls),
                 capsule_frames=frames or "c",
                 solver_loop=loop or "while",
+                impl=impl or "jax",
             )
         except ValueError:
             raise SystemExit(
-                f"--extra-profile {spec!r}: expected NAME:ITER:LS[:FRAMES[:LOOP]] with FRAMES "
-                "c or mjx and LOOP while or scan, e.g. p1_4:1:4, mjx_frames:-:-:mjx or "
-                "p3_4s:3:4:c:scan"
+                f"--extra-profile {spec!r}: expected NAME:ITER:LS[:FRAMES[:LOOP[:IMPL]]] with "
+                "FRAMES c or mjx, LOOP while or scan and IMPL jax or warp, e.g. p1_4:1:4, "
+                "mjx_frames:-:-:mjx, p3_4s:3:4:c:scan or warp:4:8:c:while:warp"
             ) from None
         envs.PROFILES[name] = profile
         names.append(name)

@@ -99,7 +99,11 @@ class MultiAgentMujocoEnv:
         self.obs_size = int(index.index.shape[1])
         self.state_size = self._layout.size
         self._build_action_tables(scenario)
-        self._data0 = mjx.make_data(self.mjx_model, impl=self.physics.impl)
+        # MJX's Warp backend builds its data from the C model only.
+        self._data0 = mjx.make_data(
+            self.mj_model if self.physics.impl == "warp" else self.mjx_model,
+            impl=self.physics.impl,
+        )
         self._task = TASKS[robot.name]
 
     def _build_action_tables(self, scenario: Scenario) -> None:
@@ -174,7 +178,7 @@ class MultiAgentMujocoEnv:
         No MJX forward pass runs: the C-computed quantities are copied, which
         makes this the way to start MJX from exactly the state of a C reference.
         """
-        return self._initial_state(key, mjx.put_data(self.mj_model, data))
+        return self._initial_state(key, mjx.put_data(self.mj_model, data, impl=self.physics.impl))
 
     def _initial_state(self, key: jax.Array, data: mjx.Data) -> EnvState:
         global_state = self._layout.state(data)
