@@ -5,17 +5,20 @@ python benchmarks/quickest_profile.py env.json --batch 128
 
 import argparse
 import json
+import os
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("json")
+    p.add_argument("json", nargs="+")
     p.add_argument("--batch", type=int, required=True)
     args = p.parse_args()
-    with open(args.json) as f:
-        rows = [r for r in json.load(f)["rows"] if r["batch"] == args.batch]
+    rows = []
+    for path in filter(os.path.exists, args.json):
+        with open(path) as f:
+            rows += [r for r in json.load(f)["rows"] if r["batch"] == args.batch]
     if not rows:
-        raise SystemExit(f"{args.json}: no rows at batch {args.batch}")
+        raise SystemExit(f"{' '.join(args.json)}: no rows at batch {args.batch}")
     print(min(rows, key=lambda r: r["suite_ms_per_step"])["profile"])
 
 

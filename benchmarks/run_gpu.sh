@@ -44,26 +44,24 @@ case "${1:-env}" in
       | tee "$OUT/env_graphs.log"
     ;;
   loop-short)
-    # About 5 minutes, when little device time is left: the scan against the while loop,
-    # then 8 seeds with 16 envs per seed on the quicker at batch 128.
+    # About 2.5 minutes, when little device time is left: the scan against the while loop.
     timeout 150 python3 benchmarks/env_throughput.py --profiles fast fast_scan p3_4s $X \
       --batches 8 128 --small-steps 200 --no-raw --json "$OUT/env_loop.json" 2>&1 | grep -v warp \
       | tee "$OUT/env_loop.log"
-    best=$(python3 benchmarks/quickest_profile.py "$OUT/env_loop.json" --batch 128 || echo fast)
-    echo "quickest at batch 128: $best"
-    timeout 130 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 \
-      --chunks 1 --iters 1 --physics "$best" $X --json "$OUT/train_e.json" 2>&1 | grep -v warp \
-      | tee "$OUT/train_e.log"
     ;;
   warp)
-    # MJX's Warp backend (CUDA graphs per call) against the JAX backend's fast profile.
+    # About 5.5 minutes: MJX's Warp backend (a CUDA graph per call) against the JAX
+    # backend's profiles, then 8 seeds x 16 envs on the quickest of them at batch 128.
     W="--extra-profile warp:4:8:c:while:warp --extra-profile warpf:-:-:c:while:warp"
-    timeout 260 python3 benchmarks/env_throughput.py --profiles warp warpf fast $W \
-      --batches 8 128 8192 --small-steps 200 --large-steps 20 --no-raw \
+    timeout 170 python3 benchmarks/env_throughput.py --profiles warp warpf fast $W \
+      --batches 8 128 --small-steps 200 --no-raw \
       --json "$OUT/env_warp.json" 2>&1 | grep -v "^Module" | tee "$OUT/env_warp.log"
-    timeout 200 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 1 16 \
-      --chunks 1 --iters 1 --physics warp $W --json "$OUT/train_warp.json" 2>&1 \
-      | grep -v "^Module" | tee "$OUT/train_warp.log"
+    best=$(python3 benchmarks/quickest_profile.py "$OUT/env_warp.json" "$OUT/env_loop.json" \
+      --batch 128 || echo fast)
+    echo "quickest at batch 128: $best"
+    timeout 150 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 \
+      --chunks 1 --iters 1 --physics "$best" $X $W --json "$OUT/train_e.json" 2>&1 \
+      | grep -v "^Module" | tee "$OUT/train_e.log"
     ;;
   env)
     python3 benchmarks/env_throughput.py --profiles fast p1_4 --extra-profile p1_4:1:4 \
