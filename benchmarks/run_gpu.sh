@@ -48,6 +48,7 @@ case "${1:-env}" in
     timeout 150 python3 benchmarks/env_throughput.py --profiles fast fast_scan p3_4s $X \
       --batches 8 128 --small-steps 200 --no-raw --json "$OUT/env_loop.json" 2>&1 | grep -v warp \
       | tee "$OUT/env_loop.log"
+    cp "$OUT/env_loop.json" /tmp/warp/  # $OUT is new each call; the warp phase reads it
     ;;
   warp)
     # About 5.5 minutes: MJX's Warp backend (a CUDA graph per call) against the JAX
@@ -56,7 +57,7 @@ case "${1:-env}" in
     timeout 170 python3 benchmarks/env_throughput.py --profiles warp warpf fast $W \
       --batches 8 128 --small-steps 200 --no-raw \
       --json "$OUT/env_warp.json" 2>&1 | grep -v "^Module" | tee "$OUT/env_warp.log"
-    best=$(python3 benchmarks/quickest_profile.py "$OUT/env_warp.json" "$OUT/env_loop.json" \
+    best=$(python3 benchmarks/quickest_profile.py "$OUT/env_warp.json" /tmp/warp/env_loop.json \
       --batch 128 || echo fast)
     echo "quickest at batch 128: $best"
     timeout 150 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 \
