@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmark session, in phases that each fit one device call (< 10 min).
-#   bash benchmarks/run_gpu.sh loop|loop-short|warp|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|loop-short|warp|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 set -uo pipefail
 # A warm machine keeps /tmp/site from an earlier call, so a call may come without the wheels.
 if [ -d .whl ]; then
@@ -43,6 +43,10 @@ case "${1:-env}" in
       --batches 8 --small-steps 200 --no-raw --json "$OUT/env_graphs.json" 2>&1 | grep -v warp \
       | tee "$OUT/env_graphs.log"
     ;;
+  prepare)
+    # Only the set-up above: the wheels into /tmp/site, a warp half into /tmp/warp.
+    ls -l /tmp/warp
+    ;;
   loop-short)
     # About 2.5 minutes, when little device time is left: the scan against the while loop.
     timeout 150 python3 benchmarks/env_throughput.py --profiles fast fast_scan p3_4s $X \
@@ -52,9 +56,9 @@ case "${1:-env}" in
     ;;
   warp)
     # About 5.5 minutes: MJX's Warp backend (a CUDA graph per call) against the JAX
-    # backend's profiles, then 8 seeds x 16 envs on the quickest of them at batch 128.
+    # backend's while and scan loops, then 8 seeds x 16 envs on the quickest at batch 128.
     W="--extra-profile warp:4:8:c:while:warp --extra-profile warpf:-:-:c:while:warp"
-    timeout 170 python3 benchmarks/env_throughput.py --profiles warp warpf fast $W \
+    timeout 170 python3 benchmarks/env_throughput.py --profiles warp fast fast_scan warpf $X $W \
       --batches 8 128 --small-steps 200 --no-raw \
       --json "$OUT/env_warp.json" 2>&1 | grep -v "^Module" | tee "$OUT/env_warp.log"
     best=$(python3 benchmarks/quickest_profile.py "$OUT/env_warp.json" /tmp/warp/env_loop.json \
