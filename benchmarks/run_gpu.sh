@@ -55,16 +55,16 @@ case "${1:-env}" in
     cp "$OUT/env_loop.json" /tmp/warp/  # $OUT is new each call; the warp phase reads it
     ;;
   warp)
-    # About 5.5 minutes: MJX's Warp backend (a CUDA graph per call) against the JAX
+    # About 4 minutes: MJX's Warp backend (a CUDA graph per call) against the JAX
     # backend's while and scan loops, then 8 seeds x 16 envs on the quickest at batch 128.
     W="--extra-profile warp:4:8:c:while:warp --extra-profile warpf:-:-:c:while:warp"
-    timeout 140 python3 benchmarks/env_throughput.py --profiles warp fast fast_scan warpf $X $W \
+    timeout 120 python3 benchmarks/env_throughput.py --profiles warp fast_scan fast $X $W \
       --batches 8 128 --small-steps 200 --no-raw \
       --json "$OUT/env_warp.json" 2>&1 | grep -v "^Module" | tee "$OUT/env_warp.log"
     best=$(python3 benchmarks/quickest_profile.py "$OUT/env_warp.json" /tmp/warp/env_loop.json \
       --batch 128 || echo fast)
     echo "quickest at batch 128: $best"
-    timeout 130 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 \
+    timeout 110 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 \
       --chunks 1 --iters 1 --physics "$best" $X $W --json "$OUT/train_e.json" 2>&1 \
       | grep -v "^Module" | tee "$OUT/train_e.log"
     ;;
