@@ -23,7 +23,8 @@ class PhysicsProfile:
     iterations: constraint solver iterations (model default 100; humanoid 50).
     ls_iterations: line-search iterations of the Newton/CG solver (default 50).
     tolerance: early-exit tolerance of the solver (default 1e-8).
-    impl: MJX backend passed to `mjx.put_model` ("jax"; "warp" on GPUs that have it).
+    impl: MJX's backend: "jax", or "warp" (MuJoCo Warp; needs warp-lang, the
+      `warp` extra; docs/envs.md).
     capsule_frames: tangent frames of plane/capsule contacts on the JAX backend:
       "c" (MuJoCo C's, the reference; envs/contact.py) or "mjx" (MJX's own).
     solver_loop: how the JAX backend's solver iterates: "while" (MJX's loop,
@@ -41,6 +42,8 @@ class PhysicsProfile:
     solver_loop: str = "while"
 
     def __post_init__(self):
+        if self.impl not in ("jax", "warp"):
+            raise ValueError(f"impl {self.impl!r}: choose 'jax' or 'warp'")
         if self.capsule_frames not in ("c", "mjx"):
             raise ValueError(f"capsule_frames {self.capsule_frames!r}: choose 'c' or 'mjx'")
         if self.solver_loop not in ("while", "scan"):

@@ -46,6 +46,18 @@ def test_bad_overrides_name_the_field(overrides, field):
         envs.make("halfcheetah_6x1", **overrides)
 
 
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"impl": "cuda"}, "impl 'cuda': choose 'jax' or 'warp'"),
+        ({"solver_loop": "for"}, "solver_loop 'for': choose 'while' or 'scan'"),
+    ],
+)
+def test_profile_rejects_unknown_choices(fields, message):
+    with pytest.raises(ValueError, match=message):
+        envs.PhysicsProfile("x", **fields)
+
+
 def test_overrides_are_applied():
     env = envs.make("hopper_3x1", episode_limit=7, num_bins=5, obs_k=0, physics="faithful")
     assert (env.episode_limit, env.num_actions, env.obs_k) == (7, 5, 0)
