@@ -148,6 +148,16 @@ class MultiAgentMujocoEnv:
         bins = jnp.clip(bins, 0, self.num_actions - 1)[self._ctrl_agent, self._ctrl_slot]
         return jnp.asarray(self._ctrl_table)[np.arange(self.mj_model.nu), bins]
 
+    @property
+    def state_is_selectable(self) -> bool:
+        """Whether ``jnp.where(done, a, b)`` leaf by leaf merges two batched EnvStates.
+
+        False on MJX's Warp backend, whose batched data holds contact arrays
+        shared by all worlds (MJX's `Data.where` merges those); loops that carry
+        the state under a batched predicate then need a fixed trip count.
+        """
+        return self.physics.impl == "jax"
+
     def obs_from_state(self, global_state: jax.Array) -> jax.Array:
         """Per-agent observations [..., n, O] from global states [..., S]."""
         return global_state[..., self.obs_index] * self.obs_mask

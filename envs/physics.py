@@ -57,6 +57,8 @@ PROFILES: dict[str, PhysicsProfile] = {
         # Close to Brax / MuJoCo Playground's MJX settings (1-4 iterations,
         # 4-8 line-search steps); 4/8 keeps one-step parity within 1e-3.
         PhysicsProfile("fast", iterations=4, ls_iterations=8),
+        # `fast` on MJX's MuJoCo Warp backend (opt-in: needs warp-lang; docs/envs.md).
+        PhysicsProfile("warp", iterations=4, ls_iterations=8, impl="warp"),
     )
 }
 

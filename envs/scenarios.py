@@ -5,6 +5,7 @@ the robot's graph). Within an agent, joints keep MaMuJoCo's order: it is the
 order of that agent's action slots.
 """
 
+import importlib.util
 from dataclasses import dataclass, fields
 
 from envs import graphs
@@ -149,6 +150,12 @@ def validate(scenario: Scenario, overrides: dict) -> Overrides:
     _check_int("obs_k", result.obs_k, 0)
     if result.physics is not None and result.physics not in PROFILES:
         raise ValueError(f"physics must be one of {', '.join(PROFILES)}, got {result.physics!r}")
+    physics = PROFILES[result.physics or ROBOTS[scenario.robot].default_physics]
+    if physics.impl == "warp" and importlib.util.find_spec("warp") is None:
+        raise ValueError(
+            f"physics {physics.name!r} runs on MJX's Warp backend, which needs warp-lang: "
+            "pip install 'mujoco-mjx[warp]' (or this package's 'warp' extra)"
+        )
     if not isinstance(result.prune_contacts, bool):
         raise ValueError(f"prune_contacts must be a bool, got {result.prune_contacts!r}")
     if result.prune_contacts and not ROBOTS[scenario.robot].feet:

@@ -2,8 +2,20 @@
 
 import jax
 import jax.numpy as jnp
+from mujoco import mjx
 
 from envs.env import EnvState
+
+
+def _select_data(done, new, old):
+    """``new`` where ``done`` else ``old``; MJX data through MJX's own merge.
+
+    On MJX's Warp backend some batched data leaves are shared by all worlds,
+    which a leaf-by-leaf `where` would break.
+    """
+    if isinstance(old, mjx.Data):
+        return old.where(done, new)
+    return jax.tree.map(lambda a, b: jnp.where(done, a, b), new, old)
 
 
 class AutoReset:
@@ -41,4 +53,9 @@ class AutoReset:
             final_global_state=stepped.global_state,
         )
         done = stepped.terminated | stepped.truncated
-        return jax.tree.map(lambda new, old: jnp.where(done, new, old), fresh, stepped)
+        rest = jax.tree.map(
+            lambda new, old: jnp.where(done, new, old),
+            fresh.replace(data=None),
+            stepped.replace(data=None),
+        )
+        return rest.replace(data=_select_data(done, fresh.data, stepped.data))

@@ -133,12 +133,19 @@ def collect(
       norm: state statistics used for the agent's inputs (None: raw).
       epsilon: exploration rate (0 for greedy evaluation); may be traced.
       check_every: steps between checks for the end of every episode; must
-        divide the episode limit (default: ``check_interval(T)``, 50 for T = 1000).
+        divide the episode limit (default: ``check_interval(T)``, 50 for T = 1000;
+        T for envs whose state cannot be selected, below). ``T`` runs one
+        fixed-length loop of T steps and never checks.
     Returns:
       ``Episode`` records with leading axis [E] and their returns and lengths.
     """
     T, n, H = env.episode_limit, env.num_agents, agent.hidden_dim
-    check_every = check_interval(T) if check_every is None else check_every
+    if check_every is None:
+        # Under vmap (over seeds) a while loop's predicate is batched, and JAX
+        # then selects between whole carries, env state included; MJX's Warp
+        # data (contacts shared by all worlds) cannot be selected that way.
+        selectable = getattr(env, "state_is_selectable", True)
+        check_every = check_interval(T) if selectable else T
     if check_every < 1 or T % check_every:
         raise ValueError(f"check_every must divide the episode limit {T}, got {check_every}")
     key, k_reset = jax.random.split(key)
@@ -195,5 +202,8 @@ def collect(
         jnp.zeros(num_envs),
         jnp.zeros(num_envs, jnp.int32),
     )
-    *_, ep, ret, length = jax.lax.while_loop(cond, body, carry)
+    if check_every == T:
+        *_, ep, ret, length = body(carry)
+    else:
+        *_, ep, ret, length = jax.lax.while_loop(cond, body, carry)
     return ep, EpisodeStats(ret=ret, length=length)

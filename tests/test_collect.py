@@ -30,9 +30,13 @@ def test_chunked_check_records_the_same_episodes(terminate_at):
         )
         return jax.device_get(fn(jax.random.key(7)))
 
-    (ep1, stats1), (ep4, stats4) = run(1), run(4)
-    for a, b in zip(jax.tree.leaves((ep1, stats1)), jax.tree.leaves((ep4, stats4)), strict=True):
+    (ep1, stats1), (ep4, stats4), (ep12, stats12) = run(1), run(4), run(12)
+    for a, b, c in zip(
+        *(jax.tree.leaves(r) for r in ((ep1, stats1), (ep4, stats4), (ep12, stats12))),
+        strict=True,
+    ):
         np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)  # one fixed-length loop, no check
     length = terminate_at or 12
     assert stats4.length.tolist() == [length] * 3
     assert ep4.filled.sum(axis=1).tolist() == [length] * 3
@@ -48,3 +52,42 @@ def test_check_every_must_divide_the_limit():
     agent = AgentRNN(num_actions=env.num_actions, hidden_dim=8)
     with pytest.raises(ValueError, match="check_every must divide the episode limit 12, got 5"):
         collect(env, agent, {}, None, 0.0, jax.random.key(0), 2, check_every=5)
+
+
+class UnselectableGame(CoordinationGame):
+    state_is_selectable = False  # like MJX's Warp data (envs.MultiAgentMujocoEnv)
+
+
+def test_unselectable_state_is_collected_in_one_fixed_length_loop():
+    """Under vmap over seeds a while loop would select between whole env states."""
+    agent = AgentRNN(num_actions=4, hidden_dim=8)
+    x = agent_inputs(jnp.zeros((2, 4)), jnp.zeros(2, jnp.int32), 4)
+    params = agent.init(jax.random.key(0), jnp.zeros((2, 8)), x)
+    keys = jax.random.split(jax.random.key(0), 2)
+
+    def run(env):
+        return jax.vmap(lambda k: collect(env, agent, params, None, 0.5, k, 3)[1])
+
+    # T = 100: selectable states are checked every 50 steps, in a while loop.
+    for env, has_while in (
+        (CoordinationGame(episode_limit=100, terminate_at=5), True),
+        (UnselectableGame(episode_limit=100, terminate_at=5), False),
+    ):
+        assert ("while" in str(jax.make_jaxpr(run(env))(keys))) == has_while
+        assert jax.device_get(run(env)(keys)).length.tolist() == [[5] * 3] * 2
+
+
+def test_collect_under_seed_vmap_on_the_warp_backend():
+    pytest.importorskip("warp")
+    import envs
+
+    env = envs.make("hopper_3x1", physics="warp", episode_limit=8)
+    agent = AgentRNN(num_actions=env.num_actions, hidden_dim=8)
+    n, m = env.num_agents, env.num_agents
+    x = agent_inputs(jnp.zeros((n, env.obs_size)), jnp.zeros(m, jnp.int32), env.num_actions)
+    params = agent.init(jax.random.key(0), jnp.zeros((n, 8)), x)
+    keys = jax.random.split(jax.random.key(0), 2)
+    ep, stats = jax.jit(jax.vmap(lambda k: collect(env, agent, params, None, 1.0, k, 3)))(keys)
+    assert stats.length.shape == (2, 3) and 1 <= stats.length.min() <= stats.length.max() <= 8
+    np.testing.assert_array_equal(ep.filled.sum(-1), stats.length)
+    assert np.isfinite(np.asarray(ep.state)).all()

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import envs
 from envs.env import EnvState
@@ -82,3 +83,24 @@ def test_autoreset_under_vmap_resets_only_ended_envs():
     np.testing.assert_array_equal(out.truncated, [False, True])
     np.testing.assert_array_equal(out.step, [1, 0])
     np.testing.assert_array_equal(out.final_obs[:, 0, 1], [1.0, 3.0])
+
+
+def autoreset_real_env(physics):
+    """Two hopper envs, the second one step from its limit: only it starts anew."""
+    env = envs.AutoReset(envs.make("hopper_3x1", episode_limit=3, physics=physics))
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 2))
+    states = states.replace(step=jnp.array([0, 2], jnp.int32))
+    out = jax.jit(jax.vmap(env.step))(states, jnp.full((2, env.num_agents), 15, jnp.int32))
+    np.testing.assert_array_equal(out.truncated, [False, True])
+    np.testing.assert_array_equal(out.step, [1, 0])
+    # The ended env holds a fresh reset's physics (its state is not the final
+    # one it reached); the other one moved on from where it was.
+    assert not np.allclose(out.final_global_state[1], out.global_state[1])
+    np.testing.assert_array_equal(out.final_global_state[0], out.global_state[0])
+    assert not np.allclose(out.data.qpos[0], states.data.qpos[0])
+    assert np.isfinite(np.asarray(out.data.qvel)).all()
+
+
+@pytest.mark.slow  # two MJX compilations (~80 s on 2 cores); Warp: test_envs_warp.py
+def test_autoreset_of_a_real_env_merges_mjx_data():
+    autoreset_real_env("fast")

@@ -109,3 +109,14 @@ def test_agent_actuators_cover_each_actuator_once():
         used = env.agent_actuators[env.agent_actuators >= 0]
         assert sorted(used.tolist()) == list(range(env.mj_model.nu))
         assert env.has_action_masks is False
+
+
+def test_warp_profile_without_warp_lang_says_what_to_install(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "warp" else real(name, *a)
+    )
+    with pytest.raises(ValueError, match=r"physics 'warp' runs on MJX's Warp backend.*warp-lang"):
+        envs.make("hopper_3x1", physics="warp")

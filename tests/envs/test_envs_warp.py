@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 from mamujoco_reference import random_states, ref_actions, reference
+from test_envs_autoreset import autoreset_real_env
 
 import envs
 
@@ -19,10 +20,8 @@ B = 2
 
 
 @pytest.fixture
-def warp_env(monkeypatch):
-    profile = envs.PhysicsProfile("warp_test", iterations=4, ls_iterations=8, impl="warp")
-    monkeypatch.setitem(envs.PROFILES, profile.name, profile)
-    return envs.make("hopper_3x1", physics=profile.name)
+def warp_env():
+    return envs.make("hopper_3x1", physics="warp")
 
 
 def test_warp_backend_resets_and_steps_under_jit_and_vmap(warp_env):
@@ -54,3 +53,8 @@ def test_warp_backend_one_step_parity_with_mamujoco(warp_env):
         _, reward, _, _, _ = ref.step(ref_actions(ref, np.asarray(env.controls(bins[b]))))
         np.testing.assert_allclose(out.global_state, ref.state(), rtol=0, atol=1e-3)
         assert abs(float(out.reward) - reward[ref.possible_agents[0]]) < 1e-3
+
+
+def test_autoreset_merges_warp_data():
+    # A leaf-by-leaf where breaks Warp data (contacts shared by all worlds).
+    autoreset_real_env("warp")
