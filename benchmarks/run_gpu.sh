@@ -57,7 +57,7 @@ case "${1:-env}" in
   warp)
     # About 4 minutes: MJX's Warp backend (a CUDA graph per call) against the JAX
     # backend's while and scan loops, then 8 seeds x 16 envs on the quickest at batch 128.
-    W="--extra-profile warp:4:8:c:while:warp --extra-profile warpf:-:-:c:while:warp"
+    W="--extra-profile warpf:-:-:c:while:warp"  # "warp" (4 / 8) is in envs.PROFILES
     timeout 120 python3 benchmarks/env_throughput.py --profiles warp fast_scan fast $X $W \
       --batches 8 128 --small-steps 200 --no-raw \
       --json "$OUT/env_warp.json" 2>&1 | grep -v "^Module" | tee "$OUT/env_warp.log"
