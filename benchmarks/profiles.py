@@ -36,8 +36,6 @@ def register_extra_profiles(specs: list[str]) -> list[str]:
             if len(rest) > 3:
                 raise ValueError(spec)
             frames, loop, impl = [*rest, "", "", ""][:3]
-            if impl not in ("", "jax", "warp"):
-                raise ValueError(spec)
             profile = envs.PhysicsProfile(
                 name,
                 iterations=count(iters),

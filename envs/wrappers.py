@@ -7,14 +7,8 @@ from mujoco import mjx
 from envs.env import EnvState
 
 
-def _select_data(done, new, old):
-    """``new`` where ``done`` else ``old``; MJX data through MJX's own merge.
-
-    On MJX's Warp backend some batched data leaves are shared by all worlds,
-    which a leaf-by-leaf `where` would break.
-    """
-    if isinstance(old, mjx.Data):
-        return old.where(done, new)
+def _where(done, new, old):
+    """``new`` where ``done`` else ``old``, leaf by leaf."""
     return jax.tree.map(lambda a, b: jnp.where(done, a, b), new, old)
 
 
@@ -53,9 +47,11 @@ class AutoReset:
             final_global_state=stepped.global_state,
         )
         done = stepped.terminated | stepped.truncated
-        rest = jax.tree.map(
-            lambda new, old: jnp.where(done, new, old),
-            fresh.replace(data=None),
-            stepped.replace(data=None),
-        )
-        return rest.replace(data=_select_data(done, fresh.data, stepped.data))
+        merged = _where(done, fresh.replace(data=None), stepped.replace(data=None))
+        # MJX data through MJX's own merge: on the Warp backend some batched data
+        # leaves are shared by all worlds, which a leaf-by-leaf where would break.
+        if isinstance(stepped.data, mjx.Data):
+            data = stepped.data.where(done, fresh.data)
+        else:
+            data = _where(done, fresh.data, stepped.data)
+        return merged.replace(data=data)
