@@ -2,7 +2,9 @@
 
 One-step parity: from the same physics states (reached by MuJoCo C rollouts
 under random controls) and the same controls, one env step on both sides:
-max |qpos|, |qvel|, state, obs and reward differences.
+max |qpos|, |qvel|, state, obs and reward differences, and for the state of
+the worst qvel error, how far C's own result moves when its start is rounded to
+float32 (the floor a float32 simulator can reach there).
 Drift: a 1000-step trajectory under one action sequence from the same
 initial state; max and mean |state difference| at steps 1, 10, 100, 1000.
 
@@ -74,8 +76,25 @@ def state_from_c(env, gym, qpos, qvel):
     return env.from_mujoco(jax.random.key(0), data)
 
 
+def c_rounding_change(gym, qpos, qvel, ctrl):
+    """How far MuJoCo C's own one-step qvel moves when only its start is rounded to float32.
+
+    A float32 simulator cannot do better than this on the state: where contacts
+    make and break within the step, the rounding of the start alone is amplified.
+    """
+    results = []
+    for q, v in ((qpos, qvel), (qpos.astype(np.float32), qvel.astype(np.float32))):
+        gym.reset(seed=0)
+        gym.set_state(np.float64(q), np.float64(v))
+        gym.step(ctrl)
+        results.append(gym.data.qvel.copy())
+    return float(np.abs(results[0] - results[1]).max())
+
+
 def one_step(env, gym, step, states, rng):
+    """Worst one-step differences over `states`, and the worst state's float32 sensitivity."""
     worst = dict.fromkeys(("qpos", "qvel", "state", "obs", "reward"), 0.0)
+    worst_state = (-1.0, None)
     for qpos, qvel in states:
         state = state_from_c(env, gym, qpos, qvel)
         bins = rng.integers(0, env.num_actions, env.action_shape)
@@ -90,6 +109,9 @@ def one_step(env, gym, step, states, rng):
             "reward": abs(float(out.reward) - c_reward),
         }
         worst = {k: max(worst[k], float(v)) for k, v in diffs.items()}
+        if diffs["qvel"] > worst_state[0]:
+            worst_state = (float(diffs["qvel"]), (qpos, qvel, ctrl))
+    worst["worst_qvel_state_c_f32_change"] = c_rounding_change(gym, *worst_state[1])
     return worst
 
 
