@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmark session, in phases that each fit one device call (< 10 min).
-#   bash benchmarks/run_gpu.sh prepare|loop|loop-short|warp|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|loop-short|warp|train-e|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 set -uo pipefail
 # A warm machine keeps /tmp/site from an earlier call, so a call may come without the wheels.
 if [ -d .whl ]; then
@@ -42,6 +42,21 @@ case "${1:-env}" in
     XLA_FLAGS="$G" timeout 80 python3 benchmarks/env_throughput.py --profiles fast_scan p3_4s $X \
       --batches 8 --small-steps 200 --no-raw --json "$OUT/env_graphs.json" 2>&1 | grep -v warp \
       | tee "$OUT/env_graphs.log"
+    cp "$OUT/env_loop.json" /tmp/warp/  # $OUT is new each call; later phases read it
+    ;;
+  train-e)
+    # About 5 minutes, after loop (and warp): the seed scaling at 16 envs per seed on the
+    # quickest profile, and QMIX beside MBVD for the update ratio.
+    best=$(python3 benchmarks/quickest_profile.py /tmp/warp/env_loop.json /tmp/warp/env_warp.json \
+      --batch 128 || echo fast)
+    echo "quickest at batch 128: $best"
+    W="--extra-profile warpf:-:-:c:while:warp"
+    timeout 200 python3 benchmarks/train_throughput.py --algos mbvd --seeds 1 32 --envs-per-seed 16 \
+      --chunks 1 --iters 1 --physics "$best" $X $W --json "$OUT/train_seeds.json" 2>&1 \
+      | grep -v "^Module \|^Failed to import" | tee "$OUT/train_seeds.log"
+    timeout 100 python3 benchmarks/train_throughput.py --algos qmix --seeds 8 --envs-per-seed 16 \
+      --chunks 1 --iters 1 --physics "$best" $X $W --json "$OUT/train_qmix.json" 2>&1 \
+      | grep -v "^Module \|^Failed to import" | tee "$OUT/train_qmix.log"
     ;;
   prepare)
     # Only the set-up above: the wheels into /tmp/site, a warp half into /tmp/warp.
@@ -61,6 +76,7 @@ case "${1:-env}" in
     timeout 120 python3 benchmarks/env_throughput.py --profiles warp fast_scan fast $X $W \
       --batches 8 128 --small-steps 200 --no-raw \
       --json "$OUT/env_warp.json" 2>&1 | grep -v "^Module" | tee "$OUT/env_warp.log"
+    cp "$OUT/env_warp.json" /tmp/warp/
     best=$(python3 benchmarks/quickest_profile.py "$OUT/env_warp.json" /tmp/warp/env_loop.json \
       --batch 128 || echo fast)
     echo "quickest at batch 128: $best"
