@@ -35,8 +35,8 @@ case "${1:-env}" in
     best=$(python3 benchmarks/quickest_profile.py "$OUT/env_loop.json" --batch 128 || echo fast)
     echo "quickest at batch 128: $best"
     timeout 200 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 32 \
-      --chunks 1 --iters 1 --physics "$best" $X --json "$OUT/train_e.json" 2>&1 | grep -v warp \
-      | tee "$OUT/train_e.log"
+      --chunks 1 --iters 1 --physics "$best" $X --compile-cache /tmp/jaxcache \
+      --json "$OUT/train_e.json" 2>&1 | grep -v warp | tee "$OUT/train_e.log"
     timeout 90 python3 benchmarks/collect_latency.py --physics fast p3_4s $X --check-every 50 1 \
       --json "$OUT/collect.json" 2>&1 | grep -v warp | tee "$OUT/collect.log"
     XLA_FLAGS="$G" timeout 80 python3 benchmarks/env_throughput.py --profiles fast_scan p3_4s $X \
@@ -45,8 +45,8 @@ case "${1:-env}" in
     cp "$OUT/env_loop.json" /tmp/warp/  # $OUT is new each call; later phases read it
     ;;
   train-e)
-    # About 5 minutes, after loop (and warp): the seed scaling at 16 envs per seed on the
-    # quickest profile, and QMIX beside MBVD for the update ratio.
+    # About 6 minutes, after loop (and warp): the seed scaling at 16 envs per seed on the
+    # quickest profile, QMIX beside MBVD for the update ratio, a second run's compile.
     best=$(python3 benchmarks/quickest_profile.py /tmp/warp/env_loop.json /tmp/warp/env_warp.json \
       --batch 128 || echo fast)
     echo "quickest at batch 128: $best"
@@ -57,6 +57,11 @@ case "${1:-env}" in
     timeout 100 python3 benchmarks/train_throughput.py --algos qmix --seeds 8 --envs-per-seed 16 \
       --chunks 1 --iters 1 --physics "$best" $X $W --json "$OUT/train_qmix.json" 2>&1 \
       | grep -v "^Module \|^Failed to import" | tee "$OUT/train_qmix.log"
+    # A second run of loop's first training configuration: its first chunk from the cache.
+    again=$(python3 benchmarks/quickest_profile.py /tmp/warp/env_loop.json --batch 128 || echo fast)
+    timeout 100 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 \
+      --chunks 1 --iters 1 --physics "$again" $X --compile-cache /tmp/jaxcache \
+      --json "$OUT/train_cached.json" 2>&1 | grep -v warp | tee "$OUT/train_cached.log"
     ;;
   prepare)
     # Only the set-up above: the wheels into /tmp/site, a warp half into /tmp/warp.

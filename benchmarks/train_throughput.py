@@ -30,6 +30,7 @@ from mbvd_jax import config as C
 from mbvd_jax.learner import update_step
 from mbvd_jax.replay import bytes_per_step
 from mbvd_jax.sharding import shard_runs
+from mbvd_jax.train import setup_compile_cache
 from mbvd_jax.trainer import make_train
 
 
@@ -132,12 +133,24 @@ def main():
     p.add_argument(
         "--devices", nargs="+", type=int, default=[1], help="device counts to shard the seeds over"
     )
+    p.add_argument(
+        "--compile-cache",
+        default="none",
+        help="JAX's persistent compilation cache directory, as the trainer's run.compile_cache "
+        "(a second process with the same directory measures a second run's first chunk)",
+    )
     p.add_argument("--json")
     add_extra_profile_arg(p)
     args = p.parse_args()
     register_extra_profiles(args.extra_profile)
+    setup_compile_cache(C.from_dict({"run": {"compile_cache": args.compile_cache}}))
     dev = jax.devices()[0]
-    header = {"device": dev.device_kind, "jax": jax.__version__, "date": time.strftime("%F")}
+    header = {
+        "device": dev.device_kind,
+        "jax": jax.__version__,
+        "date": time.strftime("%F"),
+        "compile_cache": args.compile_cache,
+    }
     print(json.dumps(header), flush=True)
     rows = []
     for env_name in args.envs:
