@@ -88,19 +88,28 @@ case "${1:-env}" in
     cp "$OUT/env_loop.json" /tmp/warp/  # $OUT is new each call; the warp phase reads it
     ;;
   warp)
-    # About 4 minutes: MJX's Warp backend (a CUDA graph per call) against the JAX
-    # backend's while and scan loops, then 8 seeds x 16 envs on the quickest at batch 128.
+    # About 8 minutes: MJX's Warp backend (a CUDA graph per call; its kernels compile on
+    # first use, so it goes first under a timeout of its own) against the JAX backend's
+    # while and scan loops (from loop or core if they ran), then 8 seeds x 16 and x 32
+    # envs on the quickest at batch 128.
     W="--extra-profile warpf:-:-:c:while:warp"  # "warp" (4 / 8) is in envs.PROFILES
-    timeout 120 python3 benchmarks/env_throughput.py --profiles warp fast_scan fast $X $W \
+    timeout 220 python3 benchmarks/env_throughput.py --profiles warp warpf $W \
       --batches 8 128 --small-steps 200 --no-raw \
       --json "$OUT/env_warp.json" 2>&1 | grep -v "^Module" | tee "$OUT/env_warp.log"
     cp "$OUT/env_warp.json" /tmp/warp/
+    if [ ! -f /tmp/warp/env_loop.json ]; then
+      timeout 120 python3 benchmarks/env_throughput.py --profiles fast fast_scan p3_4s $X \
+        --batches 8 128 --small-steps 200 --no-raw --json "$OUT/env_loop.json" 2>&1 \
+        | grep -v warp | tee "$OUT/env_loop.log"
+      cp "$OUT/env_loop.json" /tmp/warp/
+    fi
     best=$(python3 benchmarks/quickest_profile.py "$OUT/env_warp.json" /tmp/warp/env_loop.json \
       --batch 128 || echo fast)
     echo "quickest at batch 128: $best"
-    timeout 110 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 \
-      --chunks 1 --iters 1 --physics "$best" $X $W --json "$OUT/train_e.json" 2>&1 \
-      | grep -v "^Module" | tee "$OUT/train_e.log"
+    timeout 200 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 \
+      --envs-per-seed 16 32 --chunks 1 --iters 1 --physics "$best" $X $W \
+      --json "$OUT/train_warp.json" 2>&1 | grep -v "^Module \|^Failed to import" \
+      | tee "$OUT/train_warp.log"
     ;;
   env)
     python3 benchmarks/env_throughput.py --profiles fast p1_4 --extra-profile p1_4:1:4 \
