@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmark session, in phases that each fit one device call (< 10 min).
-#   bash benchmarks/run_gpu.sh prepare|loop|core|loop-short|warp|train-e|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 set -uo pipefail
 # A warm machine keeps /tmp/site from an earlier call, so a call may come without the wheels.
 if [ -d .whl ]; then
@@ -56,6 +56,18 @@ case "${1:-env}" in
     timeout 200 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 16 32 \
       --chunks 1 --iters 1 --physics "$best" $X --compile-cache /tmp/jaxcache \
       --json "$OUT/train_e.json" 2>&1 | grep -v warp | tee "$OUT/train_e.log"
+    ;;
+  min)
+    # About 4 minutes, the least worth a machine start: the solver loops at batch 8 and
+    # 128, then 8 seeds x 32 envs on the quicker.
+    timeout 110 python3 benchmarks/env_throughput.py --profiles fast_scan fast $X \
+      --batches 8 128 --small-steps 200 --no-raw --json "$OUT/env_loop.json" 2>&1 | grep -v warp \
+      | tee "$OUT/env_loop.log"
+    best=$(python3 benchmarks/quickest_profile.py "$OUT/env_loop.json" --batch 128 || echo fast)
+    echo "quickest at batch 128: $best"
+    timeout 130 python3 benchmarks/train_throughput.py --algos mbvd --seeds 8 --envs-per-seed 32 \
+      --chunks 1 --iters 1 --physics "$best" $X --json "$OUT/train_e.json" 2>&1 | grep -v warp \
+      | tee "$OUT/train_e.log"
     ;;
   train-e)
     # About 6 minutes, after loop (and warp): the seed scaling at 16 envs per seed on the
