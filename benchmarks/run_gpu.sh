@@ -60,7 +60,7 @@ case "${1:-env}" in
   min)
     # About 4 minutes, the least worth a machine start: the solver loops at batch 8 and
     # 128, then 8 seeds x 32 envs on the quicker.
-    timeout 110 python3 benchmarks/env_throughput.py --profiles fast_scan fast $X \
+    timeout 120 python3 benchmarks/env_throughput.py --profiles fast_scan fast $X \
       --batches 8 128 --small-steps 200 --no-raw --json "$OUT/env_loop.json" 2>&1 | grep -v warp \
       | tee "$OUT/env_loop.log"
     best=$(python3 benchmarks/quickest_profile.py "$OUT/env_loop.json" --batch 128 || echo fast)
