@@ -364,7 +364,8 @@ def world_model_forward(
     prior_in = joint(post_sample if prior_input == "sample" else post_mean)
     prev_latent = jnp.concatenate([jnp.zeros_like(prior_in[:1]), prior_in[:-1]])
     prev_actions = jnp.concatenate([jnp.zeros_like(actions[:1]), actions]).astype(jnp.int32)
-    prev_onehot = jax.nn.one_hot(prev_actions, num_actions, dtype=prev_latent.dtype)
+    # Index -1 one-hots to zeros: no previous action at t = 0 (the row is masked anyway).
+    prev_onehot = jax.nn.one_hot(prev_actions.at[0].set(-1), num_actions, dtype=prev_latent.dtype)
     prior_mask = valid & jnp.concatenate([jnp.zeros_like(valid[:1]), valid[:-1]])
     prior_mean, prior_logvar = apply(prev_latent, prev_onehot, method=WorldModel.prior)
     prior_sample = reparameterize(key_prior, prior_mean, prior_logvar)

@@ -61,6 +61,12 @@ def check_supported(cfg: Config, env) -> None:
             f"{cfg.env.name}: mbvd.fa_head predicts one mask per agent; it needs one "
             f"joint per agent (agents here drive up to {joints})"
         )
+    if cfg.mbvd.fa_head and not env.has_action_masks:
+        # Every action is always available here: the head would learn a constant mask.
+        raise ValueError(
+            f"{cfg.env.name}: mbvd.fa_head learns the env's action masks, and this env has "
+            "none (every action is always available); leave mbvd.fa_head=false"
+        )
 
 
 def build_learner(cfg: Config, env) -> Learner:

@@ -24,6 +24,7 @@ def run(argv, capsys):
     [
         (["--env", "cheetah"], "unknown scenario"),
         (["--env", "ant_4x2", "--set", "mbvd.fa_head=true"], "fa_head predicts one mask"),
+        (["--set", "mbvd.fa_head=true"], "fa_head learns the env's action masks"),
         (["--algo", "dqn"], "unknown algorithm 'dqn'"),
         (["--set", "train.nope=1"], "unknown key train.nope"),
         (["--set", "train.lr=0"], "train.lr: must be > 0"),
