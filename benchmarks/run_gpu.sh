@@ -1,6 +1,12 @@
 #!/usr/bin/env bash
 # The GPU benchmark session, in phases that each fit one device call (< 10 min).
 #   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+# Order for one session, by the device time left when a machine first starts (a start
+# takes about 1.5 minutes; a call that finds the machine warm starts nothing):
+#   >= 20 min: prepare (carry .whl .warp/a), warp (carry .warp/b), train-e
+#   >= 12 min: prepare, warp      >= 8 min: core (carry .whl)      >= 6 min: min (carry .whl)
+# The first call carries .whl: CPython 3.12 wheels of mujoco, mujoco-mjx and their small
+# dependencies (`pip download --no-deps`), for a machine whose Python lacks them.
 set -uo pipefail
 # A warm machine keeps /tmp/site from an earlier call, so a call may come without the wheels.
 if [ -d .whl ]; then
