@@ -4,7 +4,7 @@ One-step parity: from the same physics states (reached by MuJoCo C rollouts
 under random controls) and the same controls, one env step on both sides:
 max |qpos|, |qvel|, state, obs and reward differences, and for the state of
 the worst qvel error, how far C's own result moves when its start is rounded to
-float32 (the floor a float32 simulator can reach there).
+float32 (about the least error a float32 simulator can have there).
 Drift: a 1000-step trajectory under one action sequence from the same
 initial state; max and mean |state difference| at steps 1, 10, 100, 1000.
 
@@ -79,8 +79,9 @@ def state_from_c(env, gym, qpos, qvel):
 def c_rounding_change(gym, qpos, qvel, ctrl):
     """How far MuJoCo C's own one-step qvel moves when only its start is rounded to float32.
 
-    A float32 simulator cannot do better than this on the state: where contacts
-    make and break within the step, the rounding of the start alone is amplified.
+    A float32 simulator starts from that rounding, so this is about the least error
+    to expect of it there: where contacts make and break within the step, the
+    rounding of the start alone is amplified.
     """
     results = []
     for q, v in ((qpos, qvel), (qpos.astype(np.float32), qvel.astype(np.float32))):
