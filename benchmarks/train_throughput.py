@@ -143,7 +143,7 @@ def main():
     add_extra_profile_arg(p)
     args = p.parse_args()
     register_extra_profiles(args.extra_profile)
-    setup_compile_cache(C.from_dict({"run": {"compile_cache": args.compile_cache}}))
+    setup_compile_cache(args.compile_cache)
     dev = jax.devices()[0]
     header = {
         "device": dev.device_kind,

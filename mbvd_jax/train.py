@@ -116,11 +116,13 @@ def _comparable(cfg: C.Config) -> dict:
     return d
 
 
-def setup_compile_cache(cfg: C.Config) -> None:
-    """JAX's persistent compilation cache, so a second run of a config skips compiling."""
+def setup_compile_cache(where: str) -> None:
+    """JAX's persistent compilation cache, so a second run of a config skips compiling.
+
+    ``where``: ``run.compile_cache``, a directory, "auto" (a user cache) or "none".
+    """
     import jax
 
-    where = cfg.run.compile_cache
     if where == "none":
         return
     if where == "auto":
@@ -315,7 +317,7 @@ def main(argv=None) -> int:
         )
     env = make_env(cfg)  # a bad scenario fails before the run directory is touched
     run_dir = prepare_run_dir(cfg, args.run_dir, args.resume, args.overwrite)
-    setup_compile_cache(cfg)
+    setup_compile_cache(cfg.run.compile_cache)
     result = train(cfg, run_dir, resume=args.resume, env=env)
     if result.test_returns is not None and not math.isnan(float(result.test_returns.mean())):
         med = float(np.median(result.test_returns.mean(axis=1)))

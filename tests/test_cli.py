@@ -146,6 +146,7 @@ def check_run_dir(run_dir):
 CACHE_SCRIPT = """
 import json, sys
 from collections import Counter
+import jax
 import jax.monitoring
 sys.path.insert(0, {tests!r})
 import mbvd_jax.train as train_mod
@@ -154,6 +155,17 @@ from toy_env import CoordinationGame
 events = Counter()
 jax.monitoring.register_event_listener(lambda name, **kw: events.update([name]))
 train_mod.make_env = lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
+setup = train_mod.setup_compile_cache
+
+
+def setup_every_program(where):
+    # Every program, not those over the 1 s threshold: a compile time near the
+    # threshold would make the runs' entries depend on the machine's load.
+    setup(where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+
+
+train_mod.setup_compile_cache = setup_every_program
 argv = {argv!r}
 assert train_mod.main(argv) == 0
 print(json.dumps(dict(events)))
@@ -181,7 +193,7 @@ def test_second_run_of_a_config_reuses_the_compilation_cache(tmp_path):
     entries = programs()
     assert first.get("/jax/compilation_cache/cache_misses", 0) > 0 and entries
     second = train_once("b")
-    # Every program written by the first run (compile >= 1 s) is read back, none is missed.
+    # Every program written by the first run is read back, none is missed.
     assert second.get("/jax/compilation_cache/cache_hits", 0) == len(entries)
     assert second.get("/jax/compilation_cache/cache_misses", 0) == 0
     assert programs() == entries
