@@ -96,19 +96,18 @@ case "${1:-env}" in
       --physics "$best" $X $W
     ;;
   train-e)
-    # About 6 minutes, after loop (and warp): the seed scaling at 16 envs per seed on the
-    # quickest profile, QMIX beside MBVD for the update ratio, a second run's compile.
+    # About 6 minutes, after warp (or loop): the seed scaling at 16 envs per seed on the
+    # quickest profile, QMIX beside MBVD for the update ratio, then a second run of the
+    # 1-seed configuration, its first chunk from the persistent compilation cache the
+    # first run filled.
     best=$(quickest /tmp/warp/env_loop.json /tmp/warp/env_warp.json)
     echo "quickest at batch 128: $best"
     bench train_seeds 200 train_throughput --algos mbvd --seeds 1 32 --envs-per-seed 16 $T \
-      --physics "$best" $X $W
+      --physics "$best" $X $W --compile-cache /tmp/jaxcache
     bench train_qmix 100 train_throughput --algos qmix --seeds 8 --envs-per-seed 16 $T \
       --physics "$best" $X $W
-    # A second run of loop's (or core's) first training configuration: its first chunk
-    # from the persistent compilation cache.
-    again=$(quickest /tmp/warp/env_loop.json)
-    bench train_cached 100 train_throughput --algos mbvd --seeds 8 --envs-per-seed 16 $T \
-      --physics "$again" $X --compile-cache /tmp/jaxcache
+    bench train_cached 100 train_throughput --algos mbvd --seeds 1 --envs-per-seed 16 $T \
+      --physics "$best" $X $W --compile-cache /tmp/jaxcache
     ;;
   env)
     P="--profiles fast p1_4 --extra-profile p1_4:1:4"
