@@ -7,10 +7,32 @@
 See docs/envs.md.
 """
 
-from envs.env import EnvState, MultiAgentMujocoEnv
-from envs.physics import PROFILES, PhysicsProfile
-from envs.scenarios import list_scenarios, resolve, validate
-from envs.wrappers import AutoReset
+import contextlib
+import io
+import sys
+
+
+def _import_mjx_quietly() -> None:
+    """Import MJX, keeping its note about the optional warp-lang off stdout.
+
+    MJX prints "Failed to import warp" to stdout whenever warp-lang (its
+    optional Warp backend) is absent, which is the usual install; stdout stays
+    for results. Any other message of that import still goes to stderr.
+    """
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        import mujoco.mjx  # noqa: F401
+    other = [ln for ln in out.getvalue().splitlines() if "No module named 'warp'" not in ln]
+    if other:
+        print("\n".join(other), file=sys.stderr)
+
+
+_import_mjx_quietly()
+
+from envs.env import EnvState, MultiAgentMujocoEnv  # noqa: E402
+from envs.physics import PROFILES, PhysicsProfile  # noqa: E402
+from envs.scenarios import list_scenarios, resolve, validate  # noqa: E402
+from envs.wrappers import AutoReset  # noqa: E402
 
 __all__ = [
     "PROFILES",

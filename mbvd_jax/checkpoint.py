@@ -115,15 +115,18 @@ def config_record(cfg: C.Config) -> dict:
     return json.loads(json.dumps(C.to_dict(cfg)))
 
 
-def config_difference(saved: dict, cfg: C.Config) -> str | None:
-    """The first field where ``saved`` (a config record) and ``cfg`` differ, or None."""
+def config_difference(saved: dict, cfg: C.Config, where: str = "the checkpoint") -> str | None:
+    """The first field where ``saved`` (a config record, from ``where``) and ``cfg`` differ.
+
+    None when they agree on every field outside CONFIG_FREE_KEYS / _SECTIONS.
+    """
     there, here = _flatten(saved), _flatten(config_record(cfg))
     for key in sorted(set(there) | set(here)):
         if key in CONFIG_FREE_KEYS or key.split(".")[0] in CONFIG_FREE_SECTIONS:
             continue
         if key not in there or key not in here or there[key] != here[key]:
             return (
-                f"{key}: {there.get(key, '(absent)')!r} in the checkpoint, "
+                f"{key}: {there.get(key, '(absent)')!r} in {where}, "
                 f"{here.get(key, '(absent)')!r} here"
             )
     return None

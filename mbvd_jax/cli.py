@@ -54,8 +54,11 @@ def assemble_config(
     user: dict = {}
     for path in config_files:
         user = C.merge(user, C.load_yaml(path))
+    env_section = user.get("env") or {}
+    if not isinstance(env_section, dict):
+        raise C.ConfigError(f"env: expected a mapping such as {{name: ...}}, got {env_section!r}")
     algo = algo or user.get("algo") or C.Config().algo
-    env_name = env_name or (user.get("env") or {}).get("name") or C.EnvConfig().name
+    env_name = env_name or env_section.get("name") or C.EnvConfig().name
     data: dict = {}
     for f in preset_files(env_name, algo):
         data = C.merge(data, C.load_yaml(f))
@@ -69,7 +72,10 @@ def assemble_config(
         key, value = C.parse_assignment(text)
         data = C.set_dotted(data, key, value)
     if sweeps:
-        sweep = dict(data.get("sweep") or {})
+        sweep = data.get("sweep") or {}
+        if not isinstance(sweep, dict):
+            raise C.ConfigError(f"sweep: expected a mapping of dotted keys to lists, got {sweep!r}")
+        sweep = dict(sweep)
         for text in sweeps:
             key, values = C.parse_sweep(text)
             sweep[key] = values

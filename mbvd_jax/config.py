@@ -310,8 +310,12 @@ def set_dotted(data: dict, key: str, value) -> dict:
     parts = key.split(".")
     out = dict(data)
     node = out
-    for part in parts[:-1]:
-        node[part] = dict(node.get(part) or {})
+    for i, part in enumerate(parts[:-1]):
+        inner = node.get(part) or {}
+        if not isinstance(inner, dict):
+            where = ".".join(parts[: i + 1])
+            raise ConfigError(f"{where}: expected a mapping of fields, got {inner!r}")
+        node[part] = dict(inner)
         node = node[part]
     node[parts[-1]] = value
     return out

@@ -21,7 +21,8 @@ class ShardingError(ValueError):
 def choose_device_count(num_runs: int, requested: int, available: int) -> int:
     """Devices to use: ``requested`` (0 = as many as divide ``num_runs`` evenly)."""
     if requested > available:
-        raise ShardingError(f"run.devices={requested} but only {available} devices are visible")
+        visible = f"{available} device is" if available == 1 else f"{available} devices are"
+        raise ShardingError(f"run.devices={requested} but only {visible} visible")
     if requested:
         if num_runs % requested:
             raise ShardingError(

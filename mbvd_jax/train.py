@@ -77,8 +77,25 @@ def make_env(cfg: C.Config):
     return env
 
 
+def check_devices(cfg: C.Config) -> None:
+    """Refuse a ``run.devices`` that the visible devices or the run count cannot take."""
+    import jax
+
+    from mbvd_jax.sharding import ShardingError, choose_device_count
+
+    num_runs = len(C.sweep_points(cfg)) * cfg.train.seeds
+    try:
+        choose_device_count(num_runs, cfg.run.devices, len(jax.devices()))
+    except ShardingError as err:
+        raise UsageError(str(err)) from None
+
+
 def prepare_run_dir(cfg: C.Config, run_dir: str | None, resume: bool, overwrite: bool) -> Path:
-    """Create (or check, for --resume) the run directory without losing anything."""
+    """Create (or check, for --resume) the run directory without losing anything.
+
+    --overwrite deletes only a directory that holds a run (its config.yaml), so
+    a mistyped path cannot wipe unrelated files.
+    """
     if resume and overwrite:
         raise UsageError("--resume and --overwrite exclude each other")
     if run_dir is None:
@@ -87,14 +104,19 @@ def prepare_run_dir(cfg: C.Config, run_dir: str | None, resume: bool, overwrite:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         run_dir = f"runs/{cfg.env.name.replace('|', '_')}-{cfg.algo}-{stamp}"
     path = Path(run_dir)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"run directory {path} is a file, not a directory")
     if resume:
         if not (path / "config.yaml").is_file():
             raise UsageError(f"--resume: {path} holds no run (no config.yaml)")
+        from mbvd_jax.checkpoint import config_difference, config_record
+
         saved = C.from_dict(C.load_yaml(path / "config.yaml"))
-        if _comparable(saved) != _comparable(cfg):
+        diff = config_difference(config_record(saved), cfg, "config.yaml")
+        if diff is not None:
             raise UsageError(
-                f"--resume: the config differs from the one saved in {path} "
-                "(only train.total_steps may change)"
+                f"--resume: the config differs from the one saved in {path}: {diff}; "
+                "only train.total_steps and the run section may change"
             )
         return path
     if path.exists() and any(path.iterdir()):
@@ -103,17 +125,16 @@ def prepare_run_dir(cfg: C.Config, run_dir: str | None, resume: bool, overwrite:
                 f"run directory {path} exists; pass --resume to continue it or "
                 "--overwrite to replace it"
             )
+        if not (path / "config.yaml").is_file():
+            raise UsageError(
+                f"--overwrite: {path} holds no run (no config.yaml); refusing to delete it"
+            )
         shutil.rmtree(path)
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UsageError(f"cannot create run directory {path}: {err.strerror}") from None
     return path
-
-
-def _comparable(cfg: C.Config) -> dict:
-    d = C.to_dict(cfg)
-    d["train"].pop("total_steps")
-    for key in ("progress", "tensorboard", "compile_cache", "devices"):
-        d["run"].pop(key)
-    return d
 
 
 def setup_compile_cache(where: str) -> None:
@@ -287,10 +308,10 @@ def _stop_if_nonfinite(metrics, ts, runs, labels, manager) -> None:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    for name in ("seeds", "total_steps", "devices"):
+    for name, low in (("seeds", 1), ("total_steps", 1), ("devices", 0)):
         v = getattr(args, name)
-        if v is not None and v < (0 if name == "devices" else 1):
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+        if v is not None and v < low:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= {low}, got {v}")
     extra = {
         "train.seeds": args.seeds,
         "train.total_steps": args.total_steps,
@@ -315,7 +336,9 @@ def main(argv=None) -> int:
             sweeps=args.sweep,
             extra=extra,
         )
-    env = make_env(cfg)  # a bad scenario fails before the run directory is touched
+    # Bad scenarios and device counts fail before the run directory is touched.
+    env = make_env(cfg)
+    check_devices(cfg)
     run_dir = prepare_run_dir(cfg, args.run_dir, args.resume, args.overwrite)
     setup_compile_cache(cfg.run.compile_cache)
     result = train(cfg, run_dir, resume=args.resume, env=env)

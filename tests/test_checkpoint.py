@@ -240,13 +240,20 @@ def test_existing_run_dir_needs_resume_or_overwrite(tmp_path):
         prepare_run_dir(cfg, str(run_dir), resume=True, overwrite=True)
     with pytest.raises(UsageError, match=r"no config\.yaml"):
         prepare_run_dir(cfg, str(run_dir), resume=True, overwrite=False)
+    # --overwrite deletes a run directory only: this one holds no config.yaml.
+    with pytest.raises(UsageError, match=r"holds no run \(no config\.yaml\); refusing"):
+        prepare_run_dir(cfg, str(run_dir), resume=False, overwrite=True)
+    assert (run_dir / "notes.txt").read_text() == "precious"
+    dump = __import__("yaml").safe_dump
+    (run_dir / "config.yaml").write_text(dump(C.to_dict(C.replace_dotted(cfg, "train.lr", 1e-3))))
+    with pytest.raises(UsageError, match=r"config differs .*: train\.lr: 0\.001 in config\.yaml"):
+        prepare_run_dir(cfg, str(run_dir), resume=True, overwrite=False)
+    # The run section and the run length may change on resume, as for a checkpoint.
+    later = C.replace_dotted(C.replace_dotted(cfg, "run.eval_every", 7), "train.total_steps", 99)
+    (run_dir / "config.yaml").write_text(dump(C.to_dict(cfg)))
+    assert prepare_run_dir(later, str(run_dir), resume=True, overwrite=False) == run_dir
     assert prepare_run_dir(cfg, str(run_dir), resume=False, overwrite=True) == run_dir
     assert not any(run_dir.iterdir())
-    (run_dir / "config.yaml").write_text(
-        __import__("yaml").safe_dump(C.to_dict(C.replace_dotted(cfg, "train.lr", 1e-3)))
-    )
-    with pytest.raises(UsageError, match="config differs"):
-        prepare_run_dir(cfg, str(run_dir), resume=True, overwrite=False)
     # An empty directory may be used; a fresh one is created.
     empty = tmp_path / "empty"
     empty.mkdir()

@@ -32,6 +32,8 @@ def run(argv, capsys):
         (["--set", "train.batch_size=0"], "train.batch_size: must be >= 1"),
         (["--seeds", "0"], "--seeds must be >= 1"),
         (["--total-steps", "-5"], "--total-steps must be >= 1"),
+        (["--devices", "-1"], "--devices must be >= 0"),
+        (["--devices", "64"], "run.devices=64 but only"),
         (["--set", "env.num_bins=1"], "num_bins"),
         (["--sweep", "model.hidden_dim=32,64"], "cannot be swept"),
         (["--resume"], "--resume needs --run-dir"),
@@ -65,6 +67,43 @@ def test_existing_run_dir_is_never_overwritten(capsys, tmp_path):
     code, err = run(["--run-dir", str(run_dir), "--resume"], capsys)
     assert code == 2 and "no config.yaml" in err[0]
     assert (run_dir / "metrics.csv").read_text() == "precious\n"
+
+
+@pytest.mark.parametrize(
+    "text, flags, needle",
+    [
+        ("env: hopper_3x1\n", [], "env: expected a mapping"),
+        ("train: 5\n", ["--set", "train.lr=0.1"], "train: expected a mapping of fields"),
+        ("sweep: [1]\n", ["--sweep", "train.lr=0.1,0.2"], "sweep: expected a mapping"),
+    ],
+)
+def test_config_file_of_the_wrong_shape(text, flags, needle, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "c.yaml").write_text(text)
+    code, err = run(["--config", "c.yaml", *flags], capsys)
+    assert code == 2
+    assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_run_dir_that_is_a_file_or_cannot_be_made(capsys, tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("precious\n")
+    code, err = run(["--env", "hopper_3x1", "--run-dir", str(afile)], capsys)
+    assert code == 2 and len(err) == 1 and "is a file, not a directory" in err[0], err
+    assert afile.read_text() == "precious\n"
+    code, err = run(["--env", "hopper_3x1", "--run-dir", str(afile / "sub")], capsys)
+    assert code == 2 and len(err) == 1 and "is a file" not in err[0], err
+    assert "cannot create run directory" in err[0], err
+
+
+def test_overwrite_deletes_only_a_run_directory(capsys, tmp_path):
+    folder = tmp_path / "work"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("precious\n")
+    code, err = run(["--env", "hopper_3x1", "--run-dir", str(folder), "--overwrite"], capsys)
+    assert code == 2 and len(err) == 1 and "holds no run" in err[0], err
+    assert (folder / "notes.txt").read_text() == "precious\n"
 
 
 def test_subprocess_error_has_no_traceback(tmp_path):
