@@ -9,9 +9,13 @@ Drift: a 1000-step trajectory under one action sequence from the same
 initial state; max and mean |state difference| at steps 1, 10, 100, 1000.
 
     python benchmarks/env_parity.py [--robots ant humanoid] [--profiles fast]
+
+The default profiles are those on MJX's JAX backend; a Warp one (`warp`) needs
+warp-lang (MJX's `warp` extra) and is measured only when asked for.
 """
 
 import argparse
+import importlib.util
 import json
 import time
 
@@ -151,10 +155,29 @@ def measure(robot: str, profile: str, count: int, drift_steps: int):
     return out
 
 
+def check_profiles(names: list[str]) -> None:
+    """Exit with one line naming the problem if a profile is unknown or lacks its backend."""
+    for name in names:
+        if name not in envs.PROFILES:
+            raise SystemExit(f"--profiles {name}: unknown; choose from {', '.join(envs.PROFILES)}")
+        if envs.PROFILES[name].impl == "warp" and importlib.util.find_spec("warp") is None:
+            raise SystemExit(
+                f"--profiles {name}: runs on MJX's Warp backend, which needs warp-lang "
+                "(pip install 'mujoco-mjx[warp]'), not installed here"
+            )
+
+
 def main():
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--robots", nargs="*", default=list(SCENARIO))
-    parser.add_argument("--profiles", nargs="*", default=list(envs.PROFILES))
+    parser.add_argument(
+        "--profiles",
+        nargs="*",
+        default=[name for name, p in envs.PROFILES.items() if p.impl != "warp"],
+        help="physics profiles (default: those not on the Warp backend, which needs warp-lang)",
+    )
     parser.add_argument("--states", type=int, default=8)
     parser.add_argument("--drift-steps", type=int, default=1000)
     add_extra_profile_arg(parser)
@@ -162,6 +185,7 @@ def main():
     args.profiles += [
         n for n in register_extra_profiles(args.extra_profile) if n not in args.profiles
     ]
+    check_profiles(args.profiles)
     for robot in args.robots:
         for profile in args.profiles:
             print(json.dumps(measure(robot, profile, args.states, args.drift_steps)), flush=True)

@@ -4,8 +4,8 @@
         --batches 8 32 128 1024 8192 65536 --json out.json [--mamujoco]
 
 For each (scenario, profile, batch): one jitted ``lax.scan`` of ``steps`` env
-steps over a vmapped batch with random actions, timed on its second call
-(compile excluded). "raw" is ``frame_skip`` x ``mjx.step`` on the same MJX
+steps over a vmapped batch with random actions, timed as the faster of two calls
+after the first (compile excluded). "raw" is ``frame_skip`` x ``mjx.step`` on the same MJX
 model with random controls and nothing else (no observations, reward or
 termination): the floor the suite is measured against. ``--mamujoco`` adds
 Gymnasium-Robotics MaMuJoCo (MuJoCo C) in this one process.
@@ -20,23 +20,11 @@ import time
 
 import jax
 import jax.numpy as jnp
+from _timing import timed
 from mujoco import mjx
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
-
-
-def _time(fn, *args, repeats: int = 2) -> tuple[float, float]:
-    """Seconds of the fastest of ``repeats`` calls, and of the first (compile) call."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best, first
 
 
 def suite_loop(env, batch: int, steps: int):
@@ -149,7 +137,7 @@ def main():
             for batch in args.batches:
                 steps = args.small_steps if batch <= 256 else args.large_steps
                 key = jax.random.key(0)
-                t_suite, first = _time(suite_loop(env, batch, steps), key)
+                t_suite, first = timed(suite_loop(env, batch, steps), key, repeats=2, reduce=min)
                 row = {
                     "scenario": scenario,
                     "profile": profile,
@@ -159,7 +147,7 @@ def main():
                     "suite_first_call_s": first,
                 }
                 if not args.no_raw:
-                    t_raw, _ = _time(raw_loop(env, batch, steps), key)
+                    t_raw, _ = timed(raw_loop(env, batch, steps), key, repeats=2, reduce=min)
                     row.update(
                         raw_sps=batch * steps / t_raw,
                         raw_ms_per_step=1e3 * t_raw / steps,

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# warp-lang for MJX's Warp backend, packed to travel to the GPU machine in two calls:
-# an xz tar of the wheel's contents split into .warp/a and .warp/b, each small enough to go
-# beside the other wheels. Left out: examples, tests and warp-clang.so (Warp's CPU kernel
+# warp-lang for MJX's Warp backend, packed for the GPU machine (no network access): an xz
+# tar of the wheel's contents split in two halves of 41 MB each, .warp/a and .warp/b, since
+# a transfer to the GPU machine is limited to 64 MiB per command and a half has to fit
+# beside the .whl wheels. Left out: examples, tests and warp-clang.so (Warp's CPU kernel
 # compiler; the GPU path compiles with NVRTC). run_gpu.sh unpacks them into /tmp/site.
 #   bash benchmarks/pack_warp.sh [VERSION]   (default: the version mujoco-mjx asks for)
 set -euo pipefail

@@ -13,11 +13,10 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
+from _timing import timed
 
 import envs
 from mbvd_jax import config as C
@@ -27,14 +26,9 @@ from mbvd_jax.state import hyper_from_config
 from mbvd_jax.trainer import build_learner, init_params
 
 
-def timed(fn, *args, repeats=5):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def median_s(fn, *args) -> float:
+    """Median seconds of 5 calls, compile excluded."""
+    return timed(fn, *args)[0]
 
 
 def random_batch(env, batch, key):
@@ -81,12 +75,12 @@ def main():
         hp = hyper_from_config(cfg)
         if algo == "qmix":
             fwd = jax.jit(functools.partial(_unroll, learner))
-            rows["agent_unroll_fwd_s"] = timed(fwd, params, batch)
+            rows["agent_unroll_fwd_s"] = median_s(fwd, params, batch)
         total = functools.partial(_total_loss, learner, hp)
         loss = jax.jit(total)
         grad = jax.jit(jax.value_and_grad(total))
-        rows[f"{algo}_loss_fwd_s"] = timed(loss, params, batch)
-        rows[f"{algo}_value_and_grad_s"] = timed(grad, params, batch)
+        rows[f"{algo}_loss_fwd_s"] = median_s(loss, params, batch)
+        rows[f"{algo}_value_and_grad_s"] = median_s(grad, params, batch)
     rows["mbvd_over_qmix_grad"] = rows["mbvd_value_and_grad_s"] / rows["qmix_value_and_grad_s"]
     print(json.dumps(rows, indent=1))
     if args.json:

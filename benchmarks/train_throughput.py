@@ -22,6 +22,7 @@ import math
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from profiles import add_extra_profile_arg, register_extra_profiles
 
@@ -104,7 +105,7 @@ def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_d
         "iteration_s": run_s / (chunks * iters),
         "replay_bytes_per_step": bytes_per_step(one_buffer, T),
         "state_actions_reward_flags_bytes": (
-            env.state_size * 4 + math.prod(env.action_shape) + 4 + 2
+            env.state_size * jnp.dtype(state_dtype).itemsize + math.prod(env.action_shape) + 4 + 2
         ),
         "mem_per_seed_gb": None if mem0 is None else (mem1 - mem0) / seeds / 1e9,
         "peak_gb": None,

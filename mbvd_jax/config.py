@@ -47,7 +47,11 @@ class EnvConfig:
     episode_limit: int = _f(1000, "steps before an episode is truncated", low=1)
     num_bins: int = _f(31, "atomic actions per joint (K)", low=2)
     obs_k: int = _f(1, "observation distance in the joint graph", low=0)
-    physics: str = _f("default", "physics profile: default (the scenario's), faithful or fast")
+    physics: str = _f(
+        "default",
+        "physics profile: default (the scenario's), faithful, fast or warp (MJX's Warp "
+        "backend, needs warp-lang)",
+    )
 
     def overrides(self) -> dict[str, Any]:
         out = {"episode_limit": self.episode_limit, "num_bins": self.num_bins, "obs_k": self.obs_k}
@@ -363,12 +367,6 @@ def sweepable_fields() -> list[str]:
     return out
 
 
-def get_dotted(cfg, key: str):
-    for part in key.split("."):
-        cfg = getattr(cfg, part)
-    return cfg
-
-
 def replace_dotted(cfg, key: str, value):
     head, _, rest = key.partition(".")
     if not rest:
@@ -394,11 +392,8 @@ def validate(cfg: Config) -> None:
     if cfg.train.batch_size > cfg.train.buffer_size:
         raise ConfigError("train.batch_size must not exceed train.buffer_size")
     for point in sweep_points(cfg):
-        point_cfg = cfg
-        for key, value in point.items():
-            point_cfg = replace_dotted(point_cfg, key, value)
         where = f" (at sweep point {point})" if point else ""
-        _check_point(point_cfg, where)
+        _check_point(point_config(cfg, point), where)
 
 
 def sweep_points(cfg: Config) -> list[dict[str, Any]]:
@@ -408,6 +403,13 @@ def sweep_points(cfg: Config) -> list[dict[str, Any]]:
         dict(zip(keys, combo, strict=True))
         for combo in itertools.product(*(cfg.sweep[k] for k in keys))
     ]
+
+
+def point_config(cfg: Config, point: dict[str, Any]) -> Config:
+    """The config of one sweep point: its swept values set, no sweep left."""
+    for key, value in point.items():
+        cfg = replace_dotted(cfg, key, value)
+    return dataclasses.replace(cfg, sweep={})
 
 
 def describe(cls=Config, prefix: str = "") -> list[str]:

@@ -1,6 +1,6 @@
 """MBVD imagination module: posterior VAE, latent transition prior, k-step rollout, aggregator.
 
-Spec: ``docs/mbvd-algorithm.md`` sections 2-4. Shapes: ``n`` agents, ``A`` actions,
+Described in ``docs/mbvd.md`` (after Xu et al., NeurIPS 2022). Shapes: ``n`` agents, ``A`` actions,
 ``H`` agent hidden size, ``z`` latent per agent, ``Z = n * z``, ``M`` MLP width,
 ``S`` global state size, ``k`` horizon; axis order time, batch, agents, features.
 

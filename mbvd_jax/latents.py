@@ -28,6 +28,7 @@ from mbvd_jax import config as C
 from mbvd_jax.algos import get_algo
 from mbvd_jax.cli import OneLineParser, UsageError, run_main
 from mbvd_jax.collect import collect
+from mbvd_jax.evaluate import load_run_config, restore
 from mbvd_jax.learner import agent_forward, time_major, valid_states
 from mbvd_jax.networks import AgentRNN
 from mbvd_jax.normalize import normalize
@@ -227,33 +228,13 @@ def build_parser() -> OneLineParser:
 
 def read_config(run_dir: Path) -> C.Config:
     """The saved config of a run directory, refused unless its algorithm has latents."""
-    cfg_path = run_dir / "config.yaml"
-    if not cfg_path.is_file():
-        raise UsageError(f"{run_dir} holds no run (no config.yaml)")
-    cfg = C.from_dict(C.load_yaml(cfg_path))
+    cfg = load_run_config(run_dir)
     if not has_latents(cfg.algo):
         raise UsageError(
             f"algorithm {cfg.algo!r} trains no world model, so it has no latents "
             "(use a mbvd or qmix_ls run)"
         )
     return cfg
-
-
-def restore_runs(run_dir: Path, cfg: C.Config, trainer, step: int | None):
-    """``(step, ts)``: the checkpointed carry of every run, without the replay buffers."""
-    from mbvd_jax import checkpoint as ckpt
-
-    # An abstract template: init() would allocate every run's replay buffer for nothing.
-    template = jax.eval_shape(trainer.init)
-    try:
-        manager = ckpt.CheckpointManager(run_dir, cfg, read_only=True)
-        try:
-            step, ts, _ = manager.restore(template, step=step, with_buffer=False)
-        finally:
-            manager.close()
-    except ckpt.CheckpointError as err:
-        raise UsageError(str(err)) from None
-    return step, ts.replace(buffer=None)
 
 
 def main(argv=None) -> int:
@@ -275,7 +256,7 @@ def main(argv=None) -> int:
     # trainer of the saved config can be built on the env that plays; the
     # replay buffer, whose shape does, is not restored.
     trainer = make_train(cfg, env)
-    step, ts = restore_runs(run_dir, cfg, trainer, args.step)
+    step, ts = restore(run_dir, cfg, trainer, args.step)
     runs = len(trainer.runs)
     if not 0 <= args.seed_index < runs:
         raise UsageError(

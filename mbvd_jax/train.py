@@ -19,6 +19,7 @@ import numpy as np
 import yaml
 
 from mbvd_jax import config as C
+from mbvd_jax.algos import ALGOS
 from mbvd_jax.cli import OneLineParser, UsageError, assemble_config, run_main
 
 
@@ -28,11 +29,14 @@ def build_parser() -> OneLineParser:
         description="Train a value-decomposition learner on a multi-agent MuJoCo (MJX) task. "
         "Config precedence: defaults < configs/algo/ALGO.yaml < configs/env/ENV.yaml < "
         "--config < flags < --set < --sweep.",
-        epilog="Config fields (set with --set section.key=value):\n  " + "\n  ".join(C.describe()),
+        epilog="Algorithms (--algo):\n  "
+        + "\n  ".join(f"{name:<8} {spec.summary}" for name, spec in ALGOS.items())
+        + "\n\nConfig fields (set with --set section.key=value):\n  "
+        + "\n  ".join(C.describe()),
         formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
     )
     p.add_argument("--env", help="scenario, e.g. halfcheetah_6x1 (see envs.list_scenarios())")
-    p.add_argument("--algo", help="mbvd (default), qmix, vdn, qmix_rs or qmix_ls")
+    p.add_argument("--algo", help=f"algorithm, default {C.Config().algo}: {', '.join(ALGOS)}")
     p.add_argument("--seeds", type=int, help="seeds trained side by side (train.seeds)")
     p.add_argument("--total-steps", type=int, help="env steps per seed (train.total_steps)")
     p.add_argument(
@@ -234,7 +238,7 @@ def train(
             steps = int(np.min(np.asarray(metrics["env_steps"])[:, -1]))
             elapsed = time.perf_counter() - t0
             sps = (steps - prev) * len(runs) / max(elapsed, 1e-9)
-            _stop_if_nonfinite(metrics, ts, runs, labels, manager)
+            _stop_if_nonfinite(metrics, ts, runs, manager)
             rows = summarize_chunk({k: v for k, v in metrics.items() if k != "nonfinite"})
             test = None
             if steps >= next_eval or steps >= cfg.train.total_steps:
@@ -285,7 +289,7 @@ class NonFiniteLoss(UsageError):
     """Training diverged; reported in one line, the last good checkpoint stays."""
 
 
-def _stop_if_nonfinite(metrics, ts, runs, labels, manager) -> None:
+def _stop_if_nonfinite(metrics, ts, runs, manager) -> None:
     """Raise NonFiniteLoss naming the first diverged run, before its state is saved."""
     from mbvd_jax import checkpoint as ckpt
 

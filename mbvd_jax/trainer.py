@@ -8,7 +8,6 @@ calls.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +17,7 @@ import numpy as np
 
 from mbvd_jax.algos import get_algo
 from mbvd_jax.collect import collect, empty_episode
-from mbvd_jax.config import Config, replace_dotted, sweep_points
+from mbvd_jax.config import Config, point_config, sweep_points
 from mbvd_jax.learner import Learner, target_sync, update_step, valid_states
 from mbvd_jax.networks import AgentRNN, make_mixer
 from mbvd_jax.normalize import norm_init, norm_update
@@ -45,12 +44,6 @@ def enumerate_runs(cfg: Config) -> list[RunInfo]:
         for s in range(cfg.train.seeds):
             runs.append(RunInfo(len(runs), cfg.train.seed + s, point))
     return runs
-
-
-def point_config(cfg: Config, point: dict[str, Any]) -> Config:
-    for key, value in point.items():
-        cfg = replace_dotted(cfg, key, value)
-    return dataclasses.replace(cfg, sweep={})
 
 
 def check_supported(cfg: Config, env) -> None:
@@ -130,7 +123,6 @@ class Trainer:
     runs: list[RunInfo]
     iterations_per_chunk: int
     learner: Learner
-    hypers: Any
 
 
 def init_params(learner: Learner, env, key):
@@ -247,7 +239,6 @@ def make_train(cfg: Config, env) -> Trainer:
         runs=runs,
         iterations_per_chunk=iters,
         learner=learner,
-        hypers=hypers,
     )
 
 

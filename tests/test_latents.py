@@ -11,6 +11,7 @@ import mbvd_jax.train as train_mod
 from mbvd_jax import config as C
 from mbvd_jax import latents
 from mbvd_jax.cli import run_main
+from mbvd_jax.evaluate import restore
 from mbvd_jax.imagination import WorldModel
 from mbvd_jax.networks import AgentRNN
 from mbvd_jax.trainer import make_train
@@ -75,7 +76,7 @@ def test_episode_latents_follow_the_learners_rollout(mbvd_run):
     cfg, run_dir = mbvd_run
     env = toy_env_for(cfg)
     trainer = make_train(cfg, env)
-    _, ts = latents.restore_runs(run_dir, cfg, trainer, None)
+    _, ts = restore(run_dir, cfg, trainer, None)
     one = jax.tree.map(lambda x: x[1], ts)
     lat = jax.device_get(
         jax.jit(lambda s, k: latents.episode_latents(trainer, s, env, k))(one, jax.random.key(0))
