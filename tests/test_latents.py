@@ -136,7 +136,9 @@ def test_bad_input_is_one_line_exit_2(mbvd_run, toy_make_env, tmp_path, capsys):
         assert code == 2
         assert len(err) == 1 and needle in err[0], err
 
-    check(["--run", str(tmp_path / "nope"), "--out", out], "no config.yaml")
+    check(["--run", str(tmp_path / "nope"), "--out", out], "nope not found")
+    (tmp_path / "bare").mkdir()
+    check(["--run", str(tmp_path / "bare"), "--out", out], "no config.yaml")
     check(["--run", str(run_dir), "--out", out, "--seed-index", "2"], "--seed-index")
     check(["--run", str(run_dir), "--out", out, "--seed-index", "-1"], "--seed-index")
     check(["--run", str(run_dir), "--out", out, "--step", "7"], "no checkpoint at step 7")
