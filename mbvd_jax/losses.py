@@ -1,4 +1,4 @@
-"""TD targets, double-Q action selection, masks and masked means.
+"""TD targets, double-Q action selection and masked means.
 
 Shapes: `[T, B]` per step, `[T, B, n]` per agent, `[T, B, n, A]` per action;
 time is axis 0 wherever a function looks along time.
@@ -63,18 +63,3 @@ def td_loss(q_tot: jax.Array, y: jax.Array, mask: jax.Array) -> jax.Array:
     targets (and hence the target networks) by mistake.
     """
     return masked_mean(jnp.square(jax.lax.stop_gradient(y) - q_tot), mask)
-
-
-def mask_from(filled: jax.Array, terminated: jax.Array) -> jax.Array:
-    """Float mask `[T, B]` of steps that count in the TD loss.
-
-    `mask[t] = filled[t] * (1 - any(terminated[:t]))`: a step counts if it was
-    really taken and no earlier step of the episode terminated. The terminal step
-    itself counts (its target simply does not bootstrap). PyMARL multiplies by
-    `terminated[t - 1]` only, which equals this when nothing after a termination
-    is marked filled; the cumulative form also holds when a fixed-length collector
-    keeps flagging steps after the end.
-    """
-    term = terminated.astype(jnp.float32)
-    ended_before = jnp.cumsum(term, axis=0) - term
-    return filled.astype(jnp.float32) * (ended_before == 0).astype(jnp.float32)

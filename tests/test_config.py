@@ -1,5 +1,7 @@
 """Config loading: strict keys, types, bounds, dotted overrides and sweeps."""
 
+import re
+
 import pytest
 
 from mbvd_jax import config as C
@@ -10,9 +12,24 @@ def test_default_yaml_is_in_sync_and_documents_every_field():
     text = (CONFIG_DIR / "default.yaml").read_text()
     assert text == C.default_yaml()
     assert C.from_dict(C.load_yaml(CONFIG_DIR / "default.yaml")) == C.Config()
+    # Every field is written (in its section) with its help on the line above.
+    comment_of, section, above = {}, None, ""
+    for row in text.splitlines():
+        m = re.fullmatch(r"(  )?(\w+):(.*)", row)
+        if m and not m[1] and m[3].startswith("  # "):
+            section = m[2]  # a section header, "env:  # scenario"
+        elif m:
+            comment_of[f"{section}.{m[2]}" if m[1] else m[2]] = above
+        above = row
     for line in C.describe():
-        key = line.split(" ")[0].split(".")[-1]
-        assert f"  {key}:" in text or f"{key}:" in text
+        dotted, rest = line.split(" ", 1)
+        help_text = rest.split(": ", 1)[1]
+        assert comment_of[dotted].lstrip().startswith(f"# {help_text}"), dotted
+    # A hand-written excerpt: comment, choices and sweepability notes, value.
+    assert "mbvd:  # imagination\n  # imagined rollout horizon k\n  horizon: 3\n" in text
+    assert "  # KL balancing: weight of the posterior side (sweepable)\n  kl_alpha: 0.3\n" in text
+    assert "  # hidden states the posterior encodes (one of target, online)\n" in text
+    assert "# algorithm (see `mbvd_jax.algos.ALGOS`)\nalgo: mbvd\n" in text
 
 
 def test_every_preset_file_loads():

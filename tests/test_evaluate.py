@@ -71,8 +71,12 @@ def make_body_env(cfg):
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    """A finished run: two sweep points x one seed, checkpoints at steps 16 and 32."""
+def trained(tmp_path_factory):
+    """A finished run: two sweep points x one seed, checkpoints at steps 16 and 32.
+
+    Returns ``(cfg, result)``; ``result.state`` is the final carry as training left
+    it in memory (never saved nor restored).
+    """
     cfg = C.from_dict(
         {
             "algo": "vdn",
@@ -92,8 +96,12 @@ def run_dir(tmp_path_factory):
     )
     path = tmp_path_factory.mktemp("eval") / "run"
     path = train_mod.prepare_run_dir(cfg, str(path), resume=False, overwrite=False)
-    train_mod.train(cfg, path, env=make_body_env(cfg))
-    return path
+    return cfg, train_mod.train(cfg, path, env=make_body_env(cfg))
+
+
+@pytest.fixture(scope="module")
+def run_dir(trained):
+    return trained[1].run_dir
 
 
 @pytest.fixture
@@ -107,7 +115,7 @@ def run(argv, capsys):
     return code, out.out.strip().splitlines(), out.err.strip().splitlines()
 
 
-def test_json_has_one_list_of_returns_per_run(run_dir, body_env, capsys):
+def test_json_has_one_list_of_returns_per_run(trained, run_dir, body_env, capsys):
     code, out, _ = run(["--run", str(run_dir), "--json", "--episodes", "3"], capsys)
     assert code == 0 and len(out) == 1
     result = json.loads(out[0])
@@ -115,7 +123,18 @@ def test_json_has_one_list_of_returns_per_run(run_dir, body_env, capsys):
     assert result["labels"] == ["train.lr=0.0005/seed0", "train.lr=0.001/seed0"]
     returns = np.asarray(result["returns"])
     assert returns.shape == (2, 3)
-    assert ((returns >= 0) & (returns <= 4)).all()  # 0..4 rewarded steps per episode
+    # 0..4 rewarded steps (reward 1 each) per episode.
+    assert ((returns >= 0) & (returns <= 4)).all() and (returns == np.round(returns)).all()
+    # The same greedy episodes (eval seed 0, 3 per run) played by the final carry of
+    # training, taken from memory: the restored checkpoint is that carry.
+    import jax
+
+    from mbvd_jax.trainer import make_train
+
+    cfg, final = trained
+    cfg = C.replace_dotted(cfg, "run.eval_episodes", 3)
+    want = make_train(cfg, make_body_env(cfg)).evaluate(final.state, jax.random.key(0))
+    np.testing.assert_array_equal(returns, np.asarray(want))
     np.testing.assert_allclose(result["mean"], returns.mean(axis=1))
     np.testing.assert_allclose(result["std"], returns.std(axis=1))
     assert result["median"] == pytest.approx(np.median(returns.mean(axis=1)))

@@ -149,8 +149,8 @@ def test_parameter_count_independent_of_horizon():
     s5, _, m5 = forward(wm, p, batch, horizon=5)
     assert s1.shape == s5.shape == (T + 1, B, S)
     assert "imagine_err_5" in m5 and "imagine_err_2" not in m1
-    # Mixer state concat(s_t, s_roll_t) has size 2S.
-    assert jnp.concatenate([batch["states"], s5], -1).shape == (T + 1, B, 2 * S)
+    # Same parameters, other rollout: the aggregated state reads k + 1 latents.
+    assert not jnp.allclose(s1, s5)
     # The aggregator holds one GRU cell: 3 input kernels [Z, S], 3 recurrent [S, S], 4 biases.
     assert count(p["params"]["aggregator"]) == 3 * Z * S + 3 * S * S + 4 * S
     _wm_rs, p_rs = make_wm(aggregate_states=True)

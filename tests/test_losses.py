@@ -2,15 +2,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from toy_env import CoordinationGame
 
+from mbvd_jax import config as C
+from mbvd_jax.collect import Episode
+from mbvd_jax.learner import loss_fn
 from mbvd_jax.losses import (
     double_q_next_actions,
     gather_q,
-    mask_from,
     masked_mean,
     td_loss,
     td_targets,
 )
+from mbvd_jax.state import hyper_from_config
+from mbvd_jax.trainer import build_learner, init_params
 
 # T = 4 steps, B = 2 episodes.
 # Episode b=0 terminates at t=1; t=2,3 are unfilled padding.
@@ -37,21 +42,45 @@ def test_td_targets_traced_gamma():
     np.testing.assert_allclose(ys[1], td_targets(REWARDS, TERMINATED, NEXT_Q, GAMMA))
 
 
-def test_mask_from():
-    mask = mask_from(FILLED, TERMINATED)
-    np.testing.assert_array_equal(mask, [[1, 1], [1, 1], [0, 1], [0, 1]])
-    # Steps after a termination are masked even when a collector marks them filled.
-    filled = jnp.ones((4, 1), bool)
-    term = jnp.array([[0], [1], [1], [0]], bool)
-    np.testing.assert_array_equal(mask_from(filled, term)[:, 0], [1, 1, 0, 0])
-
-
 def test_td_loss_by_hand():
     q_tot = jnp.array([[5.0, 2.5], [3.0, 0.5], [100.0, 1.5], [-100.0, 2.0]])
     y = td_targets(REWARDS, TERMINATED, NEXT_Q, GAMMA)
-    mask = mask_from(FILLED, TERMINATED)
+    mask = FILLED.astype(jnp.float32)  # the learner's mask: steps really taken
     # Squared errors on the 6 counted steps: (6-5)^2=1, (2-3)^2=1, 0, 4, 1, 0.
     np.testing.assert_allclose(td_loss(q_tot, y, mask), 7.0 / 6.0, rtol=1e-6)
+
+
+def test_learner_td_loss_counts_filled_steps_only():
+    """The learner's TD loss through its networks, masked by ``batch.filled``.
+
+    VDN with an agent whose weights are all zero except the Q head's bias
+    b = (0, 1, 3): every agent's Q is b whatever it observes, the double-Q next
+    action is 2 and the target q_tot is 2 * 3 = 6, so each term is by hand.
+    """
+    env = CoordinationGame(num_actions=3, episode_limit=3)
+    cfg = C.from_dict({"algo": "vdn", "train": {"gamma": 0.5}})
+    learner = build_learner(cfg, env)
+    params = jax.tree.map(jnp.zeros_like, init_params(learner, env, jax.random.key(0)))
+    params["agent"]["params"]["head"]["bias"] = jnp.array([0.0, 1.0, 3.0])
+    # T = 3, B = 2. Episode 0 terminates at t = 1; t = 2 is padding whose reward
+    # (100, target 103 against q_tot 0) would dominate the loss were it counted.
+    # Episode 1 is truncated at t = 2 and bootstraps.
+    batch = Episode(
+        state=jnp.asarray(np.random.default_rng(0).standard_normal((4, 2, 3)), jnp.float32),
+        actions=jnp.array([[[0, 1], [1, 1]], [[2, 2], [0, 2]], [[0, 0], [2, 0]]], jnp.uint8),
+        reward=jnp.array([[1.0, 0.0], [2.0, 0.0], [100.0, 1.0]]),
+        terminated=jnp.array([[0, 0], [1, 0], [0, 0]], bool),
+        filled=jnp.array([[1, 1], [1, 1], [0, 1]], bool),
+    )
+    loss, metrics = jax.jit(
+        lambda p, b: loss_fn(p, p, b, None, hyper_from_config(cfg), jax.random.key(1), learner)
+    )(params, batch)
+    # q_tot = b[a1] + b[a2]: episode 0 (1, 6), episode 1 (2, 3, 3).
+    # y = r + 0.5 * 6 unless terminal: episode 0 (4, 2), episode 1 (3, 3, 4).
+    # Squared errors 9, 16, 1, 0, 1 over the 5 filled steps.
+    assert float(metrics["loss_td"]) == pytest.approx(27.0 / 5.0, rel=1e-6)
+    assert float(loss) == pytest.approx(27.0 / 5.0, rel=1e-6)  # VDN: no other terms
+    assert float(metrics["q_tot_mean"]) == pytest.approx(15.0 / 5.0, rel=1e-6)
 
 
 def test_td_loss_stops_gradient_on_targets():

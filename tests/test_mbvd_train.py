@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import test_trainer
 from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
@@ -87,25 +88,16 @@ def test_loss_weights_scale_their_terms():
 
 
 def test_mbvd_learns_the_coordination_game():
-    env = CoordinationGame(episode_limit=4)
-    cfg = C.from_dict(
-        {
-            "algo": "mbvd",
-            "train": {
-                "seeds": 2,
-                "buffer_size": 200,
-                "batch_size": 16,
-                "eps_anneal_steps": 1500,
-                "target_update_episodes": 50,
-            },
-            "run": {"log_every": 400, "eval_episodes": 16},
-        }
-    )
-    trainer = make_train(cfg, env)
-    ts = trainer.init()
-    for _ in range(8):
-        ts, m = trainer.chunk(ts)
-    returns = np.asarray(trainer.evaluate(ts, jax.random.key(3))).mean(axis=1)
-    np.testing.assert_allclose(returns, 4.0)
-    m = jax.device_get(m)
-    assert (m["loss_rc"][:, -1] < m["loss_rc"][:, 0] + 1.0).all()
+    """MBVD reaches the joint optimum, and its world model learns to reconstruct.
+
+    The posterior's reconstruction MSE of the agents' hidden states falls from
+    about 0.07 (mean over the first chunk's updates, which start near 0.33) to
+    about 0.03 in the last of 8 chunks (last/first 0.37 and 0.42 for the two seeds).
+    """
+    _, history = test_trainer.train_to_optimum(CoordinationGame(episode_limit=4), "mbvd", 8)
+    chunks = [np.asarray(m["loss_rc"]) for m in history]
+    assert len(chunks) == 8
+    first, last = chunks[0], chunks[-1]  # [R, iterations]; NaN before the first update
+    assert np.isnan(first[:, 0]).all() and np.isfinite(first[:, -1]).all()
+    assert np.isfinite(last).all()
+    assert (last.mean(axis=1) < 0.6 * np.nanmean(first, axis=1)).all()

@@ -31,16 +31,21 @@ def run_chunks(trainer, chunks):
 
 
 def train_to_optimum(env, algo, chunks):
-    """Train; greedy returns start below 2 and end at the optimum 4 in every seed."""
+    """Train; greedy returns start below 2 and end at the optimum 4 in every seed.
+
+    Returns the final carry and each chunk's metrics (host arrays [R, iterations]).
+    """
     trainer = make_train(small_config(algo), env)
     ts = trainer.init()
     before = np.asarray(trainer.evaluate(ts, jax.random.key(0))).mean()
+    history = []
     for _ in range(chunks):
-        ts, _ = trainer.chunk(ts)
+        ts, m = trainer.chunk(ts)
+        history.append(jax.device_get(m))
     after = np.asarray(trainer.evaluate(ts, jax.random.key(1))).mean(axis=1)
     assert before < 2.0
     np.testing.assert_allclose(after, 4.0)
-    return ts
+    return ts, history
 
 
 @pytest.mark.parametrize("algo", ["qmix", "vdn"])
@@ -116,7 +121,7 @@ def test_agents_with_several_joints_learn_the_joint_optimum():
     """Each agent drives 2 joints (the second agent 1 real + 1 padding slot): random
     play hits all 3 real joints with probability 1/27 per step; the optimum is 4."""
     env = CoordinationGame(num_actions=3, episode_limit=4, joints=2, pad_last=True)
-    ts = train_to_optimum(env, "qmix", 12)
+    ts, _ = train_to_optimum(env, "qmix", 12)
     # One Q head per joint: the agent head is J * K wide.
     assert ts.params["agent"]["params"]["head"]["kernel"].shape[-1] == 2 * 3
     # Stored episodes hold one action per slot; the padding slot only ever takes 0.

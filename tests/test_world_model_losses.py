@@ -59,6 +59,33 @@ def test_balanced_kl_accepts_traced_alpha():
     assert np.isclose(f(jnp.float32(0.7)), gaussian_kl(MQ, LQ, MP, LP))
 
 
+def test_balanced_kl_traced_alpha_splits_the_gradient_by_hand():
+    """Per dimension, dKL/d(mean_q, logvar_q, mean_p, logvar_p) is
+    ((mq - mp) / vp, (vq / vp - 1) / 2, -(mq - mp) / vp, (1 - (vq + (mq - mp)^2) / vp) / 2).
+    Dimension 0: q = N(1, 1), p = N(0, 1): (1, 0, -1, -1/2).
+    Dimension 1: q = N(0, 4), p = N(2, 2): (-1, 1/2, 1, -3/2).
+    KL = 1/2 + (3 - log 2) / 2.
+    """
+    mq, lq = jnp.array([1.0, 0.0]), jnp.log(jnp.array([1.0, 4.0]))
+    mp, lp = jnp.array([0.0, 2.0]), jnp.log(jnp.array([1.0, 2.0]))
+    grad_q = np.array([[1.0, -1.0], [0.0, 0.5]])  # d/d mean_q, d/d logvar_q
+    grad_p = np.array([[-1.0, 1.0], [-0.5, -1.5]])  # d/d mean_p, d/d logvar_p
+    traces = []
+
+    def kl(*args):
+        traces.append(None)  # runs once per trace, not per call
+        return balanced_kl(*args)
+
+    f = jax.jit(jax.value_and_grad(kl, argnums=(0, 1, 2, 3, 4)))
+    for alpha in (0.3, 0.8):
+        value, (g_mq, g_lq, g_mp, g_lp, g_alpha) = f(mq, lq, mp, lp, jnp.float32(alpha))
+        assert np.isclose(value, 0.5 + 0.5 * (3.0 - np.log(2.0)), rtol=1e-6)
+        np.testing.assert_allclose([g_mq, g_lq], alpha * grad_q, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose([g_mp, g_lp], (1 - alpha) * grad_p, rtol=1e-6, atol=1e-7)
+        assert np.isclose(g_alpha, 0.0, atol=1e-6)  # both sides have the value KL(q || p)
+    assert len(traces) == 1  # alpha was a traced argument: one program for both values
+
+
 def test_reparameterize_moments_and_gradient():
     mean, logvar = jnp.array([1.0, -2.0]), jnp.array([0.0, jnp.log(4.0)])
     x = jax.vmap(lambda k: reparameterize(k, mean, logvar))(

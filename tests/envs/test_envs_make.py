@@ -97,10 +97,24 @@ def test_every_obs_entry_is_a_state_entry():
         env = envs.make(name)
         assert env.obs_index.min() >= 0 and env.obs_index.max() < env.state_size
         state = np.arange(env.state_size, dtype=np.float32) + 1
-        obs = env.obs_from_state(state)
-        np.testing.assert_array_equal(obs, (env.obs_index + 1) * env.obs_mask)
-        batch = env.obs_from_state(np.stack([state, state]))
+        batch = env.obs_from_state(np.stack([state, 2 * state]))
         assert batch.shape == (2, env.num_agents, env.obs_size)
+        np.testing.assert_array_equal(batch[1], 2 * batch[0])
+
+
+def test_hopper_observations_by_hand():
+    """hopper_3x1 (thigh, leg, foot), obs_k = 1. The state is qpos without rootx
+    (0 rootz, 1 rooty, 2 thigh, 3 leg, 4 foot), then qvel (5, 6, 7 root, 8 thigh,
+    9 leg, 10 foot). An agent sees its joint's qpos and qvel, its neighbours' qpos,
+    then rootz, rooty and the root velocities; the two 8-entry agents pad with 0."""
+    env = envs.make("hopper_3x1")
+    state = np.arange(11, dtype=np.float32) + 1  # entry i holds i + 1: padding 0 is apart
+    expected = [
+        [3, 9, 4, 1, 2, 6, 7, 8, 0],  # thigh: neighbour leg
+        [4, 10, 5, 3, 1, 2, 6, 7, 8],  # leg: neighbours foot, thigh
+        [5, 11, 4, 1, 2, 6, 7, 8, 0],  # foot: neighbour leg
+    ]
+    np.testing.assert_array_equal(env.obs_from_state(state), expected)
 
 
 def test_agent_actuators_cover_each_actuator_once():
