@@ -11,7 +11,7 @@ import optax
 
 from mbvd_jax.algos import AlgoSpec
 from mbvd_jax.collect import Episode
-from mbvd_jax.losses import double_q_next_actions, gather_q, td_loss, td_targets
+from mbvd_jax.losses import double_q_next_actions, gather_q, masked_mean, td_loss, td_targets
 from mbvd_jax.networks import AgentRNN, agent_inputs, unroll_agent
 from mbvd_jax.normalize import normalize
 from mbvd_jax.replay import buffer_can_sample, buffer_sample
@@ -141,7 +141,7 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     mask = batch.filled.astype(jnp.float32)
     td = td_loss(q_tot, y, mask)
     metrics["loss_td"] = td
-    metrics["q_tot_mean"] = (q_tot * mask).sum() / jnp.maximum(mask.sum(), 1.0)
+    metrics["q_tot_mean"] = masked_mean(q_tot, mask)
     return td + aux_total, metrics
 
 
