@@ -72,12 +72,7 @@ def state_from_c(env, gym, qpos, qvel):
     """An EnvState of `env` holding the C physics state (qpos, qvel)."""
     gym.reset(seed=0)
     gym.set_state(qpos, qvel)
-    data = mujoco.MjData(env.mj_model)
-    data.qpos[:], data.qvel[:] = qpos, qvel
-    mujoco.mj_forward(env.mj_model, data)
-    if env.robot.contact_forces:
-        mujoco.mj_rnePostConstraint(env.mj_model, data)
-    return env.from_mujoco(jax.random.key(0), data)
+    return env.from_c_state(jax.random.key(0), qpos, qvel)
 
 
 def c_rounding_change(gym, qpos, qvel, ctrl):

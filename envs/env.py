@@ -190,6 +190,20 @@ class MultiAgentMujocoEnv:
         """
         return self._initial_state(key, mjx.put_data(self.mj_model, data, impl=self.physics.impl))
 
+    def from_c_state(self, key: jax.Array, qpos, qvel) -> EnvState:
+        """A new episode at MuJoCo C's forward pass of the physics state (qpos, qvel).
+
+        The way to start from exactly the state of a C reference (parity checks):
+        contact forces are computed as C computes them for the robots whose
+        state includes them.
+        """
+        data = mujoco.MjData(self.mj_model)
+        data.qpos[:], data.qvel[:] = qpos, qvel
+        mujoco.mj_forward(self.mj_model, data)
+        if self.robot.contact_forces:
+            mujoco.mj_rnePostConstraint(self.mj_model, data)
+        return self.from_mujoco(key, data)
+
     def _initial_state(self, key: jax.Array, data: mjx.Data) -> EnvState:
         global_state = self._layout.state(data)
         obs = self.obs_from_state(global_state)

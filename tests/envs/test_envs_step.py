@@ -9,7 +9,6 @@ are slow-marked here.
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 from mamujoco_reference import expected_obs, random_states, ref_actions, reference
@@ -55,13 +54,7 @@ def stack(states):
 
 def from_qpos_qvel(env, pairs):
     """A batched EnvState holding MuJoCo C states given as (qpos, qvel) pairs."""
-    states = []
-    for qpos, qvel in pairs:
-        data = mujoco.MjData(env.mj_model)
-        data.qpos[:], data.qvel[:] = qpos, qvel
-        mujoco.mj_forward(env.mj_model, data)
-        states.append(env.from_mujoco(jax.random.key(0), data))
-    return stack(states)
+    return stack([env.from_c_state(jax.random.key(0), qpos, qvel) for qpos, qvel in pairs])
 
 
 @pytest.mark.parametrize("name", ALL)

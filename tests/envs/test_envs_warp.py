@@ -6,7 +6,6 @@ the CPU, so these tests check the backend's wiring and one-step parity here too.
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 from mamujoco_reference import random_states, ref_actions, reference
@@ -44,10 +43,7 @@ def test_warp_backend_one_step_parity_with_mamujoco(warp_env):
     step = jax.jit(env.step)
     for b, (qpos, qvel) in enumerate(pairs):
         # One state at a time: Warp data from `put_data` does not stack like reset's.
-        data = mujoco.MjData(env.mj_model)
-        data.qpos[:], data.qvel[:] = qpos, qvel
-        mujoco.mj_forward(env.mj_model, data)
-        out = step(env.from_mujoco(jax.random.key(0), data), jnp.asarray(bins[b], jnp.int32))
+        out = step(env.from_c_state(jax.random.key(0), qpos, qvel), jnp.asarray(bins[b], jnp.int32))
         ref.reset(seed=0)
         u.set_state(qpos, qvel)
         _, reward, _, _, _ = ref.step(ref_actions(ref, np.asarray(env.controls(bins[b]))))
