@@ -42,10 +42,15 @@ def run(argv, capsys):
 )
 def test_bad_input_is_one_line_exit_2(argv, needle, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
+    assert_refused_in_one_line(argv, needle, capsys, tmp_path)
+
+
+def assert_refused_in_one_line(argv, needle, capsys, cwd):
+    """Exit code 2, one line naming the problem, and no run directory made under cwd."""
     code, err = run(argv, capsys)
     assert code == 2
     assert len(err) == 1 and needle in err[0], err
-    assert not (tmp_path / "runs").exists()
+    assert not (cwd / "runs").exists()
 
 
 def test_malformed_yaml_and_missing_file(capsys, tmp_path):
@@ -80,10 +85,7 @@ def test_existing_run_dir_is_never_overwritten(capsys, tmp_path):
 def test_config_file_of_the_wrong_shape(text, flags, needle, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "c.yaml").write_text(text)
-    code, err = run(["--config", "c.yaml", *flags], capsys)
-    assert code == 2
-    assert len(err) == 1 and needle in err[0], err
-    assert not (tmp_path / "runs").exists()
+    assert_refused_in_one_line(["--config", "c.yaml", *flags], needle, capsys, tmp_path)
 
 
 def test_run_dir_that_is_a_file_or_cannot_be_made(capsys, tmp_path):
