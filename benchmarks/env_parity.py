@@ -15,7 +15,6 @@ warp-lang (MJX's `warp` extra) and is measured only when asked for.
 """
 
 import argparse
-import importlib.util
 import json
 import time
 
@@ -151,15 +150,13 @@ def measure(robot: str, profile: str, count: int, drift_steps: int):
 
 
 def check_profiles(names: list[str]) -> None:
-    """Exit with one line naming the problem if a profile is unknown or lacks its backend."""
+    """Exit with envs' one-line reason if a profile is unknown or its backend is missing."""
+    scenario = envs.resolve(next(iter(SCENARIO.values())))
     for name in names:
-        if name not in envs.PROFILES:
-            raise SystemExit(f"--profiles {name}: unknown; choose from {', '.join(envs.PROFILES)}")
-        if envs.PROFILES[name].impl == "warp" and importlib.util.find_spec("warp") is None:
-            raise SystemExit(
-                f"--profiles {name}: runs on MJX's Warp backend, which needs warp-lang "
-                "(pip install 'mujoco-mjx[warp]'), not installed here"
-            )
+        try:
+            envs.validate(scenario, {"physics": name})
+        except ValueError as err:
+            raise SystemExit(f"--profiles {name}: {err}") from None
 
 
 def main():

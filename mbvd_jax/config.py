@@ -405,6 +405,11 @@ def sweep_points(cfg: Config) -> list[dict[str, Any]]:
     ]
 
 
+def run_count(cfg: Config) -> int:
+    """Runs trained side by side: sweep points times seeds (the leading axis R)."""
+    return len(sweep_points(cfg)) * cfg.train.seeds
+
+
 def point_config(cfg: Config, point: dict[str, Any]) -> Config:
     """The config of one sweep point: its swept values set, no sweep left."""
     for key, value in point.items():

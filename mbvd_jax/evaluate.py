@@ -195,7 +195,7 @@ def main(argv=None) -> int:
         raise UsageError(f"--size must be positive, got {args.size[0]} {args.size[1]}")
     run_dir = Path(args.run)
     cfg = load_run_config(run_dir)
-    num_runs = len(C.sweep_points(cfg)) * cfg.train.seeds
+    num_runs = C.run_count(cfg)
     if not 0 <= args.seed_index < num_runs:
         raise UsageError(
             f"--seed-index {args.seed_index} is out of range: the run holds "

@@ -87,7 +87,7 @@ def check_devices(cfg: C.Config) -> None:
 
     from mbvd_jax.sharding import ShardingError, choose_device_count
 
-    num_runs = len(C.sweep_points(cfg)) * cfg.train.seeds
+    num_runs = C.run_count(cfg)
     try:
         choose_device_count(num_runs, cfg.run.devices, len(jax.devices()))
     except ShardingError as err:

@@ -123,6 +123,8 @@ def test_sweep_points_and_refusal_of_shape_fields():
     points = C.sweep_points(cfg)
     assert len(points) == 6
     assert {p["train.lr"] for p in points} == {1e-4, 5e-4}
+    assert C.run_count(cfg) == 6 * C.Config().train.seeds
+    assert C.run_count(C.replace_dotted(cfg, "train.seeds", 3)) == 18
     with pytest.raises(C.ConfigError, match=r"cannot be swept.*changes shapes"):
         assemble_config(
             env_name=None,

@@ -91,8 +91,8 @@ def test_mbvd_learns_the_coordination_game():
     """MBVD reaches the joint optimum, and its world model learns to reconstruct.
 
     The posterior's reconstruction MSE of the agents' hidden states falls from
-    about 0.07 (mean over the first chunk's updates, which start near 0.33) to
-    about 0.03 in the last of 8 chunks (last/first 0.37 and 0.42 for the two seeds).
+    0.071 and 0.072 (mean over the first chunk's updates, the two seeds) to 0.030
+    and 0.027 in the last of 8 chunks: last/first 0.42 and 0.37 (2-core CPU).
     """
     _, history = test_trainer.train_to_optimum(CoordinationGame(episode_limit=4), "mbvd", 8)
     chunks = [np.asarray(m["loss_rc"]) for m in history]
