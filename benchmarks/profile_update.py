@@ -58,6 +58,13 @@ def main():
     p.add_argument("--env", default="halfcheetah_6x1")
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--episode-limit", type=int, default=1000)
+    p.add_argument(
+        "--unroll",
+        type=int,
+        nargs="+",
+        default=[1],
+        help="model.scan_unroll values to time (the agent's time scan, steps per loop trip)",
+    )
     p.add_argument("--json")
     args = p.parse_args()
     env = envs.make(args.env, episode_limit=args.episode_limit)
@@ -68,20 +75,28 @@ def main():
         "batch": args.batch,
         "T": args.episode_limit,
     }
-    for algo in ("qmix", "mbvd"):
-        cfg = C.from_dict({"algo": algo, "env": {"name": args.env}})
-        learner = build_learner(cfg, env)
-        params = init_params(learner, env, jax.random.key(1))
-        hp = hyper_from_config(cfg)
-        if algo == "qmix":
-            fwd = jax.jit(functools.partial(_unroll, learner))
-            rows["agent_unroll_fwd_s"] = median_s(fwd, params, batch)
-        total = functools.partial(_total_loss, learner, hp)
-        loss = jax.jit(total)
-        grad = jax.jit(jax.value_and_grad(total))
-        rows[f"{algo}_loss_fwd_s"] = median_s(loss, params, batch)
-        rows[f"{algo}_value_and_grad_s"] = median_s(grad, params, batch)
-    rows["mbvd_over_qmix_grad"] = rows["mbvd_value_and_grad_s"] / rows["qmix_value_and_grad_s"]
+    for u in args.unroll:
+        # Unroll 1 keeps the plain names (earlier results); others get a suffix.
+        sfx = "" if u == 1 else f"_unroll{u}"
+        for algo in ("qmix", "mbvd"):
+            cfg = C.from_dict(
+                {"algo": algo, "env": {"name": args.env}, "model": {"scan_unroll": u}}
+            )
+            learner = build_learner(cfg, env)
+            params = init_params(learner, env, jax.random.key(1))
+            hp = hyper_from_config(cfg)
+            if algo == "qmix":
+                fwd = jax.jit(functools.partial(_unroll, learner))
+                rows[f"agent_unroll_fwd_s{sfx}"] = median_s(fwd, params, batch)
+            total = functools.partial(_total_loss, learner, hp)
+            loss = jax.jit(total)
+            grad = jax.jit(jax.value_and_grad(total))
+            rows[f"{algo}_loss_fwd_s{sfx}"] = median_s(loss, params, batch)
+            rows[f"{algo}_value_and_grad_s{sfx}"] = median_s(grad, params, batch)
+            print(algo, u, {k: v for k, v in rows.items() if k.startswith(algo)}, flush=True)
+        rows[f"mbvd_over_qmix_grad{sfx}"] = (
+            rows[f"mbvd_value_and_grad_s{sfx}"] / rows[f"qmix_value_and_grad_s{sfx}"]
+        )
     print(json.dumps(rows, indent=1))
     if args.json:
         with open(args.json, "w") as f:

@@ -98,10 +98,10 @@ case "${1:-env}" in
       --physics "$best" $X $W
     ;;
   train-e)
-    # About 6 minutes, after warp (or loop): the seed scaling at 16 envs per seed on the
+    # About 8 minutes, after warp (or loop): the seed scaling at 16 envs per seed on the
     # quickest profile, QMIX beside MBVD for the update ratio, then a second run of the
     # 1-seed configuration, its first chunk from the persistent compilation cache the
-    # first run filled.
+    # first run filled; last, one update's parts at two agent-scan unrolls.
     best=$(quickest /tmp/warp/env_loop.json /tmp/warp/env_warp.json)
     echo "quickest at batch 128: $best"
     bench train_seeds 200 train_throughput --algos mbvd --seeds 1 32 --envs-per-seed 16 $T \
@@ -110,6 +110,8 @@ case "${1:-env}" in
       --physics "$best" $X $W
     bench train_cached 100 train_throughput --algos mbvd --seeds 1 --envs-per-seed 16 $T \
       --physics "$best" $X $W --compile-cache /tmp/jaxcache
+    # The agent's time scan at 1 and 8 steps per loop trip (model.scan_unroll).
+    bench profile_unroll 150 profile_update --unroll 1 8
     ;;
   env)
     P="--profiles fast p1_4 --extra-profile p1_4:1:4"

@@ -23,6 +23,8 @@ model:  # networks
   mixer_embed_dim: 32
   # QMIX hypernetwork hidden width
   hypernet_dim: 64
+  # time steps per loop trip of the learner's agent scan (lax.scan unroll): same results, fewer sequential trips per update
+  scan_unroll: 1
 
 mbvd:  # imagination
   # imagined rollout horizon k

@@ -17,7 +17,7 @@ from mujoco import mjx
 from envs.contact import c_capsule_frames
 from envs.layout import StateLayout
 from envs.obs_index import actuator_of, build_obs_index
-from envs.physics import PROFILES, apply_profile, prune_to_foot_contacts
+from envs.physics import PROFILES, apply_profile, load_model, prune_to_foot_contacts
 from envs.robots import ROBOTS
 from envs.scenarios import Overrides, Scenario
 from envs.solver_loop import bounded_solver_loop
@@ -75,7 +75,7 @@ class MultiAgentMujocoEnv:
         self.num_actions = options.num_bins
         self.obs_k = options.obs_k
 
-        model = mujoco.MjModel.from_xml_path(str(ASSETS / robot.xml))
+        model = load_model(ASSETS / robot.xml)
         if options.prune_contacts:
             model = prune_to_foot_contacts(model, "floor", robot.feet)
         # The MuJoCo C model that MJX runs (profile applied), for parity checks.

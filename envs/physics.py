@@ -11,7 +11,9 @@ C's tangent frames unless a profile asks for MJX's (envs/contact.py).
 """
 
 import copy
+import warnings
 from dataclasses import dataclass
+from pathlib import Path
 
 import mujoco
 
@@ -61,6 +63,28 @@ PROFILES: dict[str, PhysicsProfile] = {
         PhysicsProfile("warp", iterations=4, ls_iterations=8, impl="warp"),
     )
 }
+
+
+# Gymnasium's half_cheetah.xml sets its mass with `settotalmass`, which this MuJoCo
+# still compiles but reports as deprecated through its default warning handler: a
+# line on stderr (breaking one-line CLI errors) and a MUJOCO_LOG.TXT in the user's
+# working directory. The asset stays Gymnasium's, so that one known note is dropped.
+_KNOWN_NOTES = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+def load_model(path: str | Path) -> mujoco.MjModel:
+    """Compile an MJCF file; MuJoCo's warnings become Python warnings, no log file."""
+
+    def on_warning(message: str) -> None:
+        if not message.startswith(_KNOWN_NOTES):
+            warnings.warn(f"MuJoCo: {message}", stacklevel=2)
+
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(on_warning)
+    try:
+        return mujoco.MjModel.from_xml_path(str(path))
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 def apply_profile(model: mujoco.MjModel, profile: PhysicsProfile) -> mujoco.MjModel:

@@ -67,6 +67,12 @@ class ModelConfig:
     hidden_dim: int = _f(64, "agent GRU hidden size (H)", low=1)
     mixer_embed_dim: int = _f(32, "QMIX mixing embedding width", low=1)
     hypernet_dim: int = _f(64, "QMIX hypernetwork hidden width", low=1)
+    scan_unroll: int = _f(
+        1,
+        "time steps per loop trip of the learner's agent scan (lax.scan unroll): "
+        "same results, fewer sequential trips per update",
+        low=1,
+    )
 
 
 @dataclass(frozen=True)

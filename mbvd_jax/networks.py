@@ -68,6 +68,7 @@ def unroll_agent(
     inputs: jax.Array,
     resets: jax.Array,
     h0: jax.Array,
+    unroll: int = 1,
 ) -> tuple[jax.Array, jax.Array]:
     """Run the agent network over time with `lax.scan`.
 
@@ -78,6 +79,9 @@ def unroll_agent(
       resets: `[T, B]` bool; True zeroes the hidden state before step t reads it
         (the first step of a new episode must not see the previous episode).
       h0: `[B, n, H]` hidden state before step 0.
+      unroll: time steps per trip of the scan's loop (`lax.scan`'s `unroll`):
+        the same results, fewer loop trips for the sequential chain of a
+        whole-episode unroll.
 
     Returns:
       `hs [T, B, n, H]` (hidden state after step t, the one that produced
@@ -90,7 +94,7 @@ def unroll_agent(
         h, q = module.apply(params, h, x)
         return h, (h, q)
 
-    _, (hs, qs) = jax.lax.scan(step, h0, (inputs, resets))
+    _, (hs, qs) = jax.lax.scan(step, h0, (inputs, resets), unroll=unroll)
     return hs, qs
 
 

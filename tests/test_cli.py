@@ -108,16 +108,27 @@ def test_overwrite_deletes_only_a_run_directory(capsys, tmp_path):
     assert (folder / "notes.txt").read_text() == "precious\n"
 
 
-def test_subprocess_error_has_no_traceback(tmp_path):
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--env", "nope"],
+        # Refused after the MuJoCo model compiled: MuJoCo's own notes (halfcheetah's
+        # deprecated settotalmass) must not reach stderr or leave a MUJOCO_LOG.TXT.
+        ["--env", "halfcheetah_6x1", "--devices", "64"],
+    ],
+)
+def test_subprocess_error_has_no_traceback(argv, tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "mbvd_jax.train", "--env", "nope"],
+        [sys.executable, "-m", "mbvd_jax.train", *argv],
         capture_output=True,
         text=True,
         cwd=tmp_path,
     )
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
-    assert len(out.stderr.strip().splitlines()) == 1
+    assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert out.stdout == ""
+    assert not list(tmp_path.iterdir())  # no run directory, no log file
 
 
 def _short_run_argv(run_dir, env="hopper_3x1"):

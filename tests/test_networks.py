@@ -105,11 +105,13 @@ def _unroll_inputs(T=6, B=2):
     return inputs, h0
 
 
-def test_unroll_matches_python_loop():
+@pytest.mark.parametrize("unroll", [1, 4])  # 4 does not divide T = 6: a remainder trip
+def test_unroll_matches_python_loop(unroll):
     module, params = _agent()
     inputs, h0 = _unroll_inputs()
     resets = jnp.zeros(inputs.shape[:2], bool).at[2, 1].set(True)
-    hs, qs = jax.jit(unroll_agent, static_argnums=0)(module, params, inputs, resets, h0)
+    run = jax.jit(unroll_agent, static_argnums=(0, 5))
+    hs, qs = run(module, params, inputs, resets, h0, unroll)
     step = jax.jit(module.apply)
     h = h0
     for t in range(inputs.shape[0]):

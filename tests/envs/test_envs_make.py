@@ -134,3 +134,25 @@ def test_warp_profile_without_warp_lang_says_what_to_install(monkeypatch):
     )
     with pytest.raises(ValueError, match=r"physics 'warp' runs on MJX's Warp backend.*warp-lang"):
         envs.make("hopper_3x1", physics="warp")
+
+
+def test_mujoco_compile_warnings_become_python_warnings(monkeypatch):
+    import mujoco
+
+    from envs.physics import load_model
+
+    real = mujoco.MjModel.from_xml_path
+
+    def compile_with_notes(path):
+        # What MuJoCo's compiler does on a warning: call the user handler.
+        handler = mujoco.get_mju_user_warning()
+        handler("compiler attribute 'settotalmass' is deprecated and will be removed")
+        handler("something new")
+        return real(path)
+
+    monkeypatch.setattr(mujoco.MjModel, "from_xml_path", compile_with_notes)
+    with pytest.warns(UserWarning, match="MuJoCo: something new") as record:
+        model = load_model(envs.env.ASSETS / "hopper.xml")
+    assert len(record) == 1  # the known deprecation is dropped
+    assert model.nu == 3
+    assert mujoco.get_mju_user_warning() is None  # MuJoCo's own handler is back
