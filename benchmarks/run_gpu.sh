@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
-#   >= 20 min: prepare (with .whl, .warp/a), warp (with .warp/b), train-e
+#   >= 20 min: prepare (with .whl, .warp/a), warp (with .warp/b), train-e (then unroll)
 #   >= 12 min: prepare, warp      >= 8 min: core (with .whl)      >= 6 min: min (with .whl)
 # .whl: CPython 3.12 wheels of mujoco, mujoco-mjx and their small dependencies
 # (`pip download --no-deps`), for a GPU machine without network access whose Python lacks
@@ -101,16 +101,22 @@ case "${1:-env}" in
     # About 8 minutes, after warp (or loop): the seed scaling at 16 envs per seed on the
     # quickest profile, QMIX beside MBVD for the update ratio, then a second run of the
     # 1-seed configuration, its first chunk from the persistent compilation cache the
-    # first run filled; last, one update's parts at two agent-scan unrolls.
+    # first run filled. Between them, whole-loop CUDA graphs (XLA command buffers) for
+    # the env at batch 8, the lever left for latency if the scan alone is not enough.
     best=$(quickest /tmp/warp/env_loop.json /tmp/warp/env_warp.json)
     echo "quickest at batch 128: $best"
     bench train_seeds 200 train_throughput --algos mbvd --seeds 1 32 --envs-per-seed 16 $T \
       --physics "$best" $X $W --compile-cache /tmp/jaxcache
+    XLA_FLAGS="$G" bench env_graphs 80 env_throughput --profiles fast_scan p3_4s $X \
+      --batches 8 --small-steps 200 --no-raw
     bench train_qmix 100 train_throughput --algos qmix --seeds 8 --envs-per-seed 16 $T \
       --physics "$best" $X $W
     bench train_cached 100 train_throughput --algos mbvd --seeds 1 --envs-per-seed 16 $T \
       --physics "$best" $X $W --compile-cache /tmp/jaxcache
-    # The agent's time scan at 1 and 8 steps per loop trip (model.scan_unroll).
+    ;;
+  unroll)
+    # About 3 minutes: one update's parts with the agent's time scan at 1 and 8 steps
+    # per loop trip (model.scan_unroll).
     bench profile_unroll 150 profile_update --unroll 1 8
     ;;
   env)
@@ -144,7 +150,7 @@ case "${1:-env}" in
       --seeds 8 --chunks 1 --iters 2 --buffer-size 1000
     ;;
   *)
-    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e latency key env train train-more multi" >&2
+    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e unroll latency key env train train-more multi" >&2
     exit 2
     ;;
 esac
