@@ -30,7 +30,7 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site')" || 
 fi
 python3 -c "import warp; print('warp', warp.__version__)" 2>&1 | tail -1
 # Solver iteration caps and loops beside the profiles (benchmarks/profiles.py).
-X="--extra-profile fast_scan:4:8:c:scan --extra-profile p3_4:3:4 --extra-profile p3_4s:3:4:c:scan"
+X="--extra-profile p3_4:3:4 --extra-profile p3_4s:3:4:c:scan"
 W="--extra-profile warpf:-:-:c:while:warp"  # the Warp backend at the model's settings
 G="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"
 # bench NAME SECONDS SCRIPT ARGS...: benchmarks/SCRIPT.py under a timeout, its JSON and log

@@ -13,7 +13,7 @@ env:  # scenario
   num_bins: 31
   # observation distance in the joint graph
   obs_k: 1
-  # physics profile: default (the scenario's), faithful, fast or warp (MJX's Warp backend, needs warp-lang)
+  # physics profile: default (the scenario's), faithful, fast, fast_scan (fast with the solver loop as a scan) or warp (MJX's Warp backend, needs warp-lang)
   physics: default
 
 model:  # networks

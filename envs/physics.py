@@ -59,6 +59,9 @@ PROFILES: dict[str, PhysicsProfile] = {
         # Close to Brax / MuJoCo Playground's MJX settings (1-4 iterations,
         # 4-8 line-search steps); 4/8 keeps one-step parity within 1e-3.
         PhysicsProfile("fast", iterations=4, ls_iterations=8),
+        # `fast` with the solver's loop as a scan: the same results; on an H200, 9%
+        # quicker at batch 128 and 5% slower at batch 8 (docs/benchmarks.md).
+        PhysicsProfile("fast_scan", iterations=4, ls_iterations=8, solver_loop="scan"),
         # `fast` on MJX's MuJoCo Warp backend (opt-in: needs warp-lang; docs/envs.md).
         PhysicsProfile("warp", iterations=4, ls_iterations=8, impl="warp"),
     )

@@ -49,8 +49,8 @@ class EnvConfig:
     obs_k: int = _f(1, "observation distance in the joint graph", low=0)
     physics: str = _f(
         "default",
-        "physics profile: default (the scenario's), faithful, fast or warp (MJX's Warp "
-        "backend, needs warp-lang)",
+        "physics profile: default (the scenario's), faithful, fast, fast_scan (fast with "
+        "the solver loop as a scan) or warp (MJX's Warp backend, needs warp-lang)",
     )
 
     def overrides(self) -> dict[str, Any]:

@@ -85,19 +85,13 @@ def test_solver_module_restored_after_an_error():
 def test_env_profile_selects_the_loop():
     # Wiring only (no compile): the profile's loop is what the env's step traces.
     # The two loops' results are compared above, on MJX itself.
-    envs.PROFILES["_fast_scan"] = envs.PhysicsProfile(
-        "_fast_scan", iterations=4, ls_iterations=8, solver_loop="scan"
-    )
-    try:
-        jaxprs = {}
-        for physics in ("fast", "_fast_scan"):
-            env = envs.make("halfcheetah_6x1", physics=physics)
-            s = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 2))
-            a = jnp.zeros((2, env.num_agents), jnp.int32)
-            jaxprs[physics] = str(jax.make_jaxpr(jax.vmap(env.step))(s, a))
-    finally:
-        del envs.PROFILES["_fast_scan"]
-    assert "while[" in jaxprs["fast"] and "while[" not in jaxprs["_fast_scan"]
+    jaxprs = {}
+    for physics in ("fast", "fast_scan"):
+        env = envs.make("halfcheetah_6x1", physics=physics)
+        s = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 2))
+        a = jnp.zeros((2, env.num_agents), jnp.int32)
+        jaxprs[physics] = str(jax.make_jaxpr(jax.vmap(env.step))(s, a))
+    assert "while[" in jaxprs["fast"] and "while[" not in jaxprs["fast_scan"]
     assert solver_loop._solver.jax is jax
 
 
