@@ -1,11 +1,14 @@
 """Where one update spends its time: agent unroll, world model, mixer, gradient.
 
     python benchmarks/profile_update.py --env halfcheetah_6x1 --batch 32 [--episode-limit 1000]
+        [--unroll 1 8] [--remat]
 
 Times (median of repeats, compile excluded), each jitted alone on a random
 batch of stored episodes: the online+target agent unroll (forward), the QMIX
 loss forward, the MBVD loss forward, and value_and_grad of both losses (the
-update minus the optimizer, which is negligible).
+update minus the optimizer, which is negligible), with XLA's scratch memory
+of each gradient. Per variant of the agent's time scan: `model.scan_unroll`
+values (`--unroll`) and, with `--remat`, each also with `train.remat`.
 """
 
 from __future__ import annotations
@@ -65,6 +68,11 @@ def main():
         default=[1],
         help="model.scan_unroll values to time (the agent's time scan, steps per loop trip)",
     )
+    p.add_argument(
+        "--remat",
+        action="store_true",
+        help="also time each unroll with train.remat (the agent scan recomputed in backward)",
+    )
     p.add_argument("--json")
     args = p.parse_args()
     env = envs.make(args.env, episode_limit=args.episode_limit)
@@ -75,12 +83,18 @@ def main():
         "batch": args.batch,
         "T": args.episode_limit,
     }
-    for u in args.unroll:
-        # Unroll 1 keeps the plain names (earlier results); others get a suffix.
-        sfx = "" if u == 1 else f"_unroll{u}"
+    variants = [(u, r) for u in args.unroll for r in ([False, True] if args.remat else [False])]
+    for u, remat in variants:
+        # The default variant keeps the plain names (earlier results); others get a suffix.
+        sfx = ("" if u == 1 else f"_unroll{u}") + ("_remat" if remat else "")
         for algo in ("qmix", "mbvd"):
             cfg = C.from_dict(
-                {"algo": algo, "env": {"name": args.env}, "model": {"scan_unroll": u}}
+                {
+                    "algo": algo,
+                    "env": {"name": args.env},
+                    "model": {"scan_unroll": u},
+                    "train": {"remat": remat},
+                }
             )
             learner = build_learner(cfg, env)
             params = init_params(learner, env, jax.random.key(1))
@@ -93,7 +107,16 @@ def main():
             grad = jax.jit(jax.value_and_grad(total))
             rows[f"{algo}_loss_fwd_s{sfx}"] = median_s(loss, params, batch)
             rows[f"{algo}_value_and_grad_s{sfx}"] = median_s(grad, params, batch)
-            print(algo, u, {k: v for k, v in rows.items() if k.startswith(algo)}, flush=True)
+            # XLA's own count of the gradient's scratch memory: the update's peak per seed.
+            mem = grad.lower(params, batch).compile().memory_analysis()
+            if mem is not None:
+                rows[f"{algo}_grad_temp_gb{sfx}"] = mem.temp_size_in_bytes / 1e9
+            print(
+                algo,
+                sfx or "default",
+                {k: v for k, v in rows.items() if k.startswith(algo)},
+                flush=True,
+            )
         rows[f"mbvd_over_qmix_grad{sfx}"] = (
             rows[f"mbvd_value_and_grad_s{sfx}"] / rows[f"qmix_value_and_grad_s{sfx}"]
         )

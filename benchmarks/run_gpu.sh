@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|seeds32|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: prepare (with .whl, .warp/a), warp (with .warp/b), train-e (then unroll)
@@ -115,9 +115,19 @@ case "${1:-env}" in
       --physics "$best" $X $W --compile-cache /tmp/jaxcache
     ;;
   unroll)
-    # About 3 minutes: one update's parts with the agent's time scan at 1 and 8 steps
-    # per loop trip (model.scan_unroll).
-    bench profile_unroll 150 profile_update --unroll 1 8
+    # About 4 minutes: one update's parts and its scratch memory with the agent's time
+    # scan at 1 and 8 steps per loop trip (model.scan_unroll), each also recomputed in
+    # the backward pass (train.remat).
+    bench profile_unroll 220 profile_update --unroll 1 8 --remat
+    ;;
+  seeds32)
+    # About 6 minutes: 32 seeds x 8 envs (batch 256, the 8 x 32 of `min`), MBVD with
+    # the agent scan recomputed in the backward pass (its update memory fits 32 seeds
+    # on an 80 GB card), then QMIX at 8 seeds x 32 envs for the update ratio there.
+    bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 8 $T \
+      --physics fast_scan --remat
+    bench train_qmix32 110 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 $T \
+      --physics fast_scan
     ;;
   env)
     P="--profiles fast p1_4 --extra-profile p1_4:1:4"
@@ -150,7 +160,7 @@ case "${1:-env}" in
       --seeds 8 --chunks 1 --iters 2 --buffer-size 1000
     ;;
   *)
-    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e unroll latency key env train train-more multi" >&2
+    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e unroll seeds32 latency key env train train-more multi" >&2
     exit 2
     ;;
 esac

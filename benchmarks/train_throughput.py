@@ -43,7 +43,19 @@ def device_bytes_in_use() -> int | None:
     return None if not stats else int(stats.get("bytes_in_use", 0))
 
 
-def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_dtype, devices=1):
+def bench(
+    env_name,
+    algo,
+    seeds,
+    E,
+    chunks,
+    iters,
+    buffer_size,
+    physics,
+    state_dtype,
+    devices=1,
+    remat=False,
+):
     env = envs.make(env_name, **({"physics": physics} if physics else {}))
     T = env.episode_limit
     cfg = C.from_dict(
@@ -55,6 +67,7 @@ def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_d
                 "envs_per_seed": E,
                 "buffer_size": buffer_size,
                 "state_dtype": state_dtype,
+                "remat": remat,
             },
             "run": {"log_every": iters * E * T, "devices": devices},
         }
@@ -98,6 +111,7 @@ def bench(env_name, algo, seeds, E, chunks, iters, buffer_size, physics, state_d
         "envs_per_seed": E,
         "devices": devices,
         "physics": env.physics.name,
+        "remat": remat,
         "aggregate_sps": steps / run_s,
         "per_seed_sps": steps / run_s / seeds,
         "compile_first_chunk_s": compile_s,
@@ -140,6 +154,11 @@ def main():
         help="JAX's persistent compilation cache directory, as the trainer's run.compile_cache "
         "(a second process with the same directory measures a second run's first chunk)",
     )
+    p.add_argument(
+        "--remat",
+        action="store_true",
+        help="train.remat: recompute the agent scan in the backward pass (less update memory)",
+    )
     p.add_argument("--json")
     add_extra_profile_arg(p)
     args = p.parse_args()
@@ -171,6 +190,7 @@ def main():
                         physics,
                         args.state_dtype,
                         devices,
+                        args.remat,
                     )
                     rows.append(row)
                     print(json.dumps(row), flush=True)

@@ -67,6 +67,8 @@ train:  # training
   envs_per_seed: 1
   # episodes per gradient step
   batch_size: 32
+  # recompute the agent scan's activations in the backward pass instead of storing them: same gradients, less update memory (for many seeds on one card)
+  remat: false
   # replay capacity in episodes
   buffer_size: 5000
   # RMSProp learning rate (sweepable)

@@ -34,9 +34,11 @@ import orbax.checkpoint as ocp
 from mbvd_jax import config as C
 
 # Config entries that may change between a checkpoint and its restore: the run
-# length and the Python-side cadence of logging, evaluation and saving. Every
-# other field shapes the carry or its meaning.
-CONFIG_FREE_KEYS = ("train.total_steps",)
+# length, the Python-side cadence of logging, evaluation and saving, and the
+# update's speed knobs (how the gradient is computed, not its value; a run
+# saved before they existed has none). Every other field shapes the carry or
+# its meaning.
+CONFIG_FREE_KEYS = ("train.total_steps", "train.remat", "model.scan_unroll")
 CONFIG_FREE_SECTIONS = ("run",)
 
 

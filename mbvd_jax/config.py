@@ -120,6 +120,11 @@ class TrainConfig:
         1, "parallel envs per seed (E); E episodes and E updates an iteration", low=1
     )
     batch_size: int = _f(32, "episodes per gradient step", low=1)
+    remat: bool = _f(
+        False,
+        "recompute the agent scan's activations in the backward pass instead of "
+        "storing them: same gradients, less update memory (for many seeds on one card)",
+    )
     buffer_size: int = _f(5000, "replay capacity in episodes", low=1)
     lr: float = _f(5e-4, "RMSProp learning rate", sweep=True, low=0.0, low_open=True)
     rms_decay: float = _f(0.99, "RMSProp decay (alpha)", low=0.0)

@@ -40,6 +40,7 @@ class Learner:
     td_through_prior: bool
     slots: ActionSlots  # one discrete choice per joint (mbvd_jax/slots.py)
     scan_unroll: int = 1  # time steps per trip of the agent's time scan
+    remat: bool = False  # recompute the agent scan's activations in the backward pass
 
     def optimizer(self, decay: float, eps: float) -> optax.GradientTransformation:
         """RMSProp (PyTorch's form: eps outside the root) after global-norm clipping.
@@ -88,7 +89,9 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
         lambda a, b: jnp.stack([a, b]), params, jax.lax.stop_gradient(target_params)
     )
     hs, qs = jax.vmap(
-        lambda p: unroll_agent(learner.agent, p, inputs, resets, h0, learner.scan_unroll)
+        lambda p: unroll_agent(
+            learner.agent, p, inputs, resets, h0, learner.scan_unroll, learner.remat
+        )
     )(both)
     qs = learner.slots.slot_q(qs)
     return hs[0], qs[0], hs[1], qs[1]

@@ -69,6 +69,7 @@ def unroll_agent(
     resets: jax.Array,
     h0: jax.Array,
     unroll: int = 1,
+    remat: bool = False,
 ) -> tuple[jax.Array, jax.Array]:
     """Run the agent network over time with `lax.scan`.
 
@@ -82,16 +83,21 @@ def unroll_agent(
       unroll: time steps per trip of the scan's loop (`lax.scan`'s `unroll`):
         the same results, fewer loop trips for the sequential chain of a
         whole-episode unroll.
+      remat: recompute each step's activations in the backward pass instead of
+        keeping them (`jax.checkpoint`): the same gradients, about a tenth of
+        the unroll's stored activations, one more forward pass of compute.
 
     Returns:
       `hs [T, B, n, H]` (hidden state after step t, the one that produced
       `qs[t]`) and `qs [T, B, n, A]`.
     """
 
+    apply = jax.checkpoint(module.apply) if remat else module.apply
+
     def step(h, xs):
         x, reset = xs
         h = jnp.where(reset[..., None, None], jnp.zeros_like(h), h)
-        h, q = module.apply(params, h, x)
+        h, q = apply(params, h, x)
         return h, (h, q)
 
     _, (hs, qs) = jax.lax.scan(step, h0, (inputs, resets), unroll=unroll)

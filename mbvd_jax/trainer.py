@@ -103,6 +103,7 @@ def build_learner(cfg: Config, env) -> Learner:
         td_through_prior=cfg.mbvd.td_through_prior,
         slots=slots,
         scan_unroll=cfg.model.scan_unroll,
+        remat=cfg.train.remat,
     )
 
 

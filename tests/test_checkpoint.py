@@ -142,10 +142,12 @@ def test_restore_round_trip_without_buffer_and_config_check(tmp_path):
         pytest.raises(ckpt.CheckpointError, match=r"another configuration \(train.lr"),
     ):
         wrong.restore(template)
-    # The run section and the run length may change.
+    # The run section, the run length and the update's speed knobs may change.
     longer = C.replace_dotted(
         C.replace_dotted(cfg, "train.total_steps", 64), "run.eval_episodes", 7
     )
+    for key, value in (("train.remat", True), ("model.scan_unroll", 4)):
+        longer = C.replace_dotted(longer, key, value)
     with ckpt.CheckpointManager(tmp_path / "run", longer, read_only=True) as same:
         assert same.check_step(None) == 32
     with pytest.raises(ckpt.CheckpointError, match="no checkpoint at step 5; saved steps: 32"):

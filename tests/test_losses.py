@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from toy_env import CoordinationGame
 
@@ -112,3 +113,32 @@ def test_gather_q():
     qs = jnp.arange(12.0).reshape(2, 2, 3)  # [B, n, A]
     acts = jnp.array([[0, 2], [1, 1]], jnp.uint8)
     np.testing.assert_array_equal(gather_q(qs, acts), [[0.0, 5.0], [7.0, 10.0]])
+
+
+@pytest.mark.parametrize("speed_knobs", [{"train": {"remat": True}}, {"model": {"scan_unroll": 3}}])
+def test_speed_knobs_keep_loss_and_gradients(speed_knobs):
+    """Rematerialising the agent scan or unrolling it changes memory and speed only."""
+    env = CoordinationGame(num_actions=3, episode_limit=5)
+    rng = np.random.default_rng(0)
+    batch = Episode(
+        state=jnp.asarray(rng.standard_normal((6, 4, 3)), jnp.float32),
+        actions=jnp.asarray(rng.integers(0, 3, (5, 4, 2)), jnp.uint8),
+        reward=jnp.asarray(rng.standard_normal((5, 4)), jnp.float32),
+        terminated=jnp.zeros((5, 4), bool).at[4, 1].set(True),
+        filled=jnp.ones((5, 4), bool),
+    )
+
+    def loss_and_grad(overrides):
+        cfg = C.from_dict({"algo": "mbvd", **overrides})
+        learner = build_learner(cfg, env)
+        params = init_params(learner, env, jax.random.key(0))
+        f = lambda p: loss_fn(p, p, batch, None, hyper_from_config(cfg), jax.random.key(1), learner)
+        return jax.jit(jax.value_and_grad(f, has_aux=True))(params)
+
+    (loss0, _), grads0 = loss_and_grad({})
+    (loss1, _), grads1 = loss_and_grad(speed_knobs)
+    np.testing.assert_allclose(loss1, loss0, rtol=1e-5)
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), grads1, grads0
+    )
+    assert float(optax.tree.norm(grads0)) > 0  # a gradient that is not trivially zero
