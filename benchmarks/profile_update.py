@@ -7,7 +7,7 @@ Times (median of repeats, compile excluded), each jitted alone on a random
 batch of stored episodes: the online+target agent unroll (forward), the QMIX
 loss forward, the MBVD loss forward, and value_and_grad of both losses (the
 update minus the optimizer, which is negligible), with XLA's scratch memory
-of each gradient. Per variant of the agent's time scan: `model.scan_unroll`
+of each gradient. Per variant of the agent's time scan: `train.scan_unroll`
 values (`--unroll`) and, with `--remat`, each also with `train.remat`.
 """
 
@@ -66,7 +66,7 @@ def main():
         type=int,
         nargs="+",
         default=[1],
-        help="model.scan_unroll values to time (the agent's time scan, steps per loop trip)",
+        help="train.scan_unroll values to time (the agent's time scan, steps per loop trip)",
     )
     p.add_argument(
         "--remat",
@@ -92,8 +92,7 @@ def main():
                 {
                     "algo": algo,
                     "env": {"name": args.env},
-                    "model": {"scan_unroll": u},
-                    "train": {"remat": remat},
+                    "train": {"scan_unroll": u, "remat": remat},
                 }
             )
             learner = build_learner(cfg, env)

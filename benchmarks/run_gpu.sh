@@ -116,7 +116,7 @@ case "${1:-env}" in
     ;;
   unroll)
     # About 4 minutes: one update's parts and its scratch memory with the agent's time
-    # scan at 1 and 8 steps per loop trip (model.scan_unroll), each also recomputed in
+    # scan at 1 and 8 steps per loop trip (train.scan_unroll), each also recomputed in
     # the backward pass (train.remat).
     bench profile_unroll 220 profile_update --unroll 1 8 --remat
     ;;

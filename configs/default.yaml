@@ -23,8 +23,6 @@ model:  # networks
   mixer_embed_dim: 32
   # QMIX hypernetwork hidden width
   hypernet_dim: 64
-  # time steps per loop trip of the learner's agent scan (lax.scan unroll): same results, fewer sequential trips per update
-  scan_unroll: 1
 
 mbvd:  # imagination
   # imagined rollout horizon k
@@ -69,6 +67,8 @@ train:  # training
   batch_size: 32
   # recompute the agent scan's activations in the backward pass instead of storing them: same gradients, less update memory (for many seeds on one card)
   remat: false
+  # time steps per loop trip of the learner's agent scan (lax.scan unroll): same results, fewer sequential trips per update
+  scan_unroll: 1
   # replay capacity in episodes
   buffer_size: 5000
   # RMSProp learning rate (sweepable)

@@ -67,12 +67,6 @@ class ModelConfig:
     hidden_dim: int = _f(64, "agent GRU hidden size (H)", low=1)
     mixer_embed_dim: int = _f(32, "QMIX mixing embedding width", low=1)
     hypernet_dim: int = _f(64, "QMIX hypernetwork hidden width", low=1)
-    scan_unroll: int = _f(
-        1,
-        "time steps per loop trip of the learner's agent scan (lax.scan unroll): "
-        "same results, fewer sequential trips per update",
-        low=1,
-    )
 
 
 @dataclass(frozen=True)
@@ -124,6 +118,12 @@ class TrainConfig:
         False,
         "recompute the agent scan's activations in the backward pass instead of "
         "storing them: same gradients, less update memory (for many seeds on one card)",
+    )
+    scan_unroll: int = _f(
+        1,
+        "time steps per loop trip of the learner's agent scan (lax.scan unroll): "
+        "same results, fewer sequential trips per update",
+        low=1,
     )
     buffer_size: int = _f(5000, "replay capacity in episodes", low=1)
     lr: float = _f(5e-4, "RMSProp learning rate", sweep=True, low=0.0, low_open=True)

@@ -120,7 +120,7 @@ def prepare_run_dir(cfg: C.Config, run_dir: str | None, resume: bool, overwrite:
         if diff is not None:
             raise UsageError(
                 f"--resume: the config differs from the one saved in {path}: {diff}; "
-                "only train.total_steps, the run section, train.remat and model.scan_unroll "
+                "only train.total_steps, the run section, train.remat and train.scan_unroll "
                 "may change"
             )
         return path

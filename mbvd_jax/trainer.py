@@ -102,7 +102,7 @@ def build_learner(cfg: Config, env) -> Learner:
         prior_input=cfg.mbvd.prior_input,
         td_through_prior=cfg.mbvd.td_through_prior,
         slots=slots,
-        scan_unroll=cfg.model.scan_unroll,
+        scan_unroll=cfg.train.scan_unroll,
         remat=cfg.train.remat,
     )
 

@@ -115,7 +115,7 @@ def test_gather_q():
     np.testing.assert_array_equal(gather_q(qs, acts), [[0.0, 5.0], [7.0, 10.0]])
 
 
-@pytest.mark.parametrize("speed_knobs", [{"train": {"remat": True}}, {"model": {"scan_unroll": 3}}])
+@pytest.mark.parametrize("speed_knobs", [{"train": {"remat": True}}, {"train": {"scan_unroll": 3}}])
 def test_speed_knobs_keep_loss_and_gradients(speed_knobs):
     """Rematerialising the agent scan or unrolling it changes memory and speed only."""
     env = CoordinationGame(num_actions=3, episode_limit=5)
