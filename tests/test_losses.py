@@ -115,8 +115,7 @@ def test_gather_q():
     np.testing.assert_array_equal(gather_q(qs, acts), [[0.0, 5.0], [7.0, 10.0]])
 
 
-@pytest.mark.parametrize("speed_knobs", [{"train": {"remat": True}}, {"train": {"scan_unroll": 3}}])
-def test_speed_knobs_keep_loss_and_gradients(speed_knobs):
+def test_speed_knobs_keep_loss_and_gradients():
     """Rematerialising the agent scan or unrolling it changes memory and speed only."""
     env = CoordinationGame(num_actions=3, episode_limit=5)
     rng = np.random.default_rng(0)
@@ -128,17 +127,17 @@ def test_speed_knobs_keep_loss_and_gradients(speed_knobs):
         filled=jnp.ones((5, 4), bool),
     )
 
-    def loss_and_grad(overrides):
-        cfg = C.from_dict({"algo": "mbvd", **overrides})
+    def loss_and_grad(train):
+        cfg = C.from_dict({"algo": "mbvd", "train": train})
         learner = build_learner(cfg, env)
         params = init_params(learner, env, jax.random.key(0))
         f = lambda p: loss_fn(p, p, batch, None, hyper_from_config(cfg), jax.random.key(1), learner)
         return jax.jit(jax.value_and_grad(f, has_aux=True))(params)
 
     (loss0, _), grads0 = loss_and_grad({})
-    (loss1, _), grads1 = loss_and_grad(speed_knobs)
-    np.testing.assert_allclose(loss1, loss0, rtol=1e-5)
-    jax.tree.map(
-        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), grads1, grads0
-    )
     assert float(optax.tree.norm(grads0)) > 0  # a gradient that is not trivially zero
+    for knobs in ({"remat": True}, {"scan_unroll": 4}):  # 4 does not divide T + 1 = 6
+        (loss1, _), grads1 = loss_and_grad(knobs)
+        np.testing.assert_allclose(loss1, loss0, rtol=1e-5, err_msg=str(knobs))
+        for a, b in zip(jax.tree.leaves(grads1), jax.tree.leaves(grads0), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=str(knobs))
