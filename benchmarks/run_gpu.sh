@@ -3,8 +3,9 @@
 #   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|seeds32|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
-#   >= 20 min: prepare (with .whl, .warp/a), warp (with .warp/b), train-e (then unroll)
-#   >= 12 min: prepare, warp      >= 8 min: core (with .whl)      >= 6 min: min (with .whl)
+#   >= 20 min: prepare (with .whl, .warp/a), warp (with .warp/b), seeds32 (then train-e, unroll)
+#   >= 12 min: prepare, warp      >= 8 min: seeds32 (with .whl)    >= 6 min: min (with .whl)
+# (8 seeds x 32 envs, the 15,000 env steps/s goal, was measured by `min` on an H200.)
 # .whl: CPython 3.12 wheels of mujoco, mujoco-mjx and their small dependencies
 # (`pip download --no-deps`), for a GPU machine without network access whose Python lacks
 # mujoco; the first phase on a machine needs them.
@@ -86,16 +87,21 @@ case "${1:-env}" in
   warp)
     # About 8 minutes: MJX's Warp backend (a CUDA graph per call; its kernels compile on
     # first use, so it goes first under a timeout of its own) against the JAX backend's
-    # while and scan loops (from loop or core if they ran), then 8 seeds x 16 and x 32
-    # envs on the quickest at batch 128. "warp" (4 / 8) is in envs.PROFILES.
+    # while and scan loops (from loop or core if they ran) and whole-loop CUDA graphs of
+    # the JAX backend; then, if a Warp profile is the quickest at batch 128, 8 seeds x
+    # 32 envs on it. "warp" (4 / 8) is in envs.PROFILES.
     bench env_warp 220 env_throughput --profiles warp warpf $W $L
     if [ ! -f /tmp/warp/env_loop.json ]; then
       bench env_loop 120 env_throughput --profiles fast fast_scan p3_4s $X $L
     fi
+    XLA_FLAGS="$G" bench env_graphs_w 80 env_throughput --profiles fast_scan p3_4s $X \
+      --batches 8 --small-steps 200 --no-raw
     best=$(quickest "$OUT/env_warp.json" /tmp/warp/env_loop.json)
     echo "quickest at batch 128: $best"
-    bench train_warp 200 train_throughput --algos mbvd --seeds 8 --envs-per-seed 16 32 $T \
-      --physics "$best" $X $W
+    case "$best" in
+      warp*) bench train_warp 200 train_throughput --algos mbvd --seeds 8 --envs-per-seed 32 \
+        $T --physics "$best" $X $W ;;
+    esac
     ;;
   train-e)
     # About 8 minutes, after warp (or loop): the seed scaling at 16 envs per seed on the
