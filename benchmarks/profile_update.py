@@ -34,6 +34,11 @@ def median_s(fn, *args) -> float:
     return timed(fn, *args)[0]
 
 
+def compiled(fn, *args):
+    """``jit(fn)`` compiled once for ``args``: timed, and asked for its memory."""
+    return jax.jit(fn).lower(*args).compile()
+
+
 def random_batch(env, batch, key):
     ep = empty_episode(env, jnp.float32, (batch,))
     k1, k2 = jax.random.split(key)
@@ -98,24 +103,21 @@ def main():
             learner = build_learner(cfg, env)
             params = init_params(learner, env, jax.random.key(1))
             hp = hyper_from_config(cfg)
+            row = {}
             if algo == "qmix":
-                fwd = jax.jit(functools.partial(_unroll, learner))
-                rows[f"agent_unroll_fwd_s{sfx}"] = median_s(fwd, params, batch)
+                fwd = compiled(functools.partial(_unroll, learner), params, batch)
+                row["agent_unroll_fwd_s"] = median_s(fwd, params, batch)
             total = functools.partial(_total_loss, learner, hp)
-            loss = jax.jit(total)
-            grad = jax.jit(jax.value_and_grad(total))
-            rows[f"{algo}_loss_fwd_s{sfx}"] = median_s(loss, params, batch)
-            rows[f"{algo}_value_and_grad_s{sfx}"] = median_s(grad, params, batch)
-            # XLA's own count of the gradient's scratch memory: the update's peak per seed.
-            mem = grad.lower(params, batch).compile().memory_analysis()
+            loss = compiled(total, params, batch)
+            grad = compiled(jax.value_and_grad(total), params, batch)
+            row[f"{algo}_loss_fwd_s"] = median_s(loss, params, batch)
+            row[f"{algo}_value_and_grad_s"] = median_s(grad, params, batch)
+            # XLA's own count of the gradient's scratch memory (per seed: no seed axis here).
+            mem = grad.memory_analysis()
             if mem is not None:
-                rows[f"{algo}_grad_temp_gb{sfx}"] = mem.temp_size_in_bytes / 1e9
-            print(
-                algo,
-                sfx or "default",
-                {k: v for k, v in rows.items() if k.startswith(algo)},
-                flush=True,
-            )
+                row[f"{algo}_grad_temp_gb"] = mem.temp_size_in_bytes / 1e9
+            print(algo, sfx or "default", row, flush=True)
+            rows.update({f"{k}{sfx}": v for k, v in row.items()})
         rows[f"mbvd_over_qmix_grad{sfx}"] = (
             rows[f"mbvd_value_and_grad_s{sfx}"] / rows[f"qmix_value_and_grad_s{sfx}"]
         )

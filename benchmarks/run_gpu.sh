@@ -43,6 +43,13 @@ bench() {
     | grep -v "^Module \|^Failed to import \|^Warp " | tee "$OUT/$name.log"
   if [ -f "$OUT/$name.json" ]; then cp "$OUT/$name.json" /tmp/warp/; fi
 }
+# graphs: whole-loop CUDA graphs (XLA command buffers) of the JAX backend at batch 8,
+# once per machine (loop and warp both ask for it).
+graphs() {
+  [ -f /tmp/warp/env_graphs_scan.json ] && return
+  XLA_FLAGS="$G" bench env_graphs_scan 80 env_throughput --profiles fast_scan p3_4s $X \
+    --batches 8 --small-steps 200 --no-raw
+}
 # quickest JSON...: the profile with the lowest latency at batch 128 in those that exist.
 quickest() { python3 benchmarks/quickest_profile.py "$@" --batch 128 || echo fast; }
 L="--batches 8 128 --small-steps 200 --no-raw"  # the latency rows of the loop phases
@@ -57,8 +64,7 @@ case "${1:-env}" in
     bench train_e 200 train_throughput --algos mbvd --seeds 8 --envs-per-seed 16 32 $T \
       --physics "$best" $X --compile-cache /tmp/jaxcache
     bench collect 90 collect_latency --physics fast p3_4s $X --check-every 50 1
-    XLA_FLAGS="$G" bench env_graphs 80 env_throughput --profiles fast_scan p3_4s $X \
-      --batches 8 --small-steps 200 --no-raw
+    graphs
     ;;
   core)
     # About 6 minutes, loop's first half when time is short: the profiles and loops
@@ -94,8 +100,7 @@ case "${1:-env}" in
     if [ ! -f /tmp/warp/env_loop.json ]; then
       bench env_loop 120 env_throughput --profiles fast fast_scan p3_4s $X $L
     fi
-    XLA_FLAGS="$G" bench env_graphs_w 80 env_throughput --profiles fast_scan p3_4s $X \
-      --batches 8 --small-steps 200 --no-raw
+    graphs
     best=$(quickest "$OUT/env_warp.json" /tmp/warp/env_loop.json)
     echo "quickest at batch 128: $best"
     case "$best" in
@@ -104,17 +109,14 @@ case "${1:-env}" in
     esac
     ;;
   train-e)
-    # About 8 minutes, after warp (or loop): the seed scaling at 16 envs per seed on the
+    # About 6 minutes, after warp (or loop): the seed scaling at 16 envs per seed on the
     # quickest profile, QMIX beside MBVD for the update ratio, then a second run of the
     # 1-seed configuration, its first chunk from the persistent compilation cache the
-    # first run filled. Between them, whole-loop CUDA graphs (XLA command buffers) for
-    # the env at batch 8, the lever left for latency if the scan alone is not enough.
+    # first run filled.
     best=$(quickest /tmp/warp/env_loop.json /tmp/warp/env_warp.json)
     echo "quickest at batch 128: $best"
     bench train_seeds 200 train_throughput --algos mbvd --seeds 1 32 --envs-per-seed 16 $T \
       --physics "$best" $X $W --compile-cache /tmp/jaxcache
-    XLA_FLAGS="$G" bench env_graphs 80 env_throughput --profiles fast_scan p3_4s $X \
-      --batches 8 --small-steps 200 --no-raw
     bench train_qmix 100 train_throughput --algos qmix --seeds 8 --envs-per-seed 16 $T \
       --physics "$best" $X $W
     bench train_cached 100 train_throughput --algos mbvd --seeds 1 --envs-per-seed 16 $T \

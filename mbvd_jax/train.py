@@ -113,15 +113,20 @@ def prepare_run_dir(cfg: C.Config, run_dir: str | None, resume: bool, overwrite:
     if resume:
         if not (path / "config.yaml").is_file():
             raise UsageError(f"--resume: {path} holds no run (no config.yaml)")
-        from mbvd_jax.checkpoint import config_difference, config_record
+        from mbvd_jax.checkpoint import (
+            CONFIG_FREE_KEYS,
+            CONFIG_FREE_SECTIONS,
+            config_difference,
+            config_record,
+        )
 
         saved = C.from_dict(C.load_yaml(path / "config.yaml"))
         diff = config_difference(config_record(saved), cfg, "config.yaml")
         if diff is not None:
+            free = [*CONFIG_FREE_KEYS, *(f"the {s} section" for s in CONFIG_FREE_SECTIONS)]
             raise UsageError(
                 f"--resume: the config differs from the one saved in {path}: {diff}; "
-                "only train.total_steps, the run section, train.remat and train.scan_unroll "
-                "may change"
+                f"only {', '.join(free)} may change"
             )
         return path
     if path.exists() and any(path.iterdir()):
