@@ -129,10 +129,11 @@ case "${1:-env}" in
     bench profile_unroll 220 profile_update --unroll 1 8 --remat
     ;;
   seeds32)
-    # About 6 minutes: 32 seeds x 8 envs (batch 256, the 8 x 32 of `min`), MBVD with
-    # the agent scan recomputed in the backward pass (its update memory fits 32 seeds
-    # on an 80 GB card), then QMIX at 8 seeds x 32 envs for the update ratio there.
-    bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 8 $T \
+    # About 9 minutes: 32 seeds x 16 envs, then x 8 (batch 256, the 8 x 32 of `min`),
+    # MBVD with the agent scan recomputed in the backward pass (its update memory fits
+    # 32 seeds on an 80 GB card), then QMIX at 8 seeds x 32 envs for the update ratio
+    # there, twice: the second run's first chunk from the compilation cache.
+    bench train_32 330 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 8 $T \
       --physics fast_scan --remat
     bench train_qmix32 110 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 $T \
       --physics fast_scan --compile-cache /tmp/jaxcache
