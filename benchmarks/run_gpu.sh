@@ -142,13 +142,13 @@ case "${1:-env}" in
       $T --physics fast_scan --compile-cache /tmp/jaxcache
     ;;
   others)
-    # About 7 minutes: hopper_3x1 and humanoid_17x1 (the largest state) at 8 seeds x 32
+    # About 9.5 minutes: hopper_3x1 and humanoid_17x1 (the largest state) at 8 seeds x 32
     # envs on their default physics profiles, MBVD and QMIX, a 1000-episode buffer
     # (humanoid's full 5000 would not fit 8 seeds); humanoid's agent scan recomputed in
     # the backward pass (17 agents).
-    bench train_hopper 200 train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
+    bench train_hopper 190 train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
       --envs-per-seed 32 $T --buffer-size 1000
-    bench train_humanoid 300 train_throughput --envs humanoid_17x1 --algos mbvd qmix \
+    bench train_humanoid 380 train_throughput --envs humanoid_17x1 --algos mbvd qmix \
       --seeds 8 --envs-per-seed 32 $T --buffer-size 1000 --remat
     ;;
   env)
