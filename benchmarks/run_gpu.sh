@@ -142,13 +142,13 @@ case "${1:-env}" in
       $T --physics fast_scan --compile-cache /tmp/jaxcache
     ;;
   goals)
-    # About 9.5 minutes, the open goals in one command when GPU time is short: MBVD at
-    # 32 seeds x 16 envs with remat; QMIX and MBVD at 8 seeds x 32 envs in one process
-    # (the update ratio), QMIX again from the compilation cache it filled; then hopper.
-    bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
-      --physics fast_scan --remat
+    # About 9.5 minutes, the open goals in one command when GPU time is short: QMIX and
+    # MBVD at 8 seeds x 32 envs in one process (the update ratio); MBVD at 32 seeds x 16
+    # envs with remat; QMIX again from the compilation cache; then hopper.
     bench train_ratio 200 train_throughput --algos qmix mbvd --seeds 8 --envs-per-seed 32 $T \
       --physics fast_scan --compile-cache /tmp/jaxcache
+    bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
+      --physics fast_scan --remat
     bench train_qmix32_cached 70 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 \
       $T --physics fast_scan --compile-cache /tmp/jaxcache
     bench train_hopper 180 train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
