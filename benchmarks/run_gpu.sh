@@ -143,10 +143,11 @@ case "${1:-env}" in
     ;;
   goals)
     # About 9.5 minutes, the open goals in one command when GPU time is short: QMIX and
-    # MBVD at 8 seeds x 32 envs in one process (the update ratio); MBVD at 32 seeds x 16
+    # MBVD at 8 seeds x 32 envs in one process (the update ratio, also inside the
+    # iteration: --split times its collection alone); MBVD at 32 seeds x 16
     # envs with remat; QMIX again from the compilation cache; then hopper.
-    bench train_ratio 200 train_throughput --algos qmix mbvd --seeds 8 --envs-per-seed 32 $T \
-      --physics fast_scan --compile-cache /tmp/jaxcache
+    bench train_ratio 240 train_throughput --algos qmix mbvd --seeds 8 --envs-per-seed 32 $T \
+      --physics fast_scan --compile-cache /tmp/jaxcache --split
     bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
       --physics fast_scan --remat
     bench train_qmix32_cached 70 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 \

@@ -8,7 +8,9 @@ the steady-state time of ``--chunks`` further chunks (each chunk = ``iters``
 iterations of: collect E whole episodes, store, E gradient steps on 32
 sampled episodes, target sync). Also: time of one update alone (jitted
 ``update_step`` on a full buffer, vmapped over the seeds), device memory in use
-per seed, and replay bytes per stored step. Updates run from the first
+per seed, and replay bytes per stored step. With ``--split``: one iteration's
+collection timed alone, and from it an update's cost inside the training scan
+(the iteration less its collection, per update). Updates run from the first
 iteration (the not-yet-ready select still computes them), so timings are the
 steady state.
 """
@@ -55,6 +57,7 @@ def bench(
     state_dtype,
     devices=1,
     remat=False,
+    split=False,
 ):
     env = envs.make(env_name, **({"physics": physics} if physics else {}))
     T = env.episode_limit
@@ -69,7 +72,8 @@ def bench(
                 "state_dtype": state_dtype,
                 "remat": remat,
             },
-            "run": {"log_every": iters * E * T, "devices": devices},
+            # eval_episodes = E: `evaluate` is then one iteration's collection alone.
+            "run": {"log_every": iters * E * T, "devices": devices, "eval_episodes": E},
         }
     )
     mem0 = device_bytes_in_use()
@@ -97,6 +101,18 @@ def bench(
         out = upd(ts)
     jax.block_until_ready(out)
     update_s = (time.perf_counter() - t0) / 3
+    collect_s = None
+    if split:
+        # The iteration's E episodes of every seed collected alone (greedy, so the same
+        # work for envs that never terminate early, like halfcheetah): the rest of an
+        # iteration is its E updates, store and target sync as they run inside the scan.
+        key = jax.random.key(1)
+        jax.block_until_ready(trainer.evaluate(ts, key))
+        t0 = time.perf_counter()
+        for _ in range(2):
+            returns = trainer.evaluate(ts, key)
+        jax.block_until_ready(returns)
+        collect_s = (time.perf_counter() - t0) / 2
     one_buffer = jax.tree.map(lambda x: x[0], ts.buffer)
     # Per-seed fingerprint of the trained weights: runs of the same seeds on
     # different device counts must agree to float32 rounding.
@@ -117,6 +133,10 @@ def bench(
         "compile_first_chunk_s": compile_s,
         "update_s": update_s,
         "iteration_s": run_s / (chunks * iters),
+        "collect_s": collect_s,
+        "in_loop_update_s": None
+        if collect_s is None
+        else (run_s / (chunks * iters) - collect_s) / E,
         "replay_bytes_per_step": bytes_per_step(one_buffer, T),
         "state_actions_reward_flags_bytes": (
             env.state_size * jnp.dtype(state_dtype).itemsize + math.prod(env.action_shape) + 4 + 2
@@ -130,6 +150,24 @@ def bench(
     except Exception:
         pass
     return row
+
+
+def print_table(rows: list[dict]) -> None:
+    """The rows as a markdown table."""
+    print(
+        "\n| env | physics | algo | seeds | E | dev | agg steps/s | update s | in-loop update s "
+        "| iter s | compile s | B/step |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        in_loop = "-" if r["in_loop_update_s"] is None else f"{r['in_loop_update_s']:.3f}"
+        print(
+            f"| {r['env']} | {r['physics']} | {r['algo']} | {r['seeds']} | "
+            f"{r['envs_per_seed']} | {r['devices']} | "
+            f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {in_loop} | "
+            f"{r['iteration_s']:.2f} | {r['compile_first_chunk_s']:.0f} | "
+            f"{r['replay_bytes_per_step']:.1f} |"
+        )
 
 
 def main():
@@ -158,6 +196,12 @@ def main():
         "--remat",
         action="store_true",
         help="train.remat: recompute the agent scan in the backward pass (less update memory)",
+    )
+    p.add_argument(
+        "--split",
+        action="store_true",
+        help="also time one iteration's collection alone: the iteration less that, per update, "
+        "is an update's cost inside the training scan (update_s times one alone)",
     )
     p.add_argument("--json")
     add_extra_profile_arg(p)
@@ -191,24 +235,14 @@ def main():
                         args.state_dtype,
                         devices,
                         args.remat,
+                        args.split,
                     )
                     rows.append(row)
                     print(json.dumps(row), flush=True)
                     if args.json:
                         with open(args.json, "w") as f:
                             json.dump({"header": header, "rows": rows}, f, indent=1)
-    print(
-        "\n| env | physics | algo | seeds | E | dev | agg steps/s | update s | iter s | compile s "
-        "| B/step |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(
-            f"| {r['env']} | {r['physics']} | {r['algo']} | {r['seeds']} | "
-            f"{r['envs_per_seed']} | {r['devices']} | "
-            f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {r['iteration_s']:.2f} | "
-            f"{r['compile_first_chunk_s']:.0f} | {r['replay_bytes_per_step']:.1f} |"
-        )
+    print_table(rows)
 
 
 if __name__ == "__main__":
