@@ -3,7 +3,7 @@
 #   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|seeds32|goals|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
-#   >= 20 min: seeds32 (with .whl, .warp/a), warp (with .warp/b), others (then unroll)
+#   >= 20 min: goals (with .whl, .warp/a), warp (with .warp/b), others (then unroll)
 #   >= 12 min: goals (with .whl), then others     >= 6 min: min (with .whl)
 # (8 seeds x 32 envs, the 15,000 env steps/s goal, was measured by `min` on an H200.)
 # .whl: CPython 3.12 wheels of mujoco, mujoco-mjx and their small dependencies
