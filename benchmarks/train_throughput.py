@@ -101,6 +101,7 @@ def bench(
         out = upd(ts)
     jax.block_until_ready(out)
     update_s = (time.perf_counter() - t0) / 3
+    iteration_s = run_s / (chunks * iters)
     collect_s = None
     if split:
         # The iteration's E episodes of every seed collected alone (greedy, so the same
@@ -132,11 +133,9 @@ def bench(
         "per_seed_sps": steps / run_s / seeds,
         "compile_first_chunk_s": compile_s,
         "update_s": update_s,
-        "iteration_s": run_s / (chunks * iters),
+        "iteration_s": iteration_s,
         "collect_s": collect_s,
-        "in_loop_update_s": None
-        if collect_s is None
-        else (run_s / (chunks * iters) - collect_s) / E,
+        "in_loop_update_s": None if collect_s is None else (iteration_s - collect_s) / E,
         "replay_bytes_per_step": bytes_per_step(one_buffer, T),
         "state_actions_reward_flags_bytes": (
             env.state_size * jnp.dtype(state_dtype).itemsize + math.prod(env.action_shape) + 4 + 2
