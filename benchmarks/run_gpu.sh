@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|seeds32|goals|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), warp (with .warp/b), others (then unroll)
@@ -49,6 +49,11 @@ graphs() {
   [ -f /tmp/warp/env_graphs_scan.json ] && return
   XLA_FLAGS="$G" bench env_graphs_scan 80 env_throughput --profiles fast_scan p3_4s $X \
     --batches 8 --small-steps 200 --no-raw
+}
+# hopper32 SECONDS: hopper_3x1, MBVD and QMIX at 8 seeds x 32 envs on its default profile.
+hopper32() {
+  bench train_hopper "$1" train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
+    --envs-per-seed 32 $T --buffer-size 1000
 }
 # quickest JSON...: the profile with the lowest latency at batch 128 in those that exist.
 quickest() { python3 benchmarks/quickest_profile.py "$@" --batch 128 || echo fast; }
@@ -128,19 +133,6 @@ case "${1:-env}" in
     # the backward pass (train.remat).
     bench profile_unroll 220 profile_update --unroll 1 8 --remat
     ;;
-  seeds32)
-    # About 9 minutes: 32 seeds x 16 envs, then x 8 (batch 256, the 8 x 32 of `min`),
-    # MBVD with the agent scan recomputed in the backward pass (its update memory fits
-    # 32 seeds on an 80 GB card), then QMIX at 8 seeds x 32 envs for the update ratio
-    # there, twice: the second run's first chunk from the compilation cache.
-    bench train_32 330 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 8 $T \
-      --physics fast_scan --remat
-    bench train_qmix32 110 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 $T \
-      --physics fast_scan --compile-cache /tmp/jaxcache
-    # The same configuration again: its first chunk from the cache the run above filled.
-    bench train_qmix32_cached 80 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 \
-      $T --physics fast_scan --compile-cache /tmp/jaxcache
-    ;;
   goals)
     # About 9.5 minutes, the open goals in one command when GPU time is short: QMIX and
     # MBVD at 8 seeds x 32 envs in one process (the update ratio, also inside the
@@ -150,18 +142,17 @@ case "${1:-env}" in
       --physics fast_scan --compile-cache /tmp/jaxcache --split
     bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
       --physics fast_scan --remat
-    bench train_qmix32_cached 70 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 \
+    bench train_qmix32_cached 80 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 \
       $T --physics fast_scan --compile-cache /tmp/jaxcache
-    bench train_hopper 180 train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
-      --envs-per-seed 32 $T --buffer-size 1000
+    hopper32 150  # last: the command's 10-minute limit may cut it short
     ;;
   others)
     # About 9.5 minutes: hopper_3x1 and humanoid_17x1 (the largest state) at 8 seeds x 32
     # envs on their default physics profiles, MBVD and QMIX, a 1000-episode buffer
-    # (humanoid's full 5000 would not fit 8 seeds); humanoid's agent scan recomputed in
+    # (humanoid's full 5000 episodes are 7.1 GB of replay per seed, 57 GB for 8 seeds,
+    # too much beside the updates on an 80 GB card); humanoid's agent scan recomputed in
     # the backward pass (17 agents).
-    bench train_hopper 190 train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
-      --envs-per-seed 32 $T --buffer-size 1000
+    hopper32 190
     bench train_humanoid 380 train_throughput --envs humanoid_17x1 --algos mbvd qmix \
       --seeds 8 --envs-per-seed 32 $T --buffer-size 1000 --remat
     ;;
@@ -196,7 +187,7 @@ case "${1:-env}" in
       --seeds 8 --chunks 1 --iters 2 --buffer-size 1000
     ;;
   *)
-    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e unroll seeds32 goals others latency key env train train-more multi" >&2
+    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e unroll goals others latency key env train train-more multi" >&2
     exit 2
     ;;
 esac

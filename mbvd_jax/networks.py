@@ -84,8 +84,9 @@ def unroll_agent(
         the same results, fewer loop trips for the sequential chain of a
         whole-episode unroll.
       remat: recompute each step's activations in the backward pass instead of
-        keeping them (`jax.checkpoint`): the same gradients, about a tenth of
-        the unroll's stored activations, one more forward pass of compute.
+        keeping them (`jax.checkpoint`): the same gradients, one more forward
+        pass of compute, less memory (a QMIX update's scratch 1.31 -> 0.31 GB
+        at the paper protocol, docs/benchmarks.md).
 
     Returns:
       `hs [T, B, n, H]` (hidden state after step t, the one that produced
