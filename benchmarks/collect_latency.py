@@ -11,12 +11,12 @@ Untrained agent, epsilon 0.5; the batch is the number of envs collected at once
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import time
 
 import jax
+from _args import Parser, check_profiles, check_scenarios, positive_int
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
@@ -57,16 +57,18 @@ def bench(scenario, physics, batch, check_every, repeats):
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="halfcheetah_6x1")
     p.add_argument("--physics", nargs="+", default=[None])
-    p.add_argument("--batches", nargs="+", type=int, default=[8])
-    p.add_argument("--check-every", nargs="+", type=int, default=[50])
-    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--batches", nargs="+", type=positive_int, default=[8])
+    p.add_argument("--check-every", nargs="+", type=positive_int, default=[50])
+    p.add_argument("--repeats", type=positive_int, default=2)
     p.add_argument("--json")
     add_extra_profile_arg(p)
     args = p.parse_args()
     register_extra_profiles(args.extra_profile)
+    check_scenarios(p, "--scenario", [args.scenario])
+    check_profiles(p, "--physics", args.physics)
     header = {"device": jax.devices()[0].device_kind, "jax": jax.__version__}
     print(json.dumps(header), flush=True)
     rows = []

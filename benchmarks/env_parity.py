@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from _args import Parser, check_choices, check_profiles, positive_int
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
@@ -149,20 +150,8 @@ def measure(robot: str, profile: str, count: int, drift_steps: int):
     return out
 
 
-def check_profiles(names: list[str]) -> None:
-    """Exit with envs' one-line reason if a profile is unknown or its backend is missing."""
-    scenario = envs.resolve(next(iter(SCENARIO.values())))
-    for name in names:
-        try:
-            envs.validate(scenario, {"physics": name})
-        except ValueError as err:
-            raise SystemExit(f"--profiles {name}: {err}") from None
-
-
 def main():
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--robots", nargs="*", default=list(SCENARIO))
     parser.add_argument(
         "--profiles",
@@ -170,14 +159,17 @@ def main():
         default=[name for name, p in envs.PROFILES.items() if p.impl != "warp"],
         help="physics profiles (default: those not on the Warp backend, which needs warp-lang)",
     )
-    parser.add_argument("--states", type=int, default=8)
-    parser.add_argument("--drift-steps", type=int, default=1000)
+    parser.add_argument("--states", type=positive_int, default=8)
+    parser.add_argument("--drift-steps", type=int, default=1000, help="0: no drift trajectory")
     add_extra_profile_arg(parser)
     args = parser.parse_args()
     args.profiles += [
         n for n in register_extra_profiles(args.extra_profile) if n not in args.profiles
     ]
-    check_profiles(args.profiles)
+    check_profiles(parser, "--profiles", args.profiles)
+    check_choices(parser, "--robots", args.robots, list(SCENARIO))
+    if args.drift_steps < 0:
+        parser.error(f"--drift-steps must be >= 0, got {args.drift_steps}")
     for robot in args.robots:
         for profile in args.profiles:
             print(json.dumps(measure(robot, profile, args.states, args.drift_steps)), flush=True)

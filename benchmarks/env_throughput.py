@@ -13,15 +13,14 @@ Gymnasium-Robotics MaMuJoCo (MuJoCo C) in this one process.
 
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import time
 
 import jax
 import jax.numpy as jnp
+from _args import Parser, check_profiles, check_scenarios, positive_int
 from _timing import timed
-from mujoco import mjx
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
@@ -46,6 +45,8 @@ def suite_loop(env, batch: int, steps: int):
 
 
 def raw_loop(env, batch: int, steps: int):
+    from mujoco import mjx  # after envs, which keeps MJX's note on warp-lang off stdout
+
     model = env.mjx_model
     frame_skip = env.robot.frame_skip
     nu = env.mj_model.nu
@@ -103,23 +104,25 @@ def write_json(path: str | None, header: dict, rows: list[dict]) -> None:
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--scenarios", nargs="+", default=["halfcheetah_6x1"])
     p.add_argument("--profiles", nargs="+", default=["faithful", "fast"])
-    p.add_argument("--batches", nargs="+", type=int, default=[8, 32, 128, 1024])
+    p.add_argument("--batches", nargs="+", type=positive_int, default=[8, 32, 128, 1024])
     p.add_argument(
         "--small-steps",
-        type=int,
+        type=positive_int,
         default=1000,
         help="scan length for batches <= 256 (latency-bound)",
     )
-    p.add_argument("--large-steps", type=int, default=100, help="scan length above 256")
+    p.add_argument("--large-steps", type=positive_int, default=100, help="scan length above 256")
     p.add_argument("--no-raw", action="store_true")
     p.add_argument("--mamujoco", action="store_true")
     p.add_argument("--json", help="write all rows here")
     add_extra_profile_arg(p)
     args = p.parse_args()
     register_extra_profiles(args.extra_profile)
+    check_scenarios(p, "--scenarios", args.scenarios)
+    check_profiles(p, "--profiles", args.profiles)
 
     dev = jax.devices()[0]
     header = {

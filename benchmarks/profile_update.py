@@ -13,12 +13,12 @@ values (`--unroll`) and, with `--remat`, each also with `train.remat`.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 
 import jax
 import jax.numpy as jnp
+from _args import Parser, check_scenarios, positive_int
 from _timing import timed
 
 import envs
@@ -62,13 +62,13 @@ def _total_loss(learner, hp, params, batch):
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="halfcheetah_6x1")
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--episode-limit", type=int, default=1000)
+    p.add_argument("--batch", type=positive_int, default=32)
+    p.add_argument("--episode-limit", type=positive_int, default=1000)
     p.add_argument(
         "--unroll",
-        type=int,
+        type=positive_int,
         nargs="+",
         default=[1],
         help="train.scan_unroll values to time (the agent's time scan, steps per loop trip)",
@@ -80,6 +80,7 @@ def main():
     )
     p.add_argument("--json")
     args = p.parse_args()
+    check_scenarios(p, "--env", [args.env])
     env = envs.make(args.env, episode_limit=args.episode_limit)
     batch = time_major(random_batch(env, args.batch, jax.random.key(0)))
     rows = {

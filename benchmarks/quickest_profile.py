@@ -3,22 +3,29 @@
 python benchmarks/quickest_profile.py env.json --batch 128
 """
 
-import argparse
 import json
 import os
 
+from _args import Parser, positive_int
+
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("json", nargs="+")
-    p.add_argument("--batch", type=int, required=True)
+    p = Parser(description=__doc__.splitlines()[0])
+    p.add_argument("json", nargs="+", help="env_throughput JSONs; missing files are skipped")
+    p.add_argument("--batch", type=positive_int, required=True)
     args = p.parse_args()
     rows = []
+    # Missing files are skipped: run_gpu.sh passes the JSONs of phases that may not have run.
     for path in filter(os.path.exists, args.json):
-        with open(path) as f:
-            rows += [r for r in json.load(f)["rows"] if r["batch"] == args.batch]
+        try:
+            with open(path) as f:
+                found = json.load(f)["rows"]
+        except (OSError, ValueError, KeyError, TypeError):
+            p.error(f"{path}: not an env_throughput JSON")
+        # The MaMuJoCo rows (--mamujoco) time no suite step.
+        rows += [r for r in found if r.get("batch") == args.batch and "suite_ms_per_step" in r]
     if not rows:
-        raise SystemExit(f"{' '.join(args.json)}: no rows at batch {args.batch}")
+        p.error(f"{' '.join(args.json)}: no suite rows at batch {args.batch}")
     print(min(rows, key=lambda r: r["suite_ms_per_step"])["profile"])
 
 

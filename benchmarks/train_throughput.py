@@ -17,7 +17,6 @@ steady state.
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import math
@@ -26,10 +25,12 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _args import Parser, check_choices, check_profiles, check_scenarios, positive_int
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
 from mbvd_jax import config as C
+from mbvd_jax.algos import ALGOS
 from mbvd_jax.learner import update_step
 from mbvd_jax.replay import bytes_per_step
 from mbvd_jax.sharding import shard_runs
@@ -170,20 +171,24 @@ def print_table(rows: list[dict]) -> None:
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", default=["halfcheetah_6x1"])
     p.add_argument("--algos", nargs="+", default=["qmix", "mbvd"])
-    p.add_argument("--seeds", nargs="+", type=int, default=[1, 8, 32])
-    p.add_argument("--envs-per-seed", nargs="+", type=int, default=[1])
-    p.add_argument("--chunks", type=int, default=2)
-    p.add_argument("--iters", type=int, default=2, help="iterations per chunk")
-    p.add_argument("--buffer-size", type=int, default=5000)
+    p.add_argument("--seeds", nargs="+", type=positive_int, default=[1, 8, 32])
+    p.add_argument("--envs-per-seed", nargs="+", type=positive_int, default=[1])
+    p.add_argument("--chunks", type=positive_int, default=2)
+    p.add_argument("--iters", type=positive_int, default=2, help="iterations per chunk")
+    p.add_argument("--buffer-size", type=positive_int, default=5000)
     p.add_argument(
         "--physics", nargs="+", default=[None], help="profiles (default: the robot's own)"
     )
     p.add_argument("--state-dtype", default="float32")
     p.add_argument(
-        "--devices", nargs="+", type=int, default=[1], help="device counts to shard the seeds over"
+        "--devices",
+        nargs="+",
+        type=positive_int,
+        default=[1],
+        help="device counts to shard the seeds over",
     )
     p.add_argument(
         "--compile-cache",
@@ -206,6 +211,9 @@ def main():
     add_extra_profile_arg(p)
     args = p.parse_args()
     register_extra_profiles(args.extra_profile)
+    check_scenarios(p, "--envs", args.envs)
+    check_choices(p, "--algos", args.algos, list(ALGOS))
+    check_profiles(p, "--physics", args.physics)
     setup_compile_cache(args.compile_cache)
     dev = jax.devices()[0]
     header = {

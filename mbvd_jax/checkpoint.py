@@ -23,6 +23,7 @@ import csv
 import io
 import json
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +152,31 @@ def nonfinite_runs(ts) -> np.ndarray:
     return np.flatnonzero(~ok)
 
 
+def _is_late_read(unraisable) -> bool:
+    err = unraisable.exc_value
+    return isinstance(err, RuntimeError) and str(err) == "Event loop is closed"
+
+
+def _silence_late_reads() -> None:
+    """Drop the reports of reads that finish after a failed restore gave up on them.
+
+    When one array of a checkpoint cannot be read, Orbax stops waiting and closes
+    its event loop while the other reads are still in flight; each of them then
+    reports "Event loop is closed" as an unraisable exception, dozens of
+    tracebacks after the one-line error. Only those reports are dropped.
+    """
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_late_reads", False):
+        return
+
+    def hook(unraisable):
+        if not _is_late_read(unraisable):
+            previous(unraisable)
+
+    hook._drops_late_reads = True
+    sys.unraisablehook = hook
+
+
 class CheckpointManager:
     """Checkpoints in ``RUN_DIR/checkpoints/<env step>``, keeping the latest N."""
 
@@ -160,11 +186,14 @@ class CheckpointManager:
         self.save_buffer = cfg.run.save_buffer
         if read_only and not self.directory.is_dir():
             raise CheckpointError(f"no checkpoints in {run_dir}")
+        self.read_only = read_only
+        # Orbax's own read_only option logs warnings on every open, which would break
+        # the CLIs' one-line errors; a reader simply never saves (see `save`) and keeps
+        # every checkpoint it finds.
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=cfg.run.keep_checkpoints,
+            max_to_keep=None if read_only else cfg.run.keep_checkpoints,
             create=not read_only,
             enable_async_checkpointing=not read_only,
-            read_only=read_only,
         )
         self._mngr = ocp.CheckpointManager(self.directory, options=options)
 
@@ -179,6 +208,8 @@ class CheckpointManager:
 
         ``extra`` must be JSON data (arrays are written as nested lists).
         """
+        if self.read_only:
+            raise CheckpointError(f"{self.directory} was opened read-only")
         record = {
             k: (np.asarray(v).tolist() if isinstance(v, np.ndarray | jax.Array) else v)
             for k, v in extra.items()
@@ -196,6 +227,7 @@ class CheckpointManager:
         try:
             return self._mngr.restore(step, args=ocp.args.Composite(**items))
         except Exception as err:  # Orbax raises many types for unreadable or mismatched data
+            _silence_late_reads()
             text = str(err).strip()
             msg = text.splitlines()[0] if text else type(err).__name__
             raise CheckpointError(

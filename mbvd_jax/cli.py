@@ -59,6 +59,10 @@ def assemble_config(
         raise C.ConfigError(f"env: expected a mapping such as {{name: ...}}, got {env_section!r}")
     algo = algo or user.get("algo") or C.Config().algo
     env_name = env_name or env_section.get("name") or C.EnvConfig().name
+    # Checked here, before the names pick preset files.
+    for field, value in (("algo", algo), ("env.name", env_name)):
+        if not isinstance(value, str):
+            raise C.ConfigError(f"{field}: expected a name (a string), got {value!r}")
     data: dict = {}
     for f in preset_files(env_name, algo):
         data = C.merge(data, C.load_yaml(f))

@@ -193,6 +193,13 @@ def main(argv=None) -> int:
         raise UsageError(f"--step must be >= 0, got {args.step}")
     if args.size[0] < 1 or args.size[1] < 1:
         raise UsageError(f"--size must be positive, got {args.size[0]} {args.size[1]}")
+    if args.video:
+        from mbvd_jax.video import check_video_path
+
+        try:  # before the evaluation, which may take minutes
+            check_video_path(args.video)
+        except ValueError as err:
+            raise UsageError(f"--video: {err}") from None
     run_dir = Path(args.run)
     cfg = load_run_config(run_dir)
     num_runs = C.run_count(cfg)

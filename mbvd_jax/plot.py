@@ -134,8 +134,23 @@ def build_parser() -> OneLineParser:
     return p
 
 
+def check_out(out: Path) -> None:
+    """Refuse an output path matplotlib cannot write as named (UsageError)."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    formats = sorted(FigureCanvasBase.get_supported_filetypes())
+    if out.suffix.lower().lstrip(".") not in formats:
+        raise UsageError(
+            f"--out {out}: unknown image format {out.suffix or '(no suffix)'}; "
+            f"valid: {', '.join('.' + f for f in formats)}"
+        )
+    if out.is_dir():
+        raise UsageError(f"--out {out} is a directory, not an image file")
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    check_out(Path(args.out))
     curves = [c for run in args.runs for c in read_curves(Path(run))]
     out = plot_curves(curves, Path(args.out), args.title)
     print(f"wrote {out} ({len(curves)} curves)", file=sys.stderr)

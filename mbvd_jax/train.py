@@ -164,6 +164,10 @@ def setup_compile_cache(where: str) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def _write_config(cfg: C.Config, run_dir: Path) -> None:
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(C.to_dict(cfg), sort_keys=False))
+
+
 @dataclass
 class TrainResult:
     """What a finished (or stopped) training call leaves behind."""
@@ -197,7 +201,9 @@ def train(
     run_dir = Path(run_dir)
     if jax.default_backend() == "cpu":
         print("note: no GPU found, training on the CPU", file=sys.stderr)
-    (run_dir / "config.yaml").write_text(yaml.safe_dump(C.to_dict(cfg), sort_keys=False))
+    if not resume:
+        # First, so that even a run that fails to compile is one --overwrite may replace.
+        _write_config(cfg, run_dir)
 
     trainer = make_train(cfg, env)
     runs = trainer.runs
@@ -221,6 +227,8 @@ def train(
             print(f"resuming from the checkpoint at env step {restored}", file=sys.stderr)
         # Rows logged after the checkpoint are logged again by this run.
         ckpt.trim_metrics(run_dir / "metrics.csv", int(np.max(np.asarray(ts.episodes))))
+        # Rewritten only after the restore, so a refused resume leaves the saved config.
+        _write_config(cfg, run_dir)
     ts = shard_runs(ts, cfg.run.devices)
     # Restored arrays are committed to their device and fresh ones are not; jit
     # compiles a program for each, so commit both alike (one compile, one cache entry).

@@ -176,6 +176,21 @@ def has_mp4_encoder() -> bool:
     return True
 
 
+VIDEO_SUFFIXES = (".mp4", ".gif")
+
+
+def check_video_path(path: str | Path) -> None:
+    """Raise ValueError unless ``path`` can name a video `write_video` writes."""
+    path = Path(path)
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise ValueError(
+            f"{path}: a video file must end in {' or '.join(VIDEO_SUFFIXES)}, got "
+            f"{path.suffix or 'no suffix'}"
+        )
+    if path.is_dir():
+        raise ValueError(f"{path} is a directory, not a video file")
+
+
 def write_video(frames: np.ndarray, path: str | Path, fps: float = DEFAULT_FPS) -> Path:
     """Write ``uint8 [F, H, W, 3]`` frames; returns the file written.
 

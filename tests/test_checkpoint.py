@@ -6,6 +6,7 @@ whole train() call compiles and runs in seconds.
 
 import csv
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -113,6 +114,18 @@ def test_stopped_and_resumed_run_matches_a_straight_run(tmp_path, capsys):
     np.testing.assert_allclose(straight.test_returns, resumed.test_returns)
     # Latest two kept; the end of the run is saved.
     assert saved_steps(tmp_path / "b") == [144, 160]
+
+
+def test_refused_resume_leaves_the_saved_config(tmp_path):
+    cfg, env = toy_config(total_steps=48), CoordinationGame(episode_limit=4)
+    run_dir = new_dir(cfg, tmp_path / "run")
+    train(cfg, run_dir, env=env)
+    saved = (run_dir / "config.yaml").read_bytes()
+    shutil.rmtree(run_dir / "checkpoints" / "48" / "state" / "d")  # the arrays' data
+    longer = C.replace_dotted(cfg, "train.total_steps", 96)
+    with pytest.raises(UsageError, match="--resume: cannot restore checkpoint 48"):
+        train(longer, run_dir, env=env, resume=True)
+    assert (run_dir / "config.yaml").read_bytes() == saved
 
 
 def test_restore_round_trip_without_buffer_and_config_check(tmp_path):

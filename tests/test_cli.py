@@ -80,12 +80,22 @@ def test_existing_run_dir_is_never_overwritten(capsys, tmp_path):
         ("env: hopper_3x1\n", [], "env: expected a mapping"),
         ("train: 5\n", ["--set", "train.lr=0.1"], "train: expected a mapping of fields"),
         ("sweep: [1]\n", ["--sweep", "train.lr=0.1,0.2"], "sweep: expected a mapping"),
+        ("env: {name: 5}\n", [], "env.name: expected a name (a string), got 5"),
+        ("algo: [qmix]\n", [], "algo: expected a name (a string), got ['qmix']"),
     ],
 )
 def test_config_file_of_the_wrong_shape(text, flags, needle, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "c.yaml").write_text(text)
     assert_refused_in_one_line(["--config", "c.yaml", *flags], needle, capsys, tmp_path)
+
+
+def test_config_file_that_is_not_text(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "c.yaml").write_bytes(b"\xff\xfe env")
+    assert_refused_in_one_line(
+        ["--config", "c.yaml"], "c.yaml is not a UTF-8 text file", capsys, tmp_path
+    )
 
 
 def test_run_dir_that_is_a_file_or_cannot_be_made(capsys, tmp_path):

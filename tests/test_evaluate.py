@@ -196,6 +196,60 @@ def test_bad_input_is_one_line_exit_2(case, argv, needle, run_dir, body_env, tmp
     assert len(err) == 1 and needle in err[0], err
 
 
+# The evaluate CLI on the body env, as its own process.
+EVAL_SCRIPT = textwrap.dedent("""
+    import sys
+    import jax
+    jax.config.update("jax_compilation_cache_dir", {cache!r})
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    sys.path.insert(0, {tests!r})
+    import mbvd_jax.train as train_mod
+    from mbvd_jax import evaluate
+    from mbvd_jax.cli import run_main
+    from test_evaluate import make_body_env
+    train_mod.make_env = make_body_env
+    sys.exit(run_main(evaluate.main, sys.argv[1:]))
+""")
+
+
+@pytest.mark.parametrize(
+    "case, argv, needle",
+    [
+        # Opening the checkpoints must not log Orbax's warnings before the error.
+        ("ok", ["--step", "7"], "error: no checkpoint at step 7"),
+        # One array unreadable: Orbax's other reads, still in flight, must not each
+        # print a traceback after the error line.
+        ("no_data", [], "error: cannot restore checkpoint 32"),
+        ("ok", ["--video", "episode.txt"], "error: --video: episode.txt: a video file must end"),
+    ],
+)
+def test_error_of_the_real_process_is_its_only_line(
+    case,
+    argv,
+    needle,
+    run_dir,
+    tmp_path,
+    compile_cache,  # noqa: F811
+):
+    # In-process tests cannot see this: pytest takes the log records for itself.
+    path = tmp_path / "run"
+    shutil.copytree(run_dir, path)
+    if case == "no_data":
+        shutil.rmtree(path / "checkpoints" / "32" / "state" / "d")
+    script = EVAL_SCRIPT.format(cache=compile_cache, tests=str(TESTS))
+    proc = subprocess.run(
+        [sys.executable, "-c", script, "--run", str(path), *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 2 and proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(needle), proc.stderr
+    assert not (tmp_path / "episode.txt").exists()
+
+
 def test_writer_makes_mp4_or_gif_from_frames(tmp_path, monkeypatch):
     frames = np.zeros((6, 33, 47, 3), np.uint8)  # odd sizes: padded for H.264
     frames[:, :, :, 0] = np.arange(6)[:, None, None] * 40
@@ -248,27 +302,12 @@ def gl_backend() -> str | None:
     return None
 
 
-VIDEO_SCRIPT = textwrap.dedent("""
-    import sys
-    import jax
-    jax.config.update("jax_compilation_cache_dir", {cache!r})
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    sys.path.insert(0, {tests!r})
-    import mbvd_jax.train as train_mod
-    from mbvd_jax import evaluate
-    from mbvd_jax.cli import run_main
-    from test_evaluate import make_body_env
-    train_mod.make_env = make_body_env
-    sys.exit(run_main(evaluate.main, sys.argv[1:]))
-""")
-
-
 def test_video_of_one_seed_is_written(run_dir, tmp_path, compile_cache):  # noqa: F811
     backend = gl_backend()
     if backend is None:
         pytest.skip("no OpenGL backend renders here (tried MUJOCO_GL=egl and osmesa)")
     out = tmp_path / "episode.mp4"
-    script = VIDEO_SCRIPT.format(cache=compile_cache, tests=str(TESTS))
+    script = EVAL_SCRIPT.format(cache=compile_cache, tests=str(TESTS))
     proc = subprocess.run(
         [
             sys.executable,

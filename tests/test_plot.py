@@ -89,6 +89,8 @@ def test_png_opens_with_the_figure_size(tmp_path, capsys):
         ("no_metrics", "has no metrics.csv"),
         ("no_tests", "has no test returns yet"),
         ("no_out", "--out"),
+        ("bad_out", "unknown image format .txt; valid: "),
+        ("out_is_dir", "is a directory"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(case, needle, tmp_path, capsys):
@@ -102,8 +104,12 @@ def test_bad_input_is_one_line_exit_2(case, needle, tmp_path, capsys):
     if case == "no_tests":
         rows = (run / "metrics.csv").read_text().splitlines()
         (run / "metrics.csv").write_text(rows[0] + "\n")
-    argv = [str(run)] + ([] if case == "no_out" else ["--out", str(tmp_path / "x.png")])
+    out = {"bad_out": tmp_path / "x.txt", "out_is_dir": tmp_path / "x.png"}.get(case)
+    if case == "out_is_dir":
+        out.mkdir()
+    out = out or tmp_path / "x.png"
+    argv = [str(run)] + ([] if case == "no_out" else ["--out", str(out)])
     assert run_main(plot.main, argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0], err
-    assert not (tmp_path / "x.png").exists()
+    assert not (tmp_path / "x.png").is_file() and not (tmp_path / "x.txt").exists()

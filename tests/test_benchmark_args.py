@@ -1,0 +1,63 @@
+"""The benchmark scripts refuse bad arguments in one line, before compiling anything."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
+
+
+def run_script(script, *argv, cwd):
+    return subprocess.run(
+        [sys.executable, str(BENCHMARKS / script), *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=cwd,
+    )
+
+
+@pytest.mark.parametrize(
+    "script, argv, needle",
+    [
+        ("train_throughput.py", ["--envs", "nosuch"], "--envs nosuch: unknown scenario 'nosuch'"),
+        ("train_throughput.py", ["--algos", "qmix", "nosuch"], "--algos: unknown nosuch; valid: "),
+        ("train_throughput.py", ["--seeds", "8", "0"], "expected an integer >= 1, got 0"),
+        ("env_throughput.py", ["--profiles", "fast", "nosuch"], "physics must be one of"),
+        ("collect_latency.py", ["--repeats", "0"], "--repeats: expected an integer >= 1"),
+        ("env_parity.py", ["--robots", "nosuch"], "--robots: unknown nosuch; valid: halfcheetah"),
+    ],
+)
+def test_bad_argument_is_one_line_exit_2(script, argv, needle, tmp_path):
+    # env_parity.py prints its rows instead of writing a JSON.
+    out = [] if script == "env_parity.py" else ["--json", str(tmp_path / "out.json")]
+    proc = run_script(script, *argv, *out, cwd=tmp_path)
+    assert proc.returncode == 2 and proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_quickest_profile_skips_rows_without_a_suite_time(tmp_path):
+    rows = [
+        {"batch": 128, "profile": "fast", "suite_ms_per_step": 2.0},
+        {"batch": 128, "profile": "fast_scan", "suite_ms_per_step": 1.5},
+        {"batch": 8, "profile": "p1_4", "suite_ms_per_step": 0.5},
+        {"batch": 128, "profile": "mamujoco", "mamujoco_steps_per_s": 5000.0},
+    ]
+    (tmp_path / "env.json").write_text(json.dumps({"rows": rows}))
+    (tmp_path / "bad.json").write_text("not json")
+    ok = run_script(
+        "quickest_profile.py", "env.json", "missing.json", "--batch", "128", cwd=tmp_path
+    )
+    assert ok.returncode == 0 and ok.stdout.strip() == "fast_scan", ok.stderr
+    for argv, needle in [
+        (["bad.json", "--batch", "128"], "bad.json: not an env_throughput JSON"),
+        (["env.json", "--batch", "32"], "no suite rows at batch 32"),
+    ]:
+        proc = run_script("quickest_profile.py", *argv, cwd=tmp_path)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], proc.stderr
