@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), warp (with .warp/b), others (then unroll)
-#   >= 12 min: goals (with .whl), then others     >= 6 min: min (with .whl)
+#   >= 12 min: goals (with .whl), then others     >= 8 min: short (with .whl)
+#   >= 6 min: min (with .whl)
 # (8 seeds x 32 envs, the 15,000 env steps/s goal, was measured by `min` on an H200.)
 # .whl: CPython 3.12 wheels of mujoco, mujoco-mjx and their small dependencies
 # (`pip download --no-deps`), for a GPU machine without network access whose Python lacks
@@ -146,6 +147,14 @@ case "${1:-env}" in
       $T --physics fast_scan --compile-cache /tmp/jaxcache
     hopper32 150  # last: the command's 10-minute limit may cut it short
     ;;
+  short)
+    # About 7 minutes, goals' first two runs when little GPU time is left, the 32-seed
+    # goal first: MBVD at 32 seeds x 16 envs, then QMIX and MBVD at 8 x 32 (the ratio).
+    bench train_32 200 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
+      --physics fast_scan --remat
+    bench train_ratio 240 train_throughput --algos qmix mbvd --seeds 8 --envs-per-seed 32 $T \
+      --physics fast_scan --split
+    ;;
   others)
     # About 9.5 minutes: hopper_3x1 and humanoid_17x1 (the largest state) at 8 seeds x 32
     # envs on their default physics profiles, MBVD and QMIX, a 1000-episode buffer
@@ -187,7 +196,7 @@ case "${1:-env}" in
       --seeds 8 --chunks 1 --iters 2 --buffer-size 1000
     ;;
   *)
-    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e unroll goals others latency key env train train-more multi" >&2
+    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e unroll goals short others latency key env train train-more multi" >&2
     exit 2
     ;;
 esac

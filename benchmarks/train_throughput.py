@@ -214,6 +214,11 @@ def main():
     check_scenarios(p, "--envs", args.envs)
     check_choices(p, "--algos", args.algos, list(ALGOS))
     check_profiles(p, "--physics", args.physics)
+    if args.buffer_size < C.TrainConfig().batch_size:
+        p.error(
+            f"--buffer-size must hold a batch of {C.TrainConfig().batch_size} episodes, "
+            f"got {args.buffer_size}"
+        )
     setup_compile_cache(args.compile_cache)
     dev = jax.devices()[0]
     header = {
