@@ -75,8 +75,14 @@ def test_sample_only_stored_without_replacement():
 
 def test_sample_with_replacement_when_few_stored():
     buf = buffer_add(buffer_init(_example(), 50), _episodes([1, 2]))
-    batch = buffer_sample(buf, jax.random.key(0), 8)
-    assert set(np.asarray(batch["state"][:, 0, 0]).astype(int)) <= {1, 2}
+    # Over many draws of 8 from 2 stored episodes: both are drawn, about equally
+    # often, and nothing else (the 48 empty slots hold zeros).
+    keys = jax.random.split(jax.random.key(0), 200)
+    batch = jax.vmap(lambda k: buffer_sample(buf, k, 8))(keys)
+    ids = np.asarray(batch["state"][..., 0, 0]).astype(int)
+    assert ids.shape == (200, 8)
+    assert set(ids.ravel()) == {1, 2}
+    assert abs((ids == 1).mean() - 0.5) < 0.05  # 1600 draws: 0.05 is > 4 standard errors
 
 
 def test_jit_vmap_over_seeds():
