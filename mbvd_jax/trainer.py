@@ -191,8 +191,14 @@ def make_train(cfg: Config, env) -> Trainer:
             env_steps=ts.env_steps + stats.length.sum(),
             episodes=ts.episodes + E,
         )
-        ts, upd = jax.lax.scan(lambda s, _: update_step(s, tx, learner), ts, None, length=E)
-        ts = target_sync(ts)
+        # Update j stands for episode (episodes before this iteration) + j + 1.
+        first_episode = ts.episodes - E + 1
+
+        def update_then_sync(s, j):
+            s, m = update_step(s, tx, learner)
+            return target_sync(s, first_episode + j), m
+
+        ts, upd = jax.lax.scan(update_then_sync, ts, jnp.arange(E, dtype=jnp.int32))
         done = upd.pop("updated")
         metrics = {k: _mean_where(v, done) for k, v in upd.items()}
         metrics["nonfinite"] = jnp.any((done > 0) & ~jnp.isfinite(upd["loss"]))

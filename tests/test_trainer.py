@@ -106,6 +106,21 @@ def test_updates_wait_for_a_batch_and_target_syncs():
     assert all(np.array_equal(a, b) for a, b in zip(online, target, strict=True))
 
 
+def test_target_period_is_exact_with_several_envs_per_seed():
+    """4 episodes and 4 updates per iteration, a copy every 7 episodes: the copy
+    follows update 98 (of 100), not the end of iteration 24 (episode 96)."""
+    env = CoordinationGame(episode_limit=4)
+    cfg = small_config(seeds=1, batch_size=8, target_update_episodes=7, envs_per_seed=4)
+    trainer = make_train(cfg, env)
+    ts, _ = run_chunks(trainer, 1)  # 25 iterations of 4 episodes
+    assert int(ts.episodes[0]) == 100 and int(ts.updates[0]) == 100 - 4
+    assert int(ts.last_sync[0]) == 98
+    # Updates 99 and 100 came after that copy.
+    online = jax.tree.leaves(ts.params)
+    target = jax.tree.leaves(ts.target_params)
+    assert not all(np.array_equal(a, b) for a, b in zip(online, target, strict=True))
+
+
 def test_terminated_episodes_end_collection_early():
     env = CoordinationGame(episode_limit=6, terminate_at=2)
     trainer = make_train(small_config(seeds=1), env)
