@@ -324,6 +324,28 @@ def _stop_if_nonfinite(metrics, ts, runs, manager) -> None:
     )
 
 
+def _out_of_memory(err: Exception, run_dir: Path) -> UsageError | None:
+    """A one-line UsageError for XLA running out of device memory, else None."""
+    import jax
+
+    if not isinstance(err, jax.errors.JaxRuntimeError) or "RESOURCE_EXHAUSTED" not in str(err):
+        return None
+    # Orbax names a finished checkpoint by its step alone (unfinished ones carry a suffix).
+    ckpts = run_dir / "checkpoints"
+    steps = (
+        sorted(int(p.name) for p in ckpts.iterdir() if p.name.isdigit()) if ckpts.is_dir() else []
+    )
+    kept = (
+        f"{run_dir} keeps step {steps[-1]} (--resume continues it)"
+        if steps
+        else f"nothing was saved in {run_dir} (--overwrite replaces it)"
+    )
+    return UsageError(
+        f"out of device memory ({str(err).splitlines()[0][:120]}); fewer train.seeds, "
+        f"train.envs_per_seed or train.buffer_size, or train.remat=true, fit more; {kept}"
+    )
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     for name, low in (("seeds", 1), ("total_steps", 1), ("devices", 0)):
@@ -359,7 +381,13 @@ def main(argv=None) -> int:
     check_devices(cfg)
     run_dir = prepare_run_dir(cfg, args.run_dir, args.resume, args.overwrite)
     setup_compile_cache(cfg.run.compile_cache)
-    result = train(cfg, run_dir, resume=args.resume, env=env)
+    try:
+        result = train(cfg, run_dir, resume=args.resume, env=env)
+    except Exception as err:
+        oom = _out_of_memory(err, run_dir)
+        if oom is None:
+            raise
+        raise oom from None
     if result.test_returns is not None and not math.isnan(float(result.test_returns.mean())):
         med = float(np.median(result.test_returns.mean(axis=1)))
         print(f"median test return over runs: {med:.2f}", file=sys.stderr)

@@ -53,6 +53,43 @@ def assert_refused_in_one_line(argv, needle, capsys, cwd):
     assert not (cwd / "runs").exists()
 
 
+@pytest.mark.parametrize("saved", [False, True])
+def test_out_of_device_memory_is_one_line(saved, capsys, tmp_path, monkeypatch):
+    import jax
+
+    import mbvd_jax.train as train_mod
+
+    def exhausted(cfg, run_dir, **_):
+        if saved:
+            (run_dir / "checkpoints" / "48").mkdir(parents=True)
+            (run_dir / "checkpoints" / "64.orbax-checkpoint-tmp-1").mkdir()  # unfinished
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 9 bytes.\n")
+
+    monkeypatch.setattr(train_mod, "train", exhausted)
+    run_dir = tmp_path / "run"
+    code, err = run(["--env", "hopper_3x1", "--run-dir", str(run_dir)], capsys)
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith("error: out of device memory (RESOURCE_EXHAUSTED: Out of memory")
+    assert "train.seeds, train.envs_per_seed or train.buffer_size" in err[0]
+    if saved:
+        assert err[0].endswith(f"{run_dir} keeps step 48 (--resume continues it)")
+    else:
+        assert err[0].endswith(f"nothing was saved in {run_dir} (--overwrite replaces it)")
+
+
+def test_other_runtime_errors_keep_their_traceback(tmp_path, monkeypatch):
+    import jax
+
+    import mbvd_jax.train as train_mod
+
+    def broken(cfg, run_dir, **_):
+        raise jax.errors.JaxRuntimeError("INTERNAL: something else")
+
+    monkeypatch.setattr(train_mod, "train", broken)
+    with pytest.raises(jax.errors.JaxRuntimeError, match="INTERNAL"):
+        run_main(main, ["--env", "hopper_3x1", "--run-dir", str(tmp_path / "run")])
+
+
 def test_malformed_yaml_and_missing_file(capsys, tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("train: {lr: [\n")
