@@ -12,6 +12,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import types
 from pathlib import Path
 
 import jax
@@ -126,6 +127,18 @@ def test_refused_resume_leaves_the_saved_config(tmp_path):
     with pytest.raises(UsageError, match="--resume: cannot restore checkpoint 48"):
         train(longer, run_dir, env=env, resume=True)
     assert (run_dir / "config.yaml").read_bytes() == saved
+
+
+def test_only_the_late_reads_of_a_failed_restore_are_silenced(monkeypatch):
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+    ckpt._silence_late_reads()
+    ckpt._silence_late_reads()  # installed once, however many restores fail
+    late = types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed"))
+    other = types.SimpleNamespace(exc_value=RuntimeError("disk on fire"))
+    sys.unraisablehook(late)
+    sys.unraisablehook(other)
+    assert seen == [other]
 
 
 def test_restore_round_trip_without_buffer_and_config_check(tmp_path):
