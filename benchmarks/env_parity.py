@@ -53,7 +53,11 @@ def gym_env(robot: str, newton: bool):
 
 
 def sample_states(robot: str, count: int, seed: int = 0, steps: int = 15):
-    """(qpos, qvel) pairs reached by random-control C rollouts from v5 resets."""
+    """(qpos, qvel, qacc_warmstart) reached by random-control C rollouts from v5 resets.
+
+    qacc_warmstart is the solver's warm start a trajectory carries into its next step
+    (the last substep's accelerations).
+    """
     env = gym_env(robot, newton=True)
     rng = np.random.default_rng(seed)
     states = []
@@ -64,15 +68,23 @@ def sample_states(robot: str, count: int, seed: int = 0, steps: int = 15):
             _, _, terminated, _, _ = env.step(rng.uniform(low, high))
             if terminated:
                 break
-        states.append((env.data.qpos.copy(), env.data.qvel.copy()))
+        states.append((env.data.qpos.copy(), env.data.qvel.copy(), env.data.qacc_warmstart.copy()))
     return states
 
 
-def state_from_c(env, gym, qpos, qvel):
-    """An EnvState of `env` holding the C physics state (qpos, qvel)."""
+def state_from_c(env, gym, qpos, qvel, warm=None):
+    """An EnvState of `env` holding the C physics state (qpos, qvel).
+
+    warm: the solver's warm start to give MJX (default none: a cold start).
+    """
     gym.reset(seed=0)
     gym.set_state(qpos, qvel)
-    return env.from_c_state(jax.random.key(0), qpos, qvel)
+    state = env.from_c_state(jax.random.key(0), qpos, qvel)
+    if warm is not None:
+        state = state.replace(
+            data=state.data.replace(qacc_warmstart=jnp.asarray(warm, jnp.float32))
+        )
+    return state
 
 
 def c_rounding_change(gym, qpos, qvel, ctrl):
@@ -91,12 +103,16 @@ def c_rounding_change(gym, qpos, qvel, ctrl):
     return float(np.abs(results[0] - results[1]).max())
 
 
-def one_step(env, gym, step, states, rng):
-    """Worst one-step differences over `states`, and the worst state's float32 sensitivity."""
+def one_step(env, gym, step, states, rng, warm_start=False):
+    """Worst one-step differences over `states`, and the worst state's float32 sensitivity.
+
+    warm_start: MJX starts its solver from the warm start of the C trajectory, as
+    it does along its own trajectories (from_c_state alone starts it cold).
+    """
     worst = dict.fromkeys(("qpos", "qvel", "state", "obs", "reward"), 0.0)
     worst_state = (-1.0, None)
-    for qpos, qvel in states:
-        state = state_from_c(env, gym, qpos, qvel)
+    for qpos, qvel, warm in states:
+        state = state_from_c(env, gym, qpos, qvel, warm if warm_start else None)
         bins = rng.integers(0, env.num_actions, env.action_shape)
         ctrl = np.asarray(env.controls(jnp.asarray(bins)), np.float64)
         out = step(state, jnp.asarray(bins))
@@ -129,23 +145,29 @@ def drift(env, gym, step, qpos, qvel, rng, length=1000, marks=(1, 10, 100, 1000)
     return result
 
 
-def measure(robot: str, profile: str, count: int, drift_steps: int):
+def measure(robot: str, profile: str, count: int, drift_steps: int, warm_start: bool = False):
     env = envs.make(SCENARIO[robot], physics=profile)
     step = jax.jit(env.step)
     states = sample_states(robot, count)
     t0 = time.time()
-    step(state_from_c(env, gym_env(robot, True), *states[0]), jnp.zeros(env.action_shape, int))
+    step(state_from_c(env, gym_env(robot, True), *states[0][:2]), jnp.zeros(env.action_shape, int))
     compile_s = time.time() - t0
     out = {"robot": robot, "profile": profile, "compile_s": round(compile_s, 1)}
+    if warm_start:
+        out["warm_start"] = True
     refs = {"gymnasium": False}
     if gym_env(robot, False).model.opt.solver == mujoco.mjtSolver.mjSOL_PGS:
         refs["newton"] = True
     for ref_name, newton in refs.items():
         gym = gym_env(robot, newton)
-        out[f"one_step_vs_{ref_name}"] = one_step(env, gym, step, states, np.random.default_rng(1))
+        out[f"one_step_vs_{ref_name}"] = one_step(
+            env, gym, step, states, np.random.default_rng(1), warm_start
+        )
         if drift_steps:
             marks = tuple(m for m in (1, 10, 100, 1000) if m <= drift_steps)
-            traj = drift(env, gym, step, *states[0], np.random.default_rng(2), drift_steps, marks)
+            traj = drift(
+                env, gym, step, *states[0][:2], np.random.default_rng(2), drift_steps, marks
+            )
             out[f"drift_vs_{ref_name}"] = traj
     return out
 
@@ -161,6 +183,11 @@ def main():
     )
     parser.add_argument("--states", type=positive_int, default=8)
     parser.add_argument("--drift-steps", type=int, default=1000, help="0: no drift trajectory")
+    parser.add_argument(
+        "--warm-start",
+        action="store_true",
+        help="one step from the C trajectory's solver warm start (default: a cold start)",
+    )
     add_extra_profile_arg(parser)
     args = parser.parse_args()
     args.profiles += [
@@ -172,7 +199,8 @@ def main():
         parser.error(f"--drift-steps must be >= 0, got {args.drift_steps}")
     for robot in args.robots:
         for profile in args.profiles:
-            print(json.dumps(measure(robot, profile, args.states, args.drift_steps)), flush=True)
+            row = measure(robot, profile, args.states, args.drift_steps, args.warm_start)
+            print(json.dumps(row), flush=True)
 
 
 if __name__ == "__main__":
