@@ -7,6 +7,7 @@ IMPL: MJX's backend, "jax" (default) or "warp" (needs warp-lang).
 """
 
 import argparse
+import sys
 
 import envs
 
@@ -45,11 +46,13 @@ def register_extra_profiles(specs: list[str]) -> list[str]:
                 impl=impl or "jax",
             )
         except ValueError:
-            raise SystemExit(
-                f"--extra-profile {spec!r}: expected NAME:ITER:LS[:FRAMES[:LOOP[:IMPL]]] with "
-                "FRAMES c or mjx, LOOP while or scan and IMPL jax or warp, e.g. p1_4:1:4, "
-                "mjx_frames:-:-:mjx, p3_4s:3:4:c:scan or warp:4:8:c:while:warp"
-            ) from None
+            print(
+                f"error: --extra-profile {spec!r}: expected NAME:ITER:LS[:FRAMES[:LOOP[:IMPL]]] "
+                "with FRAMES c or mjx, LOOP while or scan and IMPL jax or warp, e.g. p1_4:1:4, "
+                "mjx_frames:-:-:mjx, p3_4s:3:4:c:scan or warp:4:8:c:while:warp",
+                file=sys.stderr,
+            )
+            sys.exit(2)
         envs.PROFILES[name] = profile
         names.append(name)
     return names

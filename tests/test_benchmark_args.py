@@ -29,6 +29,7 @@ def run_script(script, *argv, cwd):
         ("env_throughput.py", ["--profiles", "fast", "nosuch"], "physics must be one of"),
         ("collect_latency.py", ["--repeats", "0"], "--repeats: expected an integer >= 1"),
         ("env_parity.py", ["--robots", "nosuch"], "--robots: unknown nosuch; valid: halfcheetah"),
+        ("env_throughput.py", ["--extra-profile", "p:1"], "--extra-profile 'p:1': expected NAME"),
     ],
 )
 def test_bad_argument_is_one_line_exit_2(script, argv, needle, tmp_path):
