@@ -1,19 +1,26 @@
 """Argument checks shared by the benchmark scripts.
 
 Bad input ends a benchmark before anything compiles, with one line naming the
-problem and the valid choices, and exit code 2 (as the package's CLIs do).
+problem and the valid choices, and exit code 2.
 """
 
 import argparse
-import sys
 
+# The package's own one-line parser and error plumbing: a script's
+# `sys.exit(run_main(main))` prints `error: ...` and exits 2 for any UsageError or
+# ConfigError, as the package's CLIs do.
+from mbvd_jax.cli import OneLineParser as Parser
+from mbvd_jax.cli import UsageError, run_main
 
-class Parser(argparse.ArgumentParser):
-    """argparse whose errors are one line (no usage dump)."""
-
-    def error(self, message):
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        sys.exit(2)
+__all__ = [
+    "Parser",
+    "UsageError",
+    "check_choices",
+    "check_profiles",
+    "check_scenarios",
+    "positive_int",
+    "run_main",
+]
 
 
 def positive_int(text: str) -> int:

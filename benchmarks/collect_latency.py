@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import itertools
 import json
+import sys
 import time
 
 import jax
-from _args import Parser, check_profiles, check_scenarios, positive_int
+from _args import Parser, check_profiles, check_scenarios, positive_int, run_main
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
@@ -56,7 +57,7 @@ def bench(scenario, physics, batch, check_every, repeats):
     }
 
 
-def main():
+def main(argv=None):
     p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="halfcheetah_6x1")
     p.add_argument("--physics", nargs="+", default=[None])
@@ -65,7 +66,7 @@ def main():
     p.add_argument("--repeats", type=positive_int, default=2)
     p.add_argument("--json")
     add_extra_profile_arg(p)
-    args = p.parse_args()
+    args = p.parse_args(argv)
     register_extra_profiles(args.extra_profile)
     check_scenarios(p, "--scenario", [args.scenario])
     check_profiles(p, "--physics", args.physics)
@@ -88,4 +89,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main(main))

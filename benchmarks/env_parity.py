@@ -16,6 +16,7 @@ warp-lang (MJX's `warp` extra) and is measured only when asked for.
 
 import argparse
 import json
+import sys
 import time
 
 import gymnasium
@@ -23,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from _args import Parser, check_choices, check_profiles, positive_int
+from _args import Parser, check_choices, check_profiles, positive_int, run_main
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
@@ -172,7 +173,7 @@ def measure(robot: str, profile: str, count: int, drift_steps: int, warm_start: 
     return out
 
 
-def main():
+def main(argv=None):
     parser = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--robots", nargs="*", default=list(SCENARIO))
     parser.add_argument(
@@ -189,7 +190,7 @@ def main():
         help="one step from the C trajectory's solver warm start (default: a cold start)",
     )
     add_extra_profile_arg(parser)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     args.profiles += [
         n for n in register_extra_profiles(args.extra_profile) if n not in args.profiles
     ]
@@ -204,4 +205,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main(main))

@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import json
 import platform
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
-from _args import Parser, check_profiles, check_scenarios, positive_int
+from _args import Parser, check_profiles, check_scenarios, positive_int, run_main
 from _timing import timed
 from profiles import add_extra_profile_arg, register_extra_profiles
 
@@ -103,7 +104,7 @@ def write_json(path: str | None, header: dict, rows: list[dict]) -> None:
             json.dump({"header": header, "rows": rows}, f, indent=1)
 
 
-def main():
+def main(argv=None):
     p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--scenarios", nargs="+", default=["halfcheetah_6x1"])
     p.add_argument("--profiles", nargs="+", default=["faithful", "fast"])
@@ -119,7 +120,7 @@ def main():
     p.add_argument("--mamujoco", action="store_true")
     p.add_argument("--json", help="write all rows here")
     add_extra_profile_arg(p)
-    args = p.parse_args()
+    args = p.parse_args(argv)
     register_extra_profiles(args.extra_profile)
     check_scenarios(p, "--scenarios", args.scenarios)
     check_profiles(p, "--profiles", args.profiles)
@@ -181,4 +182,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main(main))

@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import functools
 import json
+import sys
 
 import jax
 import jax.numpy as jnp
-from _args import Parser, check_scenarios, positive_int
+from _args import Parser, check_scenarios, positive_int, run_main
 from _timing import timed
 
 import envs
@@ -61,7 +62,7 @@ def _total_loss(learner, hp, params, batch):
     return loss_fn(params, params, batch, None, hp, jax.random.key(2), learner)[0]
 
 
-def main():
+def main(argv=None):
     p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="halfcheetah_6x1")
     p.add_argument("--batch", type=positive_int, default=32)
@@ -79,7 +80,7 @@ def main():
         help="also time each unroll with train.remat (the agent scan recomputed in backward)",
     )
     p.add_argument("--json")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     check_scenarios(p, "--env", [args.env])
     env = envs.make(args.env, episode_limit=args.episode_limit)
     batch = time_major(random_batch(env, args.batch, jax.random.key(0)))
@@ -129,4 +130,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main(main))

@@ -7,9 +7,9 @@ IMPL: MJX's backend, "jax" (default) or "warp" (needs warp-lang).
 """
 
 import argparse
-import sys
 
 import envs
+from mbvd_jax.cli import UsageError
 
 
 def add_extra_profile_arg(parser: argparse.ArgumentParser) -> None:
@@ -46,13 +46,11 @@ def register_extra_profiles(specs: list[str]) -> list[str]:
                 impl=impl or "jax",
             )
         except ValueError:
-            print(
-                f"error: --extra-profile {spec!r}: expected NAME:ITER:LS[:FRAMES[:LOOP[:IMPL]]] "
-                "with FRAMES c or mjx, LOOP while or scan and IMPL jax or warp, e.g. p1_4:1:4, "
-                "mjx_frames:-:-:mjx, p3_4s:3:4:c:scan or warp:4:8:c:while:warp",
-                file=sys.stderr,
-            )
-            sys.exit(2)
+            raise UsageError(
+                f"--extra-profile {spec!r}: expected NAME:ITER:LS[:FRAMES[:LOOP[:IMPL]]] with "
+                "FRAMES c or mjx, LOOP while or scan and IMPL jax or warp, e.g. p1_4:1:4, "
+                "mjx_frames:-:-:mjx, p3_4s:3:4:c:scan or warp:4:8:c:while:warp"
+            ) from None
         envs.PROFILES[name] = profile
         names.append(name)
     return names

@@ -5,15 +5,16 @@ python benchmarks/quickest_profile.py env.json --batch 128
 
 import json
 import os
+import sys
 
-from _args import Parser, positive_int
+from _args import Parser, positive_int, run_main
 
 
-def main():
+def main(argv=None):
     p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("json", nargs="+", help="env_throughput JSONs; missing files are skipped")
     p.add_argument("--batch", type=positive_int, required=True)
-    args = p.parse_args()
+    args = p.parse_args(argv)
     rows = []
     # Missing files are skipped: run_gpu.sh passes the JSONs of phases that may not have run.
     for path in filter(os.path.exists, args.json):
@@ -30,4 +31,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main(main))

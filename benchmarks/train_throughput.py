@@ -20,12 +20,13 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _args import Parser, check_choices, check_profiles, check_scenarios, positive_int
+from _args import Parser, check_choices, check_profiles, check_scenarios, positive_int, run_main
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
@@ -170,7 +171,7 @@ def print_table(rows: list[dict]) -> None:
         )
 
 
-def main():
+def main(argv=None):
     p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", default=["halfcheetah_6x1"])
     p.add_argument("--algos", nargs="+", default=["qmix", "mbvd"])
@@ -209,7 +210,7 @@ def main():
     )
     p.add_argument("--json")
     add_extra_profile_arg(p)
-    args = p.parse_args()
+    args = p.parse_args(argv)
     register_extra_profiles(args.extra_profile)
     check_scenarios(p, "--envs", args.envs)
     check_choices(p, "--algos", args.algos, list(ALGOS))
@@ -258,4 +259,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main(main))
