@@ -1,26 +1,12 @@
 """Argument checks shared by the benchmark scripts.
 
 Bad input ends a benchmark before anything compiles, with one line naming the
-problem and the valid choices, and exit code 2.
+problem and the valid choices, and exit code 2: the scripts parse with
+`mbvd_jax.cli.OneLineParser` and run under `mbvd_jax.cli.run_main`, as the
+package's CLIs do.
 """
 
 import argparse
-
-# The package's own one-line parser and error plumbing: a script's
-# `sys.exit(run_main(main))` prints `error: ...` and exits 2 for any UsageError or
-# ConfigError, as the package's CLIs do.
-from mbvd_jax.cli import OneLineParser as Parser
-from mbvd_jax.cli import UsageError, run_main
-
-__all__ = [
-    "Parser",
-    "UsageError",
-    "check_choices",
-    "check_profiles",
-    "check_scenarios",
-    "positive_int",
-    "run_main",
-]
 
 
 def positive_int(text: str) -> int:
@@ -34,15 +20,20 @@ def positive_int(text: str) -> int:
     return value
 
 
+def _check_each(parser: argparse.ArgumentParser, flag: str, names, check) -> None:
+    """Refuse the first name ``check`` raises ValueError for, with its first line."""
+    for name in names:
+        try:
+            check(name)
+        except ValueError as err:
+            parser.error(f"{flag} {name}: {str(err).splitlines()[0]}")
+
+
 def check_scenarios(parser: argparse.ArgumentParser, flag: str, names) -> None:
     """Refuse a scenario envs.make would not build (its message lists the valid ones)."""
     import envs  # here, so scripts that check no names do not import MJX
 
-    for name in names:
-        try:
-            envs.resolve(name)
-        except ValueError as err:
-            parser.error(f"{flag} {name}: {str(err).splitlines()[0]}")
+    _check_each(parser, flag, names, envs.resolve)
 
 
 def check_profiles(parser: argparse.ArgumentParser, flag: str, names) -> None:
@@ -54,13 +45,8 @@ def check_profiles(parser: argparse.ArgumentParser, flag: str, names) -> None:
     import envs
 
     scenario = envs.resolve(envs.list_scenarios()[0])
-    for name in names:
-        if name is None:
-            continue
-        try:
-            envs.validate(scenario, {"physics": name})
-        except ValueError as err:
-            parser.error(f"{flag} {name}: {str(err).splitlines()[0]}")
+    named = [n for n in names if n is not None]
+    _check_each(parser, flag, named, lambda n: envs.validate(scenario, {"physics": n}))
 
 
 def check_choices(parser: argparse.ArgumentParser, flag: str, names, valid) -> None:

@@ -17,11 +17,12 @@ import sys
 import time
 
 import jax
-from _args import Parser, check_profiles, check_scenarios, positive_int, run_main
+from _args import check_profiles, check_scenarios, positive_int
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
 from mbvd_jax import config as C
+from mbvd_jax.cli import OneLineParser, run_main
 from mbvd_jax.collect import collect
 from mbvd_jax.trainer import build_learner, init_params
 
@@ -58,7 +59,7 @@ def bench(scenario, physics, batch, check_every, repeats):
 
 
 def main(argv=None):
-    p = Parser(description=__doc__.splitlines()[0])
+    p = OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="halfcheetah_6x1")
     p.add_argument("--physics", nargs="+", default=[None])
     p.add_argument("--batches", nargs="+", type=positive_int, default=[8])

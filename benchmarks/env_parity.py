@@ -24,10 +24,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from _args import Parser, check_choices, check_profiles, positive_int, run_main
+from _args import check_choices, check_profiles, positive_int
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
+from mbvd_jax.cli import OneLineParser, run_main
 
 SCENARIO = {
     "halfcheetah": "halfcheetah_6x1",
@@ -174,7 +175,9 @@ def measure(robot: str, profile: str, count: int, drift_steps: int, warm_start: 
 
 
 def main(argv=None):
-    parser = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = OneLineParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--robots", nargs="*", default=list(SCENARIO))
     parser.add_argument(
         "--profiles",

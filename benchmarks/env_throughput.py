@@ -20,11 +20,12 @@ import time
 
 import jax
 import jax.numpy as jnp
-from _args import Parser, check_profiles, check_scenarios, positive_int, run_main
+from _args import check_profiles, check_scenarios, positive_int
 from _timing import timed
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
+from mbvd_jax.cli import OneLineParser, run_main
 
 
 def suite_loop(env, batch: int, steps: int):
@@ -105,7 +106,7 @@ def write_json(path: str | None, header: dict, rows: list[dict]) -> None:
 
 
 def main(argv=None):
-    p = Parser(description=__doc__.splitlines()[0])
+    p = OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenarios", nargs="+", default=["halfcheetah_6x1"])
     p.add_argument("--profiles", nargs="+", default=["faithful", "fast"])
     p.add_argument("--batches", nargs="+", type=positive_int, default=[8, 32, 128, 1024])

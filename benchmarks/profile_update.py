@@ -19,11 +19,12 @@ import sys
 
 import jax
 import jax.numpy as jnp
-from _args import Parser, check_scenarios, positive_int, run_main
+from _args import check_scenarios, positive_int
 from _timing import timed
 
 import envs
 from mbvd_jax import config as C
+from mbvd_jax.cli import OneLineParser, run_main
 from mbvd_jax.collect import empty_episode
 from mbvd_jax.learner import agent_forward, loss_fn, time_major
 from mbvd_jax.state import hyper_from_config
@@ -63,7 +64,7 @@ def _total_loss(learner, hp, params, batch):
 
 
 def main(argv=None):
-    p = Parser(description=__doc__.splitlines()[0])
+    p = OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="halfcheetah_6x1")
     p.add_argument("--batch", type=positive_int, default=32)
     p.add_argument("--episode-limit", type=positive_int, default=1000)

@@ -7,11 +7,13 @@ import json
 import os
 import sys
 
-from _args import Parser, positive_int, run_main
+from _args import positive_int
+
+from mbvd_jax.cli import OneLineParser, run_main
 
 
 def main(argv=None):
-    p = Parser(description=__doc__.splitlines()[0])
+    p = OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("json", nargs="+", help="env_throughput JSONs; missing files are skipped")
     p.add_argument("--batch", type=positive_int, required=True)
     args = p.parse_args(argv)

@@ -26,12 +26,13 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _args import Parser, check_choices, check_profiles, check_scenarios, positive_int, run_main
+from _args import check_choices, check_profiles, check_scenarios, positive_int
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
 from mbvd_jax import config as C
 from mbvd_jax.algos import ALGOS
+from mbvd_jax.cli import OneLineParser, run_main
 from mbvd_jax.learner import update_step
 from mbvd_jax.replay import bytes_per_step
 from mbvd_jax.sharding import shard_runs
@@ -172,7 +173,7 @@ def print_table(rows: list[dict]) -> None:
 
 
 def main(argv=None):
-    p = Parser(description=__doc__.splitlines()[0])
+    p = OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", default=["halfcheetah_6x1"])
     p.add_argument("--algos", nargs="+", default=["qmix", "mbvd"])
     p.add_argument("--seeds", nargs="+", type=positive_int, default=[1, 8, 32])
@@ -215,11 +216,9 @@ def main(argv=None):
     check_scenarios(p, "--envs", args.envs)
     check_choices(p, "--algos", args.algos, list(ALGOS))
     check_profiles(p, "--physics", args.physics)
-    if args.buffer_size < C.TrainConfig().batch_size:
-        p.error(
-            f"--buffer-size must hold a batch of {C.TrainConfig().batch_size} episodes, "
-            f"got {args.buffer_size}"
-        )
+    batch = C.TrainConfig().batch_size
+    if args.buffer_size < batch:
+        p.error(f"--buffer-size must hold a batch of {batch} episodes, got {args.buffer_size}")
     setup_compile_cache(args.compile_cache)
     dev = jax.devices()[0]
     header = {

@@ -152,11 +152,6 @@ def nonfinite_runs(ts) -> np.ndarray:
     return np.flatnonzero(~ok)
 
 
-def _is_late_read(unraisable) -> bool:
-    err = unraisable.exc_value
-    return isinstance(err, RuntimeError) and str(err) == "Event loop is closed"
-
-
 def _silence_late_reads() -> None:
     """Drop the reports of reads that finish after a failed restore gave up on them.
 
@@ -170,7 +165,8 @@ def _silence_late_reads() -> None:
         return
 
     def hook(unraisable):
-        if not _is_late_read(unraisable):
+        err = unraisable.exc_value
+        if not (isinstance(err, RuntimeError) and str(err) == "Event loop is closed"):
             previous(unraisable)
 
     hook._drops_late_reads = True

@@ -222,15 +222,14 @@ def update_step(ts: TrainState, tx: optax.GradientTransformation, learner: Learn
     return ts, metrics
 
 
-def target_sync(ts: TrainState, episode: jax.Array | None = None) -> TrainState:
+def target_sync(ts: TrainState, episode: jax.Array) -> TrainState:
     """Hard copy of the online parameters every ``target_update_episodes`` episodes.
 
-    ``episode``: the episode count the update just made stands for (default
-    ``ts.episodes``). Checked after each update, as PyMARL does after each
-    episode's update, so the period stays exact when an iteration collects several
-    episodes (a check once per iteration of 32 would copy every 224 episodes, not 200).
+    ``episode``: the episode count the update just made stands for. Checked after
+    each update, as PyMARL does after each episode's update, so the period stays
+    exact when an iteration collects several episodes (a check once per iteration
+    of 32 would copy every 224 episodes, not 200).
     """
-    episode = ts.episodes if episode is None else episode
     due = episode - ts.last_sync >= ts.hp.target_update_episodes
     target = jax.tree.map(lambda p, t: jnp.where(due, p, t), ts.params, ts.target_params)
     return ts.replace(target_params=target, last_sync=jnp.where(due, episode, ts.last_sync))

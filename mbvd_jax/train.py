@@ -324,20 +324,22 @@ def _stop_if_nonfinite(metrics, ts, runs, manager) -> None:
     )
 
 
-def _out_of_memory(err: Exception, run_dir: Path) -> UsageError | None:
+def _out_of_memory(err: Exception, cfg: C.Config, run_dir: Path) -> UsageError | None:
     """A one-line UsageError for XLA running out of device memory, else None."""
     import jax
 
+    from mbvd_jax.checkpoint import CheckpointError, CheckpointManager
+
     if not isinstance(err, jax.errors.JaxRuntimeError) or "RESOURCE_EXHAUSTED" not in str(err):
         return None
-    # Orbax names a finished checkpoint by its step alone (unfinished ones carry a suffix).
-    ckpts = run_dir / "checkpoints"
-    steps = (
-        sorted(int(p.name) for p in ckpts.iterdir() if p.name.isdigit()) if ckpts.is_dir() else []
-    )
+    try:
+        with CheckpointManager(run_dir, cfg, read_only=True) as manager:
+            step = manager.latest_step()
+    except CheckpointError:  # no checkpoints directory yet
+        step = None
     kept = (
-        f"{run_dir} keeps step {steps[-1]} (--resume continues it)"
-        if steps
+        f"{run_dir} keeps step {step} (--resume continues it)"
+        if step is not None
         else f"nothing was saved in {run_dir} (--overwrite replaces it)"
     )
     return UsageError(
@@ -384,7 +386,7 @@ def main(argv=None) -> int:
     try:
         result = train(cfg, run_dir, resume=args.resume, env=env)
     except Exception as err:
-        oom = _out_of_memory(err, run_dir)
+        oom = _out_of_memory(err, cfg, run_dir)
         if oom is None:
             raise
         raise oom from None
