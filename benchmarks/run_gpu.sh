@@ -135,25 +135,26 @@ case "${1:-env}" in
     bench profile_unroll 220 profile_update --unroll 1 8 --remat
     ;;
   goals)
-    # About 9.5 minutes, the open goals in one command when GPU time is short: QMIX and
-    # MBVD at 8 seeds x 32 envs in one process (the update ratio, also inside the
-    # iteration: --split times its collection alone); MBVD at 32 seeds x 16
-    # envs with remat; QMIX again from the compilation cache; then hopper.
-    bench train_ratio 240 train_throughput --algos qmix mbvd --seeds 8 --envs-per-seed 32 $T \
-      --physics fast_scan --compile-cache /tmp/jaxcache --split
+    # About 9.5 minutes, the open training goals in one command when GPU time is short:
+    # MBVD at 32 seeds x 16 envs with remat (it ran out of memory on an H100 at JAX's
+    # default memory fraction, 0.75; run_main now sets 0.9); QMIX at 8 seeds x 32 envs
+    # twice in two processes, the second one's first chunk from the compilation cache
+    # the first filled; then hopper. (QMIX beside MBVD at 8 x 32, the update ratio, was
+    # measured on an H100 by `short`, 2026-12-15.)
     bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
       --physics fast_scan --remat
-    bench train_qmix32_cached 80 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 \
+    bench train_qmix_fill 100 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 \
+      $T --physics fast_scan --compile-cache /tmp/jaxcache
+    bench train_qmix_cached 80 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 \
       $T --physics fast_scan --compile-cache /tmp/jaxcache
     hopper32 150  # last: the command's 10-minute limit may cut it short
     ;;
   short)
-    # About 7 minutes, goals' first two runs when little GPU time is left, the 32-seed
-    # goal first: MBVD at 32 seeds x 16 envs, then QMIX and MBVD at 8 x 32 (the ratio).
-    bench train_32 200 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
+    # About 7 minutes, when little GPU time is left, the 32-seed goal first: MBVD at
+    # 32 seeds x 16 envs, then hopper_3x1 at 8 x 32.
+    bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
       --physics fast_scan --remat
-    bench train_ratio 240 train_throughput --algos qmix mbvd --seeds 8 --envs-per-seed 32 $T \
-      --physics fast_scan --split
+    hopper32 170
     ;;
   others)
     # About 9.5 minutes: hopper_3x1 and humanoid_17x1 (the largest state) at 8 seeds x 32

@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 from mbvd_jax import config as C
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+# The share of GPU memory XLA may use, unless the user sets it. JAX's default, 0.75,
+# leaves a quarter of the card idle; these programs are the card's only user, and
+# 32 MBVD seeds x 16 envs at the paper protocol need about 59 GiB of an H100's
+# 60 GiB at 0.75 (docs/benchmarks.md). 0.9 leaves room for what allocates outside
+# XLA (the CUDA context, Warp's kernels).
+DEVICE_MEMORY_FRACTION = "0.9"
 
 
 class UsageError(Exception):
@@ -23,7 +31,12 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def run_main(main, argv=None) -> int:
-    """Call ``main(argv)``, turning user errors into one line on stderr and exit code 2."""
+    """Call ``main(argv)``, turning user errors into one line on stderr and exit code 2.
+
+    Sets ``XLA_PYTHON_CLIENT_MEM_FRACTION`` to :data:`DEVICE_MEMORY_FRACTION` unless it is
+    set: the GPU backend reads it when it starts, after this.
+    """
+    os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", DEVICE_MEMORY_FRACTION)
     try:
         return main(argv) or 0
     except (UsageError, C.ConfigError) as err:

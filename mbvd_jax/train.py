@@ -342,9 +342,11 @@ def _out_of_memory(err: Exception, cfg: C.Config, run_dir: Path) -> UsageError |
         if step is not None
         else f"nothing was saved in {run_dir} (--overwrite replaces it)"
     )
+    fraction = os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.75")
     return UsageError(
         f"out of device memory ({str(err).splitlines()[0][:120]}); fewer train.seeds, "
-        f"train.envs_per_seed or train.buffer_size, or train.remat=true, fit more; {kept}"
+        f"train.envs_per_seed or train.buffer_size, train.remat=true, or more than "
+        f"XLA_PYTHON_CLIENT_MEM_FRACTION={fraction} of the card fit more; {kept}"
     )
 
 

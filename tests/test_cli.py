@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -66,15 +67,28 @@ def test_out_of_device_memory_is_one_line(saved, capsys, tmp_path, monkeypatch):
         raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 9 bytes.\n")
 
     monkeypatch.setattr(train_mod, "train", exhausted)
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_MEM_FRACTION", raising=False)
     run_dir = tmp_path / "run"
     code, err = run(["--env", "hopper_3x1", "--run-dir", str(run_dir)], capsys)
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith("error: out of device memory (RESOURCE_EXHAUSTED: Out of memory")
     assert "train.seeds, train.envs_per_seed or train.buffer_size" in err[0]
+    assert "XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 of the card" in err[0]
     if saved:
         assert err[0].endswith(f"{run_dir} keeps step 48 (--resume continues it)")
     else:
         assert err[0].endswith(f"nothing was saved in {run_dir} (--overwrite replaces it)")
+
+
+def test_device_memory_fraction_is_set_unless_the_user_set_it(monkeypatch):
+    from mbvd_jax.cli import DEVICE_MEMORY_FRACTION
+
+    seen = []
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_MEM_FRACTION", raising=False)
+    run_main(lambda argv: seen.append(os.environ["XLA_PYTHON_CLIENT_MEM_FRACTION"]))
+    monkeypatch.setenv("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.5")
+    run_main(lambda argv: seen.append(os.environ["XLA_PYTHON_CLIENT_MEM_FRACTION"]))
+    assert seen == [DEVICE_MEMORY_FRACTION, "0.5"] and DEVICE_MEMORY_FRACTION == "0.9"
 
 
 def test_other_runtime_errors_keep_their_traceback(tmp_path, monkeypatch):
