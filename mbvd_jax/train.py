@@ -345,8 +345,8 @@ def _out_of_memory(err: Exception, cfg: C.Config, run_dir: Path) -> UsageError |
     fraction = os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.75")
     return UsageError(
         f"out of device memory ({str(err).splitlines()[0][:120]}); fewer train.seeds, "
-        f"train.envs_per_seed or train.buffer_size, train.remat=true, or more than "
-        f"XLA_PYTHON_CLIENT_MEM_FRACTION={fraction} of the card fit more; {kept}"
+        f"train.envs_per_seed or train.buffer_size, train.remat=true, or a larger "
+        f"XLA_PYTHON_CLIENT_MEM_FRACTION (now {fraction}) fit more; {kept}"
     )
 
 
