@@ -14,7 +14,7 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 # The share of GPU memory XLA may use, unless the user sets it. JAX's default, 0.75,
 # leaves a quarter of the card idle, and these programs are the card's only user: 32
 # MBVD seeds x 16 envs at the paper protocol asked for 47 GiB of scratch beside about
-# 23 GiB in use, over the 60 GiB that 0.75 of an H100 allows (docs/benchmarks.md).
+# 23 GiB in use, over the 59.7 GiB that 0.75 of an H100 allows (docs/benchmarks.md).
 # 0.9 leaves room for what allocates outside XLA (the CUDA context, Warp's kernels).
 DEVICE_MEMORY_FRACTION = "0.9"
 
