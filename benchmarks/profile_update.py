@@ -1,31 +1,35 @@
 """Where one update spends its time: agent unroll, world model, mixer, gradient.
 
     python benchmarks/profile_update.py --env halfcheetah_6x1 --batch 32 [--episode-limit 1000]
-        [--unroll 1 8] [--remat]
+        [--unroll 1 8] [--remat] [--target-scan stacked paired]
 
 Times (median of repeats, compile excluded), each jitted alone on a random
 batch of stored episodes: the online+target agent unroll (forward), the QMIX
 loss forward, the MBVD loss forward, and value_and_grad of both losses (the
 update minus the optimizer, which is negligible), with XLA's scratch memory
 of each gradient. Per variant of the agent's time scan: `train.scan_unroll`
-values (`--unroll`) and, with `--remat`, each also with `train.remat`.
+values (`--unroll`), with `--remat` each also with `train.remat`, and each of
+the `train.target_scan` values given (`--target-scan`). The target parameters
+differ from the online ones and are not differentiated, as in an update.
 """
 
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import sys
 
 import jax
 import jax.numpy as jnp
-from _args import check_scenarios, positive_int
+from _args import check_choices, check_scenarios, positive_int
 from _timing import timed
 
 import envs
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main
 from mbvd_jax.collect import empty_episode
+from mbvd_jax.config import TARGET_SCANS
 from mbvd_jax.learner import agent_forward, loss_fn, time_major
 from mbvd_jax.state import hyper_from_config
 from mbvd_jax.trainer import build_learner, init_params
@@ -59,8 +63,8 @@ def _unroll(learner, params, batch):
     )
 
 
-def _total_loss(learner, hp, params, batch):
-    return loss_fn(params, params, batch, None, hp, jax.random.key(2), learner)[0]
+def _total_loss(learner, hp, params, target, batch):
+    return loss_fn(params, target, batch, None, hp, jax.random.key(2), learner)[0]
 
 
 def main(argv=None):
@@ -80,9 +84,16 @@ def main(argv=None):
         action="store_true",
         help="also time each unroll with train.remat (the agent scan recomputed in backward)",
     )
+    p.add_argument(
+        "--target-scan",
+        nargs="+",
+        default=["stacked"],
+        help="train.target_scan values to time (stacked, paired)",
+    )
     p.add_argument("--json")
     args = p.parse_args(argv)
     check_scenarios(p, "--env", [args.env])
+    check_choices(p, "--target-scan", args.target_scan, list(TARGET_SCANS))
     env = envs.make(args.env, episode_limit=args.episode_limit)
     batch = time_major(random_batch(env, args.batch, jax.random.key(0)))
     rows = {
@@ -91,30 +102,34 @@ def main(argv=None):
         "batch": args.batch,
         "T": args.episode_limit,
     }
-    variants = [(u, r) for u in args.unroll for r in ([False, True] if args.remat else [False])]
-    for u, remat in variants:
+    variants = itertools.product(
+        args.unroll, [False, True] if args.remat else [False], args.target_scan
+    )
+    for u, remat, target_scan in variants:
         # The default variant keeps the plain names (earlier results); others get a suffix.
         sfx = ("" if u == 1 else f"_unroll{u}") + ("_remat" if remat else "")
+        sfx += "" if target_scan == "stacked" else f"_{target_scan}"
         for algo in ("qmix", "mbvd"):
             cfg = C.from_dict(
                 {
                     "algo": algo,
                     "env": {"name": args.env},
-                    "train": {"scan_unroll": u, "remat": remat},
+                    "train": {"scan_unroll": u, "remat": remat, "target_scan": target_scan},
                 }
             )
             learner = build_learner(cfg, env)
             params = init_params(learner, env, jax.random.key(1))
+            target = jax.tree.map(lambda x: 0.9 * x, params)
             hp = hyper_from_config(cfg)
             row = {}
             if algo == "qmix":
                 fwd = compiled(functools.partial(_unroll, learner), params, batch)
                 row["agent_unroll_fwd_s"] = median_s(fwd, params, batch)
             total = functools.partial(_total_loss, learner, hp)
-            loss = compiled(total, params, batch)
-            grad = compiled(jax.value_and_grad(total), params, batch)
-            row[f"{algo}_loss_fwd_s"] = median_s(loss, params, batch)
-            row[f"{algo}_value_and_grad_s"] = median_s(grad, params, batch)
+            loss = compiled(total, params, target, batch)
+            grad = compiled(jax.value_and_grad(total), params, target, batch)
+            row[f"{algo}_loss_fwd_s"] = median_s(loss, params, target, batch)
+            row[f"{algo}_value_and_grad_s"] = median_s(grad, params, target, batch)
             # XLA's own count of the gradient's scratch memory (per seed: no seed axis here).
             mem = grad.memory_analysis()
             if mem is not None:

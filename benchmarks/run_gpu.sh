@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|target|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
-#   >= 20 min: goals (with .whl, .warp/a), warp (with .warp/b), others (then unroll)
+#   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
 #   >= 12 min: goals (with .whl), then others     >= 8 min: short (with .whl)
 #   >= 6 min: min (with .whl)
 # (8 seeds x 32 envs, the 15,000 env steps/s goal, was measured by `min` on an H200.)
@@ -127,6 +127,14 @@ case "${1:-env}" in
       --physics "$best" $X $W
     bench train_cached 100 train_throughput --algos mbvd --seeds 1 --envs-per-seed 16 $T \
       --physics "$best" $X $W --compile-cache /tmp/jaxcache
+    ;;
+  target)
+    # About 7 minutes: the target agent's share of the learner's scan (train.target_scan),
+    # stacked (the default) against paired, in training (MBVD, 8 seeds x 32 envs) and in
+    # one update's parts and scratch memory, also with remat.
+    bench train_target 220 train_throughput --algos mbvd --seeds 8 --envs-per-seed 32 $T \
+      --physics fast_scan --target-scan stacked paired
+    bench profile_target 200 profile_update --remat --target-scan stacked paired
     ;;
   unroll)
     # About 4 minutes: one update's parts and its scratch memory with the agent's time

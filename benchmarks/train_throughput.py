@@ -33,6 +33,7 @@ import envs
 from mbvd_jax import config as C
 from mbvd_jax.algos import ALGOS
 from mbvd_jax.cli import OneLineParser, run_main
+from mbvd_jax.config import TARGET_SCANS
 from mbvd_jax.learner import update_step
 from mbvd_jax.replay import bytes_per_step
 from mbvd_jax.sharding import shard_runs
@@ -61,6 +62,7 @@ def bench(
     devices=1,
     remat=False,
     split=False,
+    target_scan="stacked",
 ):
     env = envs.make(env_name, **({"physics": physics} if physics else {}))
     T = env.episode_limit
@@ -74,6 +76,7 @@ def bench(
                 "buffer_size": buffer_size,
                 "state_dtype": state_dtype,
                 "remat": remat,
+                "target_scan": target_scan,
             },
             # eval_episodes = E: `evaluate` is then one iteration's collection alone.
             "run": {"log_every": iters * E * T, "devices": devices, "eval_episodes": E},
@@ -132,6 +135,7 @@ def bench(
         "devices": devices,
         "physics": env.physics.name,
         "remat": remat,
+        "target_scan": target_scan,
         "aggregate_sps": steps / run_s,
         "per_seed_sps": steps / run_s / seeds,
         "compile_first_chunk_s": compile_s,
@@ -204,6 +208,13 @@ def main(argv=None):
         help="train.remat: recompute the agent scan in the backward pass (less update memory)",
     )
     p.add_argument(
+        "--target-scan",
+        nargs="+",
+        default=["stacked"],
+        help="train.target_scan values (stacked, paired): how the target agent shares the "
+        "learner's scan",
+    )
+    p.add_argument(
         "--split",
         action="store_true",
         help="also time one iteration's collection alone: the iteration less that, per update, "
@@ -216,6 +227,7 @@ def main(argv=None):
     check_scenarios(p, "--envs", args.envs)
     check_choices(p, "--algos", args.algos, list(ALGOS))
     check_profiles(p, "--physics", args.physics)
+    check_choices(p, "--target-scan", args.target_scan, list(TARGET_SCANS))
     batch = C.TrainConfig().batch_size
     if args.buffer_size < batch:
         p.error(f"--buffer-size must hold a batch of {batch} episodes, got {args.buffer_size}")
@@ -232,8 +244,8 @@ def main(argv=None):
     for env_name in args.envs:
         for seeds in args.seeds:
             for algo in args.algos:
-                for E, devices, physics in itertools.product(
-                    args.envs_per_seed, args.devices, args.physics
+                for E, devices, physics, target_scan in itertools.product(
+                    args.envs_per_seed, args.devices, args.physics, args.target_scan
                 ):
                     row = bench(
                         env_name,
@@ -248,6 +260,7 @@ def main(argv=None):
                         devices,
                         args.remat,
                         args.split,
+                        target_scan,
                     )
                     rows.append(row)
                     print(json.dumps(row), flush=True)

@@ -39,7 +39,12 @@ from mbvd_jax import config as C
 # update's speed knobs (how the gradient is computed, not its value; a run
 # saved before they existed has none). Every other field shapes the carry or
 # its meaning.
-CONFIG_FREE_KEYS = ("train.total_steps", "train.remat", "train.scan_unroll")
+CONFIG_FREE_KEYS = (
+    "train.total_steps",
+    "train.remat",
+    "train.scan_unroll",
+    "train.target_scan",
+)
 CONFIG_FREE_SECTIONS = ("run",)
 
 

@@ -21,6 +21,9 @@ from typing import Any
 
 import yaml
 
+# How the learner's scan unrolls the target agent beside the online one (learner.agent_forward).
+TARGET_SCANS = ("stacked", "paired")
+
 
 class ConfigError(ValueError):
     """A config problem, reported to users as one line."""
@@ -124,6 +127,14 @@ class TrainConfig:
         "time steps per loop trip of the learner's agent scan (lax.scan unroll): "
         "same results, fewer sequential trips per update",
         low=1,
+    )
+    target_scan: str = _f(
+        "stacked",
+        "how the learner unrolls the target agent beside the online one: stacked "
+        "(one vmapped scan of both parameter sets, one kernel chain) or paired (one "
+        "scan, two carries: the target half keeps no activations and gets no backward "
+        "pass); same results",
+        choices=TARGET_SCANS,
     )
     buffer_size: int = _f(5000, "replay capacity in episodes", low=1)
     lr: float = _f(5e-4, "RMSProp learning rate", sweep=True, low=0.0, low_open=True)

@@ -12,7 +12,7 @@ import optax
 from mbvd_jax.algos import AlgoSpec
 from mbvd_jax.collect import Episode
 from mbvd_jax.losses import double_q_next_actions, gather_q, masked_mean, td_loss, td_targets
-from mbvd_jax.networks import AgentRNN, agent_inputs, unroll_agent
+from mbvd_jax.networks import AgentRNN, agent_inputs, unroll_agent, unroll_agent_pair
 from mbvd_jax.normalize import normalize
 from mbvd_jax.replay import buffer_can_sample, buffer_sample
 from mbvd_jax.slots import ActionSlots
@@ -41,6 +41,7 @@ class Learner:
     slots: ActionSlots  # one discrete choice per joint (mbvd_jax/slots.py)
     scan_unroll: int = 1  # time steps per trip of the agent's time scan
     remat: bool = False  # recompute the agent scan's activations in the backward pass
+    target_scan: str = "stacked"  # "stacked" or "paired" (agent_forward)
 
     def optimizer(self, decay: float, eps: float) -> optax.GradientTransformation:
         """RMSProp (PyTorch's form: eps outside the root) after global-norm clipping.
@@ -71,6 +72,13 @@ def valid_states(filled: jnp.ndarray) -> jnp.ndarray:
 def agent_forward(learner: Learner, params, target_params, states, actions):
     """Online and target agent networks over whole episodes in one time scan.
 
+    ``learner.target_scan`` says how the two share the scan (the results are the same):
+    "stacked" vmaps one unroll over both parameter sets, so each time step is one set of
+    kernels for both; the stacked hidden state has a tangent, so the target half keeps
+    its activations and runs a backward pass whose gradient is dropped. "paired" carries
+    two hidden states; the target's carry has no tangent, so JAX's partial evaluation of
+    the scan keeps it out of the backward pass and its residuals.
+
     Args:
       states: [T+1, B, S] (normalised) global states; actions: [T, B, m] int slot actions.
     Returns:
@@ -84,10 +92,20 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
     inputs = agent_inputs(obs, last, A)
     resets = jnp.zeros((T1, B), jnp.bool_)
     h0 = jnp.zeros((B, n, learner.agent.hidden_dim))
+    target_params = jax.lax.stop_gradient(target_params)
+    if learner.target_scan == "paired":
+        hs, qs, target_hs, target_qs = unroll_agent_pair(
+            learner.agent,
+            params,
+            target_params,
+            inputs,
+            h0,
+            learner.scan_unroll,
+            learner.remat,
+        )
+        return hs, learner.slots.slot_q(qs), target_hs, learner.slots.slot_q(target_qs)
     # One scan for both parameter sets halves the sequential depth of the unroll.
-    both = jax.tree.map(
-        lambda a, b: jnp.stack([a, b]), params, jax.lax.stop_gradient(target_params)
-    )
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, target_params)
     hs, qs = jax.vmap(
         lambda p: unroll_agent(
             learner.agent, p, inputs, resets, h0, learner.scan_unroll, learner.remat

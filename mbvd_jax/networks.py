@@ -105,6 +105,39 @@ def unroll_agent(
     return hs, qs
 
 
+def unroll_agent_pair(
+    module: AgentRNN,
+    params,
+    target_params,
+    inputs: jax.Array,
+    h0: jax.Array,
+    unroll: int = 1,
+    remat: bool = False,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Online and target agents over the same inputs in one scan, two carries.
+
+    The learner's unroll of whole stored episodes (no resets: each batch row is one
+    episode from its start). ``target_params`` are expected under ``stop_gradient``:
+    the target carry then has no tangent and only the online half is differentiated.
+
+    Args:
+      inputs: `[T, B, n, D]`; h0: `[B, n, H]`; unroll, remat: as `unroll_agent`.
+
+    Returns:
+      `hs, qs, target_hs, target_qs`: `[T, B, n, H]` and `[T, B, n, A]` each.
+    """
+    apply = jax.checkpoint(module.apply) if remat else module.apply
+
+    def step(carry, x):
+        h, th = carry
+        h, q = apply(params, h, x)
+        th, tq = module.apply(target_params, th, x)
+        return (h, th), (h, q, th, tq)
+
+    _, (hs, qs, ths, tqs) = jax.lax.scan(step, (h0, h0), inputs, unroll=unroll)
+    return hs, qs, ths, tqs
+
+
 class VDNMixer(nn.Module):
     """Q_tot = sum of the agents' chosen Qs. No parameters; the state is ignored."""
 

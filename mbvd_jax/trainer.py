@@ -104,6 +104,7 @@ def build_learner(cfg: Config, env) -> Learner:
         slots=slots,
         scan_unroll=cfg.train.scan_unroll,
         remat=cfg.train.remat,
+        target_scan=cfg.train.target_scan,
     )
 
 

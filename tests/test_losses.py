@@ -116,7 +116,8 @@ def test_gather_q():
 
 
 def test_speed_knobs_keep_loss_and_gradients():
-    """Rematerialising the agent scan or unrolling it changes memory and speed only."""
+    """Rematerialising the agent scan, unrolling it or pairing the target's carry with
+    the online one changes memory and speed only."""
     env = CoordinationGame(num_actions=3, episode_limit=5)
     rng = np.random.default_rng(0)
     batch = Episode(
@@ -131,12 +132,21 @@ def test_speed_knobs_keep_loss_and_gradients():
         cfg = C.from_dict({"algo": "mbvd", "train": train})
         learner = build_learner(cfg, env)
         params = init_params(learner, env, jax.random.key(0))
-        f = lambda p: loss_fn(p, p, batch, None, hyper_from_config(cfg), jax.random.key(1), learner)
+        # A target unlike the online net, so that mixing up their outputs would show.
+        target = jax.tree.map(lambda x: 0.9 * x + 0.01, params)
+        hp = hyper_from_config(cfg)
+        f = lambda p: loss_fn(p, target, batch, None, hp, jax.random.key(1), learner)
         return jax.jit(jax.value_and_grad(f, has_aux=True))(params)
 
     (loss0, _), grads0 = loss_and_grad({})
     assert float(optax.tree.norm(grads0)) > 0  # a gradient that is not trivially zero
-    for knobs in ({"remat": True}, {"scan_unroll": 4}):  # 4 does not divide T + 1 = 6
+    knobs_list = (
+        {"remat": True},
+        {"scan_unroll": 4},  # 4 does not divide T + 1 = 6
+        {"target_scan": "paired"},
+        {"target_scan": "paired", "remat": True, "scan_unroll": 4},
+    )
+    for knobs in knobs_list:
         (loss1, _), grads1 = loss_and_grad(knobs)
         np.testing.assert_allclose(loss1, loss0, rtol=1e-5, err_msg=str(knobs))
         for a, b in zip(jax.tree.leaves(grads1), jax.tree.leaves(grads0), strict=True):
