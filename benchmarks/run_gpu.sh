@@ -136,7 +136,7 @@ case "${1:-env}" in
     # included), since a 1000-trip agent scan at this size is bound by kernel launches.
     bench train_target 220 train_throughput --algos mbvd --seeds 8 --envs-per-seed 32 $T \
       --physics fast_scan --target-scan stacked paired
-    bench profile_target 170 profile_update --remat --target-scan stacked paired
+    bench profile_target 200 profile_update --remat --target-scan stacked paired
     XLA_FLAGS="$G" bench train_graphs 150 train_throughput --algos mbvd --seeds 8 \
       --envs-per-seed 32 $T --physics fast_scan
     ;;
