@@ -161,14 +161,14 @@ def bench(
 def print_table(rows: list[dict]) -> None:
     """The rows as a markdown table."""
     print(
-        "\n| env | physics | algo | seeds | E | dev | agg steps/s | update s | in-loop update s "
-        "| iter s | compile s | B/step |"
+        "\n| env | physics | algo | target scan | seeds | E | dev | agg steps/s | update s "
+        "| in-loop update s | iter s | compile s | B/step |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         in_loop = "-" if r["in_loop_update_s"] is None else f"{r['in_loop_update_s']:.3f}"
         print(
-            f"| {r['env']} | {r['physics']} | {r['algo']} | {r['seeds']} | "
+            f"| {r['env']} | {r['physics']} | {r['algo']} | {r['target_scan']} | {r['seeds']} | "
             f"{r['envs_per_seed']} | {r['devices']} | "
             f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {in_loop} | "
             f"{r['iteration_s']:.2f} | {r['compile_first_chunk_s']:.0f} | "
