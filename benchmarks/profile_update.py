@@ -88,7 +88,7 @@ def main(argv=None):
         "--target-scan",
         nargs="+",
         default=["stacked"],
-        help="train.target_scan values to time (stacked, paired)",
+        help="train.target_scan values to time (auto, stacked, paired)",
     )
     p.add_argument("--json")
     args = p.parse_args(argv)

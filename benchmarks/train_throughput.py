@@ -62,7 +62,7 @@ def bench(
     devices=1,
     remat=False,
     split=False,
-    target_scan="stacked",
+    target_scan="auto",
 ):
     env = envs.make(env_name, **({"physics": physics} if physics else {}))
     T = env.episode_limit
@@ -135,7 +135,7 @@ def bench(
         "devices": devices,
         "physics": env.physics.name,
         "remat": remat,
-        "target_scan": target_scan,
+        "target_scan": trainer.learner.target_scan,  # "auto" resolved
         "aggregate_sps": steps / run_s,
         "per_seed_sps": steps / run_s / seeds,
         "compile_first_chunk_s": compile_s,
@@ -210,9 +210,9 @@ def main(argv=None):
     p.add_argument(
         "--target-scan",
         nargs="+",
-        default=["stacked"],
-        help="train.target_scan values (stacked, paired): how the target agent shares the "
-        "learner's scan",
+        default=["auto"],
+        help="train.target_scan values (auto, stacked, paired): how the target agent shares "
+        "the learner's scan",
     )
     p.add_argument(
         "--split",

@@ -69,8 +69,8 @@ train:  # training
   remat: false
   # time steps per loop trip of the learner's agent scan (lax.scan unroll): same results, fewer sequential trips per update
   scan_unroll: 1
-  # how the learner unrolls the target agent beside the online one: stacked (one vmapped scan of both parameter sets, one kernel chain) or paired (one scan, two carries: the target half keeps no activations and gets no backward pass); same results (one of stacked, paired)
-  target_scan: stacked
+  # how the learner unrolls the target agent beside the online one: stacked (one vmapped scan of both parameter sets, one kernel chain) or paired (one scan, two carries: the target half keeps no activations and gets no backward pass); same results. auto: paired on a CPU, where it is faster, stacked on other backends (one of auto, stacked, paired)
+  target_scan: auto
   # replay capacity in episodes
   buffer_size: 5000
   # RMSProp learning rate (sweepable)

@@ -21,8 +21,9 @@ from typing import Any
 
 import yaml
 
-# How the learner's scan unrolls the target agent beside the online one (learner.agent_forward).
-TARGET_SCANS = ("stacked", "paired")
+# How the learner's scan unrolls the target agent beside the online one (learner.agent_forward;
+# "auto" picks one per backend, learner.resolve_target_scan).
+TARGET_SCANS = ("auto", "stacked", "paired")
 
 
 class ConfigError(ValueError):
@@ -129,11 +130,12 @@ class TrainConfig:
         low=1,
     )
     target_scan: str = _f(
-        "stacked",
+        "auto",
         "how the learner unrolls the target agent beside the online one: stacked "
         "(one vmapped scan of both parameter sets, one kernel chain) or paired (one "
         "scan, two carries: the target half keeps no activations and gets no backward "
-        "pass); same results",
+        "pass); same results. auto: paired on a CPU, where it is faster, stacked on "
+        "other backends",
         choices=TARGET_SCANS,
     )
     buffer_size: int = _f(5000, "replay capacity in episodes", low=1)

@@ -59,6 +59,17 @@ class Learner:
         return optax.inject_hyperparams(make)(learning_rate=5e-4, max_norm=10.0)
 
 
+# train.target_scan = "auto" per backend: paired on a CPU, where it measured faster (an
+# MBVD gradient 4.22 -> 2.60 s, docs/benchmarks.md); stacked on the others, the variant
+# whose GPU figures exist, until a GPU has measured both.
+AUTO_TARGET_SCAN = {"cpu": "paired"}
+
+
+def resolve_target_scan(choice: str, backend: str) -> str:
+    """The target-scan variant ``choice`` stands for on ``backend`` ("cpu", "gpu", ...)."""
+    return AUTO_TARGET_SCAN.get(backend, "stacked") if choice == "auto" else choice
+
+
 def time_major(batch: Episode) -> Episode:
     """[B, T, ...] -> [T, B, ...] for every field."""
     return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), batch)

@@ -18,7 +18,13 @@ import numpy as np
 from mbvd_jax.algos import get_algo
 from mbvd_jax.collect import collect, empty_episode
 from mbvd_jax.config import Config, point_config, sweep_points
-from mbvd_jax.learner import Learner, target_sync, update_step, valid_states
+from mbvd_jax.learner import (
+    Learner,
+    resolve_target_scan,
+    target_sync,
+    update_step,
+    valid_states,
+)
 from mbvd_jax.networks import AgentRNN, make_mixer
 from mbvd_jax.normalize import norm_init, norm_update
 from mbvd_jax.replay import buffer_add, buffer_init
@@ -104,7 +110,7 @@ def build_learner(cfg: Config, env) -> Learner:
         slots=slots,
         scan_unroll=cfg.train.scan_unroll,
         remat=cfg.train.remat,
-        target_scan=cfg.train.target_scan,
+        target_scan=resolve_target_scan(cfg.train.target_scan, jax.default_backend()),
     )
 
 

@@ -7,7 +7,7 @@ from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
 from mbvd_jax.collect import Episode
-from mbvd_jax.learner import loss_fn
+from mbvd_jax.learner import loss_fn, resolve_target_scan
 from mbvd_jax.losses import (
     double_q_next_actions,
     gather_q,
@@ -115,6 +115,17 @@ def test_gather_q():
     np.testing.assert_array_equal(gather_q(qs, acts), [[0.0, 5.0], [7.0, 10.0]])
 
 
+def test_auto_target_scan_is_paired_on_cpu_and_stacked_elsewhere():
+    assert resolve_target_scan("auto", "cpu") == "paired"
+    assert resolve_target_scan("auto", "gpu") == "stacked"
+    assert resolve_target_scan("auto", "tpu") == "stacked"
+    for choice in ("stacked", "paired"):  # an explicit choice holds on every backend
+        assert resolve_target_scan(choice, "cpu") == resolve_target_scan(choice, "gpu") == choice
+    env = CoordinationGame(num_actions=3, episode_limit=5)
+    learner = build_learner(C.from_dict({"algo": "qmix"}), env)
+    assert learner.target_scan == resolve_target_scan("auto", jax.default_backend())
+
+
 def test_speed_knobs_keep_loss_and_gradients():
     """Rematerialising the agent scan, unrolling it or pairing the target's carry with
     the online one changes memory and speed only."""
@@ -138,11 +149,11 @@ def test_speed_knobs_keep_loss_and_gradients():
         f = lambda p: loss_fn(p, target, batch, None, hp, jax.random.key(1), learner)
         return jax.jit(jax.value_and_grad(f, has_aux=True))(params)
 
-    (loss0, _), grads0 = loss_and_grad({})
+    (loss0, _), grads0 = loss_and_grad({"target_scan": "stacked"})
     assert float(optax.tree.norm(grads0)) > 0  # a gradient that is not trivially zero
     knobs_list = (
-        {"remat": True},
-        {"scan_unroll": 4},  # 4 does not divide T + 1 = 6
+        {"target_scan": "stacked", "remat": True},
+        {"target_scan": "stacked", "scan_unroll": 4},  # 4 does not divide T + 1 = 6
         {"target_scan": "paired"},
         {"target_scan": "paired", "remat": True, "scan_unroll": 4},
     )
