@@ -130,7 +130,7 @@ case "${1:-env}" in
     ;;
   target)
     # About 9 minutes, the update's speed: the target agent's share of the learner's scan
-    # (train.target_scan), stacked (the default) against paired, in training (MBVD, 8 seeds
+    # (train.target_scan), stacked (the default on a GPU) against paired, in training (MBVD, 8 seeds
     # x 32 envs) and in one update's parts and scratch memory, also with remat; then the
     # same training under whole-program CUDA graphs (XLA command buffers, while loops
     # included), since a 1000-trip agent scan at this size is bound by kernel launches.
