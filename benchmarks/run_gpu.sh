@@ -129,11 +129,12 @@ case "${1:-env}" in
       --physics "$best" $X $W --compile-cache /tmp/jaxcache
     ;;
   target)
-    # About 9 minutes, the update's speed: the target agent's share of the learner's scan
-    # (train.target_scan), stacked (the default on a GPU) against paired, in training (MBVD, 8 seeds
-    # x 32 envs) and in one update's parts and scratch memory, also with remat; then the
-    # same training under whole-program CUDA graphs (XLA command buffers, while loops
-    # included), since a 1000-trip agent scan at this size is bound by kernel launches.
+    # About 9 minutes, the update's speed: the target agent's share of the learner's
+    # scan (train.target_scan), stacked (the default on a GPU) against paired, in
+    # training (MBVD, 8 seeds x 32 envs) and in one update's parts and scratch memory,
+    # also with remat; then the same training under whole-program CUDA graphs (XLA
+    # command buffers, while loops included), since a 1000-trip agent scan at this size
+    # is bound by kernel launches.
     bench train_target 220 train_throughput --algos mbvd --seeds 8 --envs-per-seed 32 $T \
       --physics fast_scan --target-scan stacked paired
     bench profile_target 200 profile_update --remat --target-scan stacked paired
