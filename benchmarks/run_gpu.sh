@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|target|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|target|target-short|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
@@ -140,6 +140,12 @@ case "${1:-env}" in
     bench profile_target 200 profile_update --remat --target-scan stacked paired
     XLA_FLAGS="$G" bench train_graphs 150 train_throughput --algos mbvd --seeds 8 \
       --envs-per-seed 32 $T --physics fast_scan
+    ;;
+  target-short)
+    # About 2.5 minutes, when little time is left: MBVD at 8 seeds x 32 envs with the
+    # paired target scan alone (stacked is what `short` and `min` measured).
+    bench train_paired 150 train_throughput --algos mbvd --seeds 8 --envs-per-seed 32 $T \
+      --physics fast_scan --target-scan paired
     ;;
   unroll)
     # About 4 minutes: one update's parts and its scratch memory with the agent's time
