@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|target|target-short|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|target|target-short|rk4|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
@@ -146,6 +146,14 @@ case "${1:-env}" in
     # paired target scan alone (stacked is what `short` and `min` measured).
     bench train_paired 150 train_throughput --algos mbvd --seeds 8 --envs-per-seed 32 $T \
       --physics fast_scan --target-scan paired
+    ;;
+  rk4)
+    # About 6 minutes: the hopper's RK4 stages unrolled (MJX's way, `fast`) against a
+    # loop (`fast_rk4loop`: a smaller program): env latency at batch 8 and 128, then
+    # MBVD at 8 seeds x 32 envs on each (its first chunk, compile included).
+    bench env_rk4 120 env_throughput --scenarios hopper_3x1 --profiles fast fast_rk4loop $L
+    bench train_rk4 230 train_throughput --envs hopper_3x1 --algos mbvd --seeds 8 \
+      --envs-per-seed 32 $T --buffer-size 1000 --physics fast fast_rk4loop
     ;;
   unroll)
     # About 4 minutes: one update's parts and its scratch memory with the agent's time

@@ -20,7 +20,7 @@ from envs.obs_index import actuator_of, build_obs_index
 from envs.physics import PROFILES, apply_profile, load_model, prune_to_foot_contacts
 from envs.robots import ROBOTS
 from envs.scenarios import Overrides, Scenario
-from envs.solver_loop import bounded_solver_loop
+from envs.solver_loop import bounded_solver_loop, looped_rk4_stages
 from envs.tasks import TASKS
 
 ASSETS = Path(__file__).parent / "assets"
@@ -225,7 +225,7 @@ class MultiAgentMujocoEnv:
 
     @contextlib.contextmanager
     def _physics_tracing(self):
-        # MJX internals swapped in while this env's physics is traced; both are
+        # MJX internals swapped in while this env's physics is traced; all are
         # JAX-backend only (envs/contact.py, envs/solver_loop.py).
         jax_impl = self.physics.impl == "jax"
         use_c = self.physics.capsule_frames == "c" and jax_impl
@@ -233,6 +233,7 @@ class MultiAgentMujocoEnv:
         with (
             c_capsule_frames(use_c),
             bounded_solver_loop(int(self.mj_model.opt.iterations) if scan else None),
+            looped_rk4_stages(self.physics.rk4_stages == "loop" and jax_impl),
         ):
             yield
 

@@ -33,6 +33,10 @@ class PhysicsProfile:
       which stops at convergence but syncs the GPU with the host every trip)
       or "scan" (a fixed `iterations` trips, masked after convergence, no
       syncs; same results, envs/solver_loop.py).
+    rk4_stages: for models that integrate with RK4 (hopper, walker2d), MJX's
+      three inner stages "unrolled" (MJX's way: four forward passes traced per
+      substep) or as a "loop" (one traced; same results, a smaller program
+      that compiles faster; envs/solver_loop.py). JAX backend only.
     """
 
     name: str
@@ -42,6 +46,7 @@ class PhysicsProfile:
     impl: str = "jax"
     capsule_frames: str = "c"
     solver_loop: str = "while"
+    rk4_stages: str = "unrolled"
 
     def __post_init__(self):
         if self.impl not in ("jax", "warp"):
@@ -50,6 +55,8 @@ class PhysicsProfile:
             raise ValueError(f"capsule_frames {self.capsule_frames!r}: choose 'c' or 'mjx'")
         if self.solver_loop not in ("while", "scan"):
             raise ValueError(f"solver_loop {self.solver_loop!r}: choose 'while' or 'scan'")
+        if self.rk4_stages not in ("unrolled", "loop"):
+            raise ValueError(f"rk4_stages {self.rk4_stages!r}: choose 'unrolled' or 'loop'")
 
 
 PROFILES: dict[str, PhysicsProfile] = {
@@ -62,6 +69,11 @@ PROFILES: dict[str, PhysicsProfile] = {
         # `fast` with the solver's loop as a scan: the same results; on an H200, 9%
         # quicker at batch 128 and 5% slower at batch 8 (docs/benchmarks.md).
         PhysicsProfile("fast_scan", iterations=4, ls_iterations=8, solver_loop="scan"),
+        # `fast` with RK4's stages as a loop (hopper, walker2d; the same as `fast`
+        # elsewhere): the same results; on the 2-core CPU the hopper's step compiled in
+        # 10.9 s instead of 18.4 and stepped in 1.97 ms instead of 2.23; not yet
+        # measured on a GPU, where the loop's trips may cost latency.
+        PhysicsProfile("fast_rk4loop", iterations=4, ls_iterations=8, rk4_stages="loop"),
         # `fast` on MJX's MuJoCo Warp backend (opt-in: needs warp-lang; docs/envs.md).
         PhysicsProfile("warp", iterations=4, ls_iterations=8, impl="warp"),
     )

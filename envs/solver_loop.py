@@ -1,4 +1,5 @@
-"""MJX's constraint-solver loop as a fixed-length scan (no per-iteration host sync).
+"""MJX's loops as this suite wants them traced: the constraint solver's as a fixed-length
+scan (no per-iteration host sync), RK4's stages as a loop (a smaller program).
 
 MJX's Newton/CG solver iterates in a `lax.while_loop` that stops at the
 iteration cap or once the cost stops improving. On a GPU, XLA runs a
@@ -20,6 +21,12 @@ cheap at small batch and bounded by the profile's iteration cap.
 Only MJX's solver module sees the change, and only while the env's physics
 is traced (like envs/contact.py); a jitted function keeps the loop it was
 traced with.
+
+RK4 (the Gymnasium hopper's and walker2d's integrator): MJX scans the
+integrator's three inner stages with `unroll=3`, so each substep traces four
+whole forward passes. `looped_rk4_stages` traces that scan as a loop of three
+trips (one forward pass in the loop body): the same results, a program about
+half the size for these robots, so a shorter compile (docs/benchmarks.md).
 """
 
 import contextlib
@@ -45,6 +52,25 @@ if _solver is None:  # pragma: no cover - depends on the installed MJX
 
 AVAILABLE = _solver is not None
 """Whether the installed MJX can take the scan loop (False: its while loop runs)."""
+
+try:  # MJX internals again: if RK4 moves, its stages stay unrolled.
+    from mujoco.mjx._src import forward as _forward
+
+    if getattr(_forward, "jax", None) is not jax or not callable(
+        getattr(_forward, "rungekutta4", None)
+    ):
+        _forward = None
+except ImportError:  # pragma: no cover - depends on the installed MJX
+    _forward = None
+if _forward is None:  # pragma: no cover - depends on the installed MJX
+    warnings.warn(
+        "envs: this mujoco-mjx's forward module has moved; rk4_stages='loop' leaves "
+        "MJX's RK4 stages unrolled",
+        stacklevel=2,
+    )
+
+RK4_LOOP_AVAILABLE = _forward is not None
+"""Whether the installed MJX can take RK4's stages as a loop."""
 
 
 def bounded_while_loop(cond_fun, body_fun, init_val, max_trips: int):
@@ -101,3 +127,29 @@ def bounded_solver_loop(max_trips: int | None) -> Iterator[None]:
         yield
     finally:
         _solver.jax = jax
+
+
+def _jax_with_rolled_scan() -> _Delegate:
+    """A stand-in for the `jax` module whose `lax.scan` ignores `unroll` (one step a trip).
+
+    MJX's forward module has one scan, RK4's stages; nothing else there sees it.
+    """
+
+    def scan(f, init, xs=None, length=None, reverse=False, unroll=1, **kwargs):
+        del unroll
+        return jax.lax.scan(f, init, xs, length=length, reverse=reverse, **kwargs)
+
+    return _Delegate(jax, lax=_Delegate(jax.lax, scan=scan))
+
+
+@contextlib.contextmanager
+def looped_rk4_stages(active: bool) -> Iterator[None]:
+    """Within the block (if ``active``), MJX's RK4 traces its inner stages as a loop."""
+    if not active or _forward is None:
+        yield
+        return
+    _forward.jax = _jax_with_rolled_scan()
+    try:
+        yield
+    finally:
+        _forward.jax = jax

@@ -98,3 +98,36 @@ def test_env_profile_selects_the_loop():
 def test_profile_rejects_unknown_loop():
     with pytest.raises(ValueError, match="solver_loop 'for'"):
         envs.PhysicsProfile("bad", solver_loop="for")
+
+
+@pytest.mark.skipif(not solver_loop.RK4_LOOP_AVAILABLE, reason="MJX internals moved")
+def test_rk4_stages_as_a_loop_match_mjx_unrolled_stages():
+    # The hopper integrates with RK4; 6 steps of 2 envs under varied actions, from the
+    # same reset states, on `fast` (MJX's unrolled stages) and `fast_rk4loop`.
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    results, jaxprs, compiled = {}, {}, {}
+    for physics in ("fast", "fast_rk4loop"):
+        env = envs.make("hopper_3x1", physics=physics)
+        assert env.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+        s0 = jax.vmap(env.reset)(keys)
+        acts = jax.random.randint(jax.random.PRNGKey(4), (6, 2, env.num_agents), 0, 31)
+        step = jax.jit(jax.vmap(env.step)).lower(s0, acts[0]).compile()
+        s = s0
+        for a in acts:
+            s = step(s, a)
+        results[physics] = s.data
+        jaxprs[physics] = str(jax.make_jaxpr(jax.vmap(env.step))(s0, acts[0]))
+        compiled[physics] = step.as_text()
+    assert "unroll=3" in jaxprs["fast"] and "unroll=3" not in jaxprs["fast_rk4loop"]
+    # Unrolled, XLA's program holds three more copies of a forward pass.
+    assert len(compiled["fast_rk4loop"]) < 0.7 * len(compiled["fast"])
+    ref, out = results["fast"], results["fast_rk4loop"]
+    assert float(jnp.abs(ref.qpos - s0.data.qpos).max()) > 1e-3  # the hopper moved
+    for name in ("qpos", "qvel"):
+        np.testing.assert_allclose(getattr(out, name), getattr(ref, name), rtol=0, atol=1e-5)
+    assert solver_loop._forward.jax is jax  # MJX's module is left as it was
+
+
+def test_profile_rejects_unknown_rk4_stages():
+    with pytest.raises(ValueError, match="rk4_stages 'rolled': choose 'unrolled' or 'loop'"):
+        envs.PhysicsProfile("bad", rk4_stages="rolled")
