@@ -25,49 +25,45 @@ traced with.
 RK4 (the Gymnasium hopper's and walker2d's integrator): MJX scans the
 integrator's three inner stages with `unroll=3`, so each substep traces four
 whole forward passes. `looped_rk4_stages` traces that scan as a loop of three
-trips (one forward pass in the loop body): the same results, a program about
-half the size for these robots, so a shorter compile (docs/benchmarks.md).
+trips (one forward pass in the loop body): the same results, a smaller
+program for these robots, so a shorter compile (docs/benchmarks.md).
 """
 
 import contextlib
+import importlib
 import warnings
 from collections.abc import Iterator
 
 import jax
 import jax.numpy as jnp
 
-try:  # MJX internals: if they move, the solver keeps its while loop.
-    from mujoco.mjx._src import solver as _solver
 
-    if getattr(_solver, "jax", None) is not jax or not callable(getattr(_solver, "solve", None)):
-        _solver = None
-except ImportError:  # pragma: no cover - depends on the installed MJX
-    _solver = None
-if _solver is None:  # pragma: no cover - depends on the installed MJX
-    warnings.warn(
-        "envs: this mujoco-mjx's solver module has moved; solver_loop='scan' runs "
-        "MJX's while loop instead",
-        stacklevel=2,
-    )
+def _mjx_internal(module: str, entry: str, fallback: str):
+    """MJX's private module ``module`` if it still calls this `jax` and has ``entry``.
+
+    Otherwise None, with a warning saying what runs instead (``fallback``): the
+    swaps below rely on MJX internals that a new release may move.
+    """
+    try:
+        mod = importlib.import_module(f"mujoco.mjx._src.{module}")
+    except ImportError:  # pragma: no cover - depends on the installed MJX
+        mod = None
+    if mod is not None and (
+        getattr(mod, "jax", None) is not jax or not callable(getattr(mod, entry, None))
+    ):
+        mod = None  # pragma: no cover - depends on the installed MJX
+    if mod is None:  # pragma: no cover - depends on the installed MJX
+        warnings.warn(
+            f"envs: this mujoco-mjx's {module} module has moved; {fallback}", stacklevel=3
+        )
+    return mod
+
+
+_solver = _mjx_internal("solver", "solve", "solver_loop='scan' runs MJX's while loop instead")
+_forward = _mjx_internal("forward", "rungekutta4", "rk4_stages='loop' leaves RK4 unrolled")
 
 AVAILABLE = _solver is not None
 """Whether the installed MJX can take the scan loop (False: its while loop runs)."""
-
-try:  # MJX internals again: if RK4 moves, its stages stay unrolled.
-    from mujoco.mjx._src import forward as _forward
-
-    if getattr(_forward, "jax", None) is not jax or not callable(
-        getattr(_forward, "rungekutta4", None)
-    ):
-        _forward = None
-except ImportError:  # pragma: no cover - depends on the installed MJX
-    _forward = None
-if _forward is None:  # pragma: no cover - depends on the installed MJX
-    warnings.warn(
-        "envs: this mujoco-mjx's forward module has moved; rk4_stages='loop' leaves "
-        "MJX's RK4 stages unrolled",
-        stacklevel=2,
-    )
 
 RK4_LOOP_AVAILABLE = _forward is not None
 """Whether the installed MJX can take RK4's stages as a loop."""
