@@ -88,12 +88,13 @@ def main(argv=None):
         "--target-scan",
         nargs="+",
         default=["stacked"],
-        help="train.target_scan values to time (auto, stacked, paired)",
+        help="train.target_scan values to time (stacked, paired)",
     )
     p.add_argument("--json")
     args = p.parse_args(argv)
     check_scenarios(p, "--env", [args.env])
-    check_choices(p, "--target-scan", args.target_scan, list(TARGET_SCANS))
+    # Explicit variants only: "auto" would name the backend's pick, not a variant.
+    check_choices(p, "--target-scan", args.target_scan, [s for s in TARGET_SCANS if s != "auto"])
     env = envs.make(args.env, episode_limit=args.episode_limit)
     batch = time_major(random_batch(env, args.batch, jax.random.key(0)))
     rows = {

@@ -56,6 +56,14 @@ hopper32() {
   bench train_hopper "$1" train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
     --envs-per-seed 32 $T --buffer-size 1000
 }
+# mbvd32: MBVD at 32 seeds x 16 envs with every memory lever: remat, the paired target
+# scan and a 1000-episode replay (the carry 2.6 instead of 12.8 GB; the step time does
+# not depend on the capacity). With remat alone it ran out of an H100's memory at 0.75
+# and 0.9 of the card (2026-12-15).
+mbvd32() {
+  bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
+    --physics fast_scan --remat --target-scan paired --buffer-size 1000
+}
 # quickest JSON...: the profile with the lowest latency at batch 128 in those that exist.
 quickest() { python3 benchmarks/quickest_profile.py "$@" --batch 128 || echo fast; }
 L="--batches 8 128 --small-steps 200 --no-raw"  # the latency rows of the loop phases
@@ -163,24 +171,21 @@ case "${1:-env}" in
     ;;
   goals)
     # About 9.5 minutes, the open training goals in one command when GPU time is short:
-    # MBVD at 32 seeds x 16 envs with remat (it ran out of memory on an H100 at JAX's
-    # default memory fraction, 0.75; run_main now sets 0.9); QMIX at 8 seeds x 32 envs
-    # twice in two processes, the second one's first chunk from the compilation cache
-    # the first filled; then hopper. (QMIX beside MBVD at 8 x 32, the update ratio, was
-    # measured on an H100 by `short`, 2026-12-15.)
-    bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
-      --physics fast_scan --remat
-    bench train_qmix_fill 100 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 \
-      $T --physics fast_scan --compile-cache /tmp/jaxcache
-    bench train_qmix_cached 80 train_throughput --algos qmix --seeds 8 --envs-per-seed 32 \
-      $T --physics fast_scan --compile-cache /tmp/jaxcache
-    hopper32 150  # last: the command's 10-minute limit may cut it short
+    # MBVD at 32 seeds x 16 envs with its memory levers; the target scans side by side
+    # at 8 x 32 (which decides the GPU's default); QMIX on the hopper. (Measured on
+    # H100s on 2026-12-15: QMIX beside MBVD at 8 x 32, by `short`; a second run's first
+    # chunk from the compilation cache and MBVD on the hopper, by this phase's former
+    # order.)
+    mbvd32
+    bench train_target 220 train_throughput --algos mbvd --seeds 8 --envs-per-seed 32 $T \
+      --physics fast_scan --target-scan stacked paired
+    bench train_hopper_qmix 110 train_throughput --envs hopper_3x1 --algos qmix --seeds 8 \
+      --envs-per-seed 32 $T --buffer-size 1000
     ;;
   short)
     # About 7 minutes, when little GPU time is left, the 32-seed goal first: MBVD at
     # 32 seeds x 16 envs, then hopper_3x1 at 8 x 32.
-    bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
-      --physics fast_scan --remat
+    mbvd32
     hopper32 170
     ;;
   others)

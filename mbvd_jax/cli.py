@@ -12,10 +12,11 @@ from mbvd_jax import config as C
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 # The share of GPU memory XLA may use, unless the user sets it. JAX's default, 0.75,
-# leaves a quarter of the card idle, and these programs are the card's only user: 32
-# MBVD seeds x 16 envs at the paper protocol asked for 47 GiB of scratch beside about
-# 23 GiB in use, over the 59.7 GiB that 0.75 of an H100 allows (docs/benchmarks.md).
-# 0.9 leaves room for what allocates outside XLA (the CUDA context, Warp's kernels).
+# leaves a quarter of the card idle, and these programs are the card's only user; 0.9
+# leaves room for what allocates outside XLA (the CUDA context, Warp's kernels). It is
+# not a cure for a program that does not fit: 32 MBVD seeds x 16 envs with remat asked
+# for 46.86 GiB of scratch at 0.75 of an H100 and 54.38 GiB at 0.9, out of memory both
+# times (docs/benchmarks.md).
 DEVICE_MEMORY_FRACTION = "0.9"
 
 

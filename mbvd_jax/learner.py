@@ -101,7 +101,6 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
     obs = states[..., jnp.asarray(learner.obs_index)] * jnp.asarray(learner.obs_mask)
     last = jnp.concatenate([jnp.full((1, B, m), -1, jnp.int32), actions.astype(jnp.int32)], 0)
     inputs = agent_inputs(obs, last, A)
-    resets = jnp.zeros((T1, B), jnp.bool_)
     h0 = jnp.zeros((B, n, learner.agent.hidden_dim))
     target_params = jax.lax.stop_gradient(target_params)
     if learner.target_scan == "paired":
@@ -116,6 +115,7 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
         )
         return hs, learner.slots.slot_q(qs), target_hs, learner.slots.slot_q(target_qs)
     # One scan for both parameter sets halves the sequential depth of the unroll.
+    resets = jnp.zeros((T1, B), jnp.bool_)  # stored episodes start at row 0
     both = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, target_params)
     hs, qs = jax.vmap(
         lambda p: unroll_agent(

@@ -342,11 +342,13 @@ def _out_of_memory(err: Exception, cfg: C.Config, run_dir: Path) -> UsageError |
         if step is not None
         else f"nothing was saved in {run_dir} (--overwrite replaces it)"
     )
+    # A larger share of the card is not offered as a cure: XLA's scratch request grew
+    # with it in the one run measured (docs/benchmarks.md); the share in effect is named.
     fraction = os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.75")
     return UsageError(
-        f"out of device memory ({str(err).splitlines()[0][:120]}); fewer train.seeds, "
-        f"train.envs_per_seed or train.buffer_size, train.remat=true, or a larger "
-        f"XLA_PYTHON_CLIENT_MEM_FRACTION (now {fraction}) fit more; {kept}"
+        f"out of device memory ({str(err).splitlines()[0][:120]}, with "
+        f"XLA_PYTHON_CLIENT_MEM_FRACTION={fraction}); fewer train.seeds, "
+        f"train.envs_per_seed or train.buffer_size, or train.remat=true, fit more; {kept}"
     )
 
 
