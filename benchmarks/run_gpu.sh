@@ -58,11 +58,13 @@ hopper32() {
 }
 # mbvd32: MBVD at 32 seeds x 16 envs with every memory lever: remat, the paired target
 # scan and a 1000-episode replay (the carry 2.6 instead of 12.8 GB; the step time does
-# not depend on the capacity). With remat alone it ran out of an H100's memory at 0.75
-# and 0.9 of the card (2026-12-15).
+# not depend on the capacity), all 32 seeds' gradient steps at once, then 16 at a time
+# (train.update_group: half the update's scratch). With remat alone it ran out of an
+# H100's memory at 0.75 and 0.9 of the card (2026-12-15); a row that does not fit is
+# recorded as such and the next runs.
 mbvd32() {
-  bench train_32 240 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
-    --physics fast_scan --remat --target-scan paired --buffer-size 1000
+  bench train_32 300 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
+    --physics fast_scan --remat --target-scan paired --buffer-size 1000 --update-group 0 16
 }
 # quickest JSON...: the profile with the lowest latency at batch 128 in those that exist.
 quickest() { python3 benchmarks/quickest_profile.py "$@" --batch 128 || echo fast; }
@@ -170,17 +172,14 @@ case "${1:-env}" in
     bench profile_unroll 220 profile_update --unroll 1 8 --remat
     ;;
   goals)
-    # About 9.5 minutes, the open training goals in one command when GPU time is short:
+    # About 9 minutes, the open training goals in one command when GPU time is short:
     # MBVD at 32 seeds x 16 envs with its memory levers; the target scans side by side
-    # at 8 x 32 (which decides the GPU's default); QMIX on the hopper. (Measured on
-    # H100s on 2026-12-15: QMIX beside MBVD at 8 x 32, by `short`; a second run's first
-    # chunk from the compilation cache and MBVD on the hopper, by this phase's former
-    # order.)
+    # at 8 x 32 (which decides the GPU's default). (Measured on H100s on 2026-12-15:
+    # QMIX beside MBVD at 8 x 32, by `short`; a second run's first chunk from the
+    # compilation cache and MBVD on the hopper, by this phase's former order.)
     mbvd32
     bench train_target 220 train_throughput --algos mbvd --seeds 8 --envs-per-seed 32 $T \
       --physics fast_scan --target-scan stacked paired
-    bench train_hopper_qmix 110 train_throughput --envs hopper_3x1 --algos qmix --seeds 8 \
-      --envs-per-seed 32 $T --buffer-size 1000
     ;;
   short)
     # About 7 minutes, when little GPU time is left, the 32-seed goal first: MBVD at

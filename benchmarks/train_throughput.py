@@ -34,7 +34,7 @@ from mbvd_jax import config as C
 from mbvd_jax.algos import ALGOS
 from mbvd_jax.cli import OneLineParser, run_main
 from mbvd_jax.config import TARGET_SCANS
-from mbvd_jax.learner import update_step
+from mbvd_jax.learner import update_step_groups
 from mbvd_jax.replay import bytes_per_step
 from mbvd_jax.sharding import shard_runs
 from mbvd_jax.train import setup_compile_cache
@@ -63,6 +63,7 @@ def bench(
     remat=False,
     split=False,
     target_scan="auto",
+    update_group=0,
 ):
     env = envs.make(env_name, **({"physics": physics} if physics else {}))
     T = env.episode_limit
@@ -77,6 +78,7 @@ def bench(
                 "state_dtype": state_dtype,
                 "remat": remat,
                 "target_scan": target_scan,
+                "update_group": update_group,
             },
             # eval_episodes = E: `evaluate` is then one iteration's collection alone.
             "run": {"log_every": iters * E * T, "devices": devices, "eval_episodes": E},
@@ -100,7 +102,8 @@ def bench(
     steps = int(np.asarray(m["env_steps"])[:, -1].sum()) - steps0
 
     tx = trainer.learner.optimizer(cfg.train.rms_decay, cfg.train.rms_eps)
-    upd = jax.jit(jax.vmap(lambda s: update_step(s, tx, trainer.learner)[0].params))
+    group = trainer.update_group
+    upd = jax.jit(lambda s: update_step_groups(s, tx, trainer.learner, group)[0].params)
     jax.block_until_ready(upd(ts))
     t0 = time.perf_counter()
     for _ in range(3):
@@ -136,6 +139,7 @@ def bench(
         "physics": env.physics.name,
         "remat": remat,
         "target_scan": trainer.learner.target_scan,  # "auto" resolved
+        "update_group": update_group,
         "aggregate_sps": steps / run_s,
         "per_seed_sps": steps / run_s / seeds,
         "compile_first_chunk_s": compile_s,
@@ -161,15 +165,22 @@ def bench(
 def print_table(rows: list[dict]) -> None:
     """The rows as a markdown table."""
     print(
-        "\n| env | physics | algo | target scan | seeds | E | dev | agg steps/s | update s "
-        "| in-loop update s | iter s | compile s | B/step |"
+        "\n| env | physics | algo | target scan | seeds | E | dev | group | agg steps/s "
+        "| update s | in-loop update s | iter s | compile s | B/step |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
+        if "error" in r:
+            print(
+                f"| {r['env']} | {r['physics']} | {r['algo']} | {r['target_scan']} | "
+                f"{r['seeds']} | {r['envs_per_seed']} | {r['devices']} | {r['update_group']} | "
+                f"{r['error'][:60]} |"
+            )
+            continue
         in_loop = "-" if r["in_loop_update_s"] is None else f"{r['in_loop_update_s']:.3f}"
         print(
             f"| {r['env']} | {r['physics']} | {r['algo']} | {r['target_scan']} | {r['seeds']} | "
-            f"{r['envs_per_seed']} | {r['devices']} | "
+            f"{r['envs_per_seed']} | {r['devices']} | {r['update_group'] or r['seeds']} | "
             f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {in_loop} | "
             f"{r['iteration_s']:.2f} | {r['compile_first_chunk_s']:.0f} | "
             f"{r['replay_bytes_per_step']:.1f} |"
@@ -215,6 +226,14 @@ def main(argv=None):
         "the learner's scan",
     )
     p.add_argument(
+        "--update-group",
+        nargs="+",
+        type=int,
+        default=[0],
+        help="train.update_group values: runs whose gradient steps run side by side "
+        "(0 = all; less update memory below the seed count)",
+    )
+    p.add_argument(
         "--split",
         action="store_true",
         help="also time one iteration's collection alone: the iteration less that, per update, "
@@ -228,6 +247,10 @@ def main(argv=None):
     check_choices(p, "--algos", args.algos, list(ALGOS))
     check_profiles(p, "--physics", args.physics)
     check_choices(p, "--target-scan", args.target_scan, list(TARGET_SCANS))
+    for g in args.update_group:
+        bad = [n for n in args.seeds if g < 0 or (g and n % g)]
+        if bad:
+            p.error(f"--update-group {g} must be 0 or divide every --seeds value (not {bad[0]})")
     batch = C.TrainConfig().batch_size
     if args.buffer_size < batch:
         p.error(f"--buffer-size must hold a batch of {batch} episodes, got {args.buffer_size}")
@@ -244,24 +267,46 @@ def main(argv=None):
     for env_name in args.envs:
         for seeds in args.seeds:
             for algo in args.algos:
-                for E, devices, physics, target_scan in itertools.product(
-                    args.envs_per_seed, args.devices, args.physics, args.target_scan
+                for E, devices, physics, target_scan, group in itertools.product(
+                    args.envs_per_seed,
+                    args.devices,
+                    args.physics,
+                    args.target_scan,
+                    args.update_group,
                 ):
-                    row = bench(
-                        env_name,
-                        algo,
-                        seeds,
-                        E,
-                        args.chunks,
-                        args.iters,
-                        args.buffer_size,
-                        physics,
-                        args.state_dtype,
-                        devices,
-                        args.remat,
-                        args.split,
-                        target_scan,
-                    )
+                    try:
+                        row = bench(
+                            env_name,
+                            algo,
+                            seeds,
+                            E,
+                            args.chunks,
+                            args.iters,
+                            args.buffer_size,
+                            physics,
+                            args.state_dtype,
+                            devices,
+                            args.remat,
+                            args.split,
+                            target_scan,
+                            group,
+                        )
+                    except Exception as e:
+                        # A configuration that does not fit the card is a result too; the
+                        # rows after it still run.
+                        if "RESOURCE_EXHAUSTED" not in str(e):
+                            raise
+                        row = {
+                            "env": env_name,
+                            "algo": algo,
+                            "seeds": seeds,
+                            "envs_per_seed": E,
+                            "devices": devices,
+                            "physics": physics,
+                            "target_scan": target_scan,
+                            "update_group": group,
+                            "error": str(e).splitlines()[0][:400],
+                        }
                     rows.append(row)
                     print(json.dumps(row), flush=True)
                     if args.json:

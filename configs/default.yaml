@@ -71,6 +71,8 @@ train:  # training
   scan_unroll: 1
   # how the learner unrolls the target agent beside the online one: stacked (one vmapped scan of both parameter sets, one kernel chain) or paired (one scan, two carries: the target half keeps no activations and gets no backward pass); same results. auto: paired on a CPU, where it is faster, stacked on other backends (one of auto, stacked, paired)
   target_scan: auto
+  # runs (sweep points x seeds) whose gradient steps run side by side, the rest waiting in a loop; must divide the runs. 0: all at once. Same results; the update's scratch memory grows with this, not with the runs (for many seeds on one card)
+  update_group: 0
   # replay capacity in episodes
   buffer_size: 5000
   # RMSProp learning rate (sweepable)

@@ -44,6 +44,7 @@ CONFIG_FREE_KEYS = (
     "train.remat",
     "train.scan_unroll",
     "train.target_scan",
+    "train.update_group",
 )
 CONFIG_FREE_SECTIONS = ("run",)
 

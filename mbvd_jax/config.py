@@ -138,6 +138,14 @@ class TrainConfig:
         "other backends",
         choices=TARGET_SCANS,
     )
+    update_group: int = _f(
+        0,
+        "runs (sweep points x seeds) whose gradient steps run side by side, the rest "
+        "waiting in a loop; must divide the runs. 0: all at once. Same results; the "
+        "update's scratch memory grows with this, not with the runs (for many seeds on "
+        "one card)",
+        low=0,
+    )
     buffer_size: int = _f(5000, "replay capacity in episodes", low=1)
     lr: float = _f(5e-4, "RMSProp learning rate", sweep=True, low=0.0, low_open=True)
     rms_decay: float = _f(0.99, "RMSProp decay (alpha)", low=0.0)

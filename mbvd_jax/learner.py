@@ -8,6 +8,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import optax
+from flax import struct
 
 from mbvd_jax.algos import AlgoSpec
 from mbvd_jax.collect import Episode
@@ -223,32 +224,104 @@ def world_model_terms(
     )
 
 
-def update_step(ts: TrainState, tx: optax.GradientTransformation, learner: Learner):
-    """One gradient step on a fresh batch (a no-op until the buffer holds a batch)."""
+def sample_step(ts: TrainState, learner: Learner):
+    """The update's draw from the replay: ``(ts with its key advanced, batch, loss key)``.
+
+    ``batch`` is time-major (:func:`time_major`); ``ts.buffer`` is only read.
+    """
     key, k_sample, k_loss = jax.random.split(ts.key, 3)
     batch = time_major(buffer_sample(ts.buffer, k_sample, learner.batch_size))
+    return ts.replace(key=key), batch, k_loss
+
+
+@struct.dataclass
+class LearnSlice:
+    """What one gradient step reads and writes of a run: no replay, so that
+    groups of runs can be sliced out of it cheaply (:func:`update_step_groups`)."""
+
+    params: Any
+    target_params: Any
+    opt_state: Any
+    norm: Any
+    hp: HyperParams
+    batch: Episode  # time-major [T+1, B, ...]
+    k_loss: jax.Array
+    ready: jax.Array  # bool []: the buffer holds a batch
+
+
+def gradient_step(x: LearnSlice, tx: optax.GradientTransformation, learner: Learner):
+    """``(params, opt_state, metrics)`` after one gradient step (unchanged if not ready)."""
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
     (loss, metrics), grads = grad_fn(
-        ts.params, ts.target_params, batch, ts.norm, ts.hp, k_loss, learner
+        x.params, x.target_params, x.batch, x.norm, x.hp, x.k_loss, learner
     )
-    updates, opt_state = tx.update(grads, ts.opt_state, ts.params)
-    params = optax.apply_updates(ts.params, updates)
-    ready = buffer_can_sample(ts.buffer, learner.batch_size)
+    updates, opt_state = tx.update(grads, x.opt_state, x.params)
+    params = optax.apply_updates(x.params, updates)
     # Under vmap a cond runs both branches anyway; a select says the same plainly.
-    pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
+    pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(x.ready, a, b), new, old)
     metrics = {
         **metrics,
         "loss": loss,
         "grad_norm": optax.tree.norm(grads),
-        "updated": ready.astype(jnp.float32),
+        "updated": x.ready.astype(jnp.float32),
     }
-    ts = ts.replace(
-        params=pick(params, ts.params),
-        opt_state=pick(opt_state, ts.opt_state),
-        updates=ts.updates + ready.astype(jnp.int32),
-        key=key,
+    return pick(params, x.params), pick(opt_state, x.opt_state), metrics
+
+
+def learn_slice(ts: TrainState, batch: Episode, k_loss, learner: Learner) -> LearnSlice:
+    return LearnSlice(
+        params=ts.params,
+        target_params=ts.target_params,
+        opt_state=ts.opt_state,
+        norm=ts.norm,
+        hp=ts.hp,
+        batch=batch,
+        k_loss=k_loss,
+        ready=buffer_can_sample(ts.buffer, learner.batch_size),
     )
-    return ts, metrics
+
+
+def apply_step(ts: TrainState, params, opt_state, metrics) -> TrainState:
+    return ts.replace(
+        params=params,
+        opt_state=opt_state,
+        updates=ts.updates + metrics["updated"].astype(jnp.int32),
+    )
+
+
+def update_step(ts: TrainState, tx: optax.GradientTransformation, learner: Learner):
+    """One gradient step on a fresh batch (a no-op until the buffer holds a batch)."""
+    ts, batch, k_loss = sample_step(ts, learner)
+    params, opt_state, metrics = gradient_step(learn_slice(ts, batch, k_loss, learner), tx, learner)
+    return apply_step(ts, params, opt_state, metrics), metrics
+
+
+def update_step_groups(
+    ts: TrainState, tx: optax.GradientTransformation, learner: Learner, group: int
+):
+    """:func:`update_step` of R runs (a leading run axis), ``group`` of them at a time.
+
+    The replay is sampled for all runs at once (a batch is small beside the
+    replay); the gradient steps, whose scratch memory grows with the runs side by
+    side, run ``group`` at a time in a loop. Group ``g`` holds the runs
+    ``g, g + R/group, ...``, so that with the runs sharded in contiguous blocks
+    over devices each group spreads over all of them. Same results as vmapping
+    :func:`update_step` over the runs.
+    """
+    runs = jax.tree.leaves(ts.params)[0].shape[0]
+    ts, batch, k_loss = jax.vmap(sample_step, in_axes=(0, None))(ts, learner)
+    x = jax.vmap(learn_slice, in_axes=(0, 0, 0, None))(ts, batch, k_loss, learner)
+    step = jax.vmap(lambda s: gradient_step(s, tx, learner))
+    if group >= runs:
+        params, opt_state, metrics = step(x)
+    else:
+        loops = runs // group
+        # [R, ...] -> [loops, group, ...] with run r = k * loops + g at [g, k].
+        split = lambda a: jnp.swapaxes(a.reshape(group, loops, *a.shape[1:]), 0, 1)
+        join = lambda a: jnp.swapaxes(a, 0, 1).reshape(runs, *a.shape[2:])
+        out = jax.lax.map(step, jax.tree.map(split, x))
+        params, opt_state, metrics = jax.tree.map(join, out)
+    return jax.vmap(apply_step)(ts, params, opt_state, metrics), metrics
 
 
 def target_sync(ts: TrainState, episode: jax.Array) -> TrainState:

@@ -1,7 +1,9 @@
 """``make_train``: the compiled training program of one configuration.
 
 The program works on a batch of *runs* (sweep points x seeds) along a leading
-axis: ``chunk = jit(vmap(scan(iteration)))`` with the carry donated. A Python
+axis: ``chunk = jit(scan(iteration))`` with the carry donated, where an
+iteration vmaps each phase over the runs (the gradient steps optionally a group
+of runs at a time, ``train.update_group``). A Python
 loop (``mbvd_jax.train``) calls it, and logs, evaluates and checkpoints between
 calls.
 """
@@ -22,7 +24,7 @@ from mbvd_jax.learner import (
     Learner,
     resolve_target_scan,
     target_sync,
-    update_step,
+    update_step_groups,
     valid_states,
 )
 from mbvd_jax.networks import AgentRNN, make_mixer
@@ -66,6 +68,17 @@ def check_supported(cfg: Config, env) -> None:
             f"{cfg.env.name}: mbvd.fa_head learns the env's action masks, and this env has "
             "none (every action is always available); leave mbvd.fa_head=false"
         )
+
+
+def update_group(cfg: Config, num_runs: int) -> int:
+    """Runs whose gradient steps run side by side (``train.update_group``; 0 = all)."""
+    group = cfg.train.update_group or num_runs
+    if num_runs % group:
+        raise ValueError(
+            f"train.update_group={group} does not divide the {num_runs} runs; choose a "
+            f"divisor of {num_runs} (0 = all at once)"
+        )
+    return group
 
 
 def build_learner(cfg: Config, env) -> Learner:
@@ -124,6 +137,8 @@ class Trainer:
       evaluate: ``evaluate(ts, key) -> returns [R, eval_episodes]`` (greedy).
       runs: the R runs, in axis order.
       iterations_per_chunk: iterations (each E episodes) per chunk call.
+      update_group: runs whose gradient steps run side by side (resolved
+        ``train.update_group``).
     """
 
     init: Any
@@ -132,6 +147,7 @@ class Trainer:
     runs: list[RunInfo]
     iterations_per_chunk: int
     learner: Learner
+    update_group: int
 
 
 def init_params(learner: Learner, env, key):
@@ -181,7 +197,10 @@ def make_train(cfg: Config, env) -> Trainer:
             last_sync=jnp.int32(0),
         )
 
-    def iteration(ts: TrainState, _):
+    group = update_group(cfg, len(runs))
+
+    def collect_store(ts: TrainState):
+        """One run's collection of E episodes into its replay."""
         key, k_collect = jax.random.split(ts.key)
         eps = epsilon_at(ts.hp, ts.env_steps)
         episodes, stats = collect(
@@ -198,14 +217,10 @@ def make_train(cfg: Config, env) -> Trainer:
             env_steps=ts.env_steps + stats.length.sum(),
             episodes=ts.episodes + E,
         )
-        # Update j stands for episode (episodes before this iteration) + j + 1.
-        first_episode = ts.episodes - E + 1
+        return ts, stats, eps
 
-        def update_then_sync(s, j):
-            s, m = update_step(s, tx, learner)
-            return target_sync(s, first_episode + j), m
-
-        ts, upd = jax.lax.scan(update_then_sync, ts, jnp.arange(E, dtype=jnp.int32))
+    def summarize(ts: TrainState, upd, stats, eps):
+        """One run's metrics of an iteration; ``upd`` leaves are [E] (one per update)."""
         done = upd.pop("updated")
         metrics = {k: _mean_where(v, done) for k, v in upd.items()}
         metrics["nonfinite"] = jnp.any((done > 0) & ~jnp.isfinite(upd["loss"]))
@@ -217,13 +232,28 @@ def make_train(cfg: Config, env) -> Trainer:
             episodes=ts.episodes,
             updates=ts.updates,
         )
-        return ts, metrics
+        return metrics
+
+    def iteration(ts: TrainState, _):
+        """All runs' iteration: collect and store, then E updates, each with its target check."""
+        ts, stats, eps = jax.vmap(collect_store)(ts)
+        # Update j stands for episode (episodes before this iteration) + j + 1.
+        first_episode = ts.episodes - E + 1
+
+        def update_then_sync(s, j):
+            s, m = update_step_groups(s, tx, learner, group)
+            return jax.vmap(target_sync)(s, first_episode + j), m
+
+        ts, upd = jax.lax.scan(update_then_sync, ts, jnp.arange(E, dtype=jnp.int32))
+        upd = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), upd)  # [E, R] -> [R, E]
+        return ts, jax.vmap(summarize)(ts, upd, stats, eps)
 
     steps_per_iter = E * env.episode_limit
     iters = max(1, cfg.run.log_every // steps_per_iter)
 
-    def chunk_run(ts):
-        return jax.lax.scan(iteration, ts, None, length=iters)
+    def chunk_runs(ts):
+        ts, metrics = jax.lax.scan(iteration, ts, None, length=iters)
+        return ts, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [R, iters]
 
     def eval_run(ts, key):
         _, stats = collect(
@@ -241,7 +271,7 @@ def make_train(cfg: Config, env) -> Trainer:
     def init():
         return jax.jit(jax.vmap(init_run))(keys, hypers)
 
-    chunk = jax.jit(jax.vmap(chunk_run), donate_argnums=0)
+    chunk = jax.jit(chunk_runs, donate_argnums=0)
     evaluate_v = jax.jit(jax.vmap(eval_run))
 
     def evaluate(ts, key):
@@ -254,6 +284,7 @@ def make_train(cfg: Config, env) -> Trainer:
         runs=runs,
         iterations_per_chunk=iters,
         learner=learner,
+        update_group=group,
     )
 
 
