@@ -348,7 +348,8 @@ def _out_of_memory(err: Exception, cfg: C.Config, run_dir: Path) -> UsageError |
     return UsageError(
         f"out of device memory ({str(err).splitlines()[0][:120]}, with "
         f"XLA_PYTHON_CLIENT_MEM_FRACTION={fraction}); fewer train.seeds, "
-        f"train.envs_per_seed or train.buffer_size, or train.remat=true, fit more; {kept}"
+        f"train.envs_per_seed or train.buffer_size, train.remat=true, or a "
+        f"train.update_group below the runs, fit more; {kept}"
     )
 
 

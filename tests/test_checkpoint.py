@@ -172,7 +172,12 @@ def test_restore_round_trip_without_buffer_and_config_check(tmp_path):
     longer = C.replace_dotted(
         C.replace_dotted(cfg, "train.total_steps", 64), "run.eval_episodes", 7
     )
-    knobs = (("train.remat", True), ("train.scan_unroll", 4), ("train.target_scan", "paired"))
+    knobs = (
+        ("train.remat", True),
+        ("train.scan_unroll", 4),
+        ("train.target_scan", "paired"),
+        ("train.update_group", 1),
+    )
     for key, value in knobs:
         longer = C.replace_dotted(longer, key, value)
     with ckpt.CheckpointManager(tmp_path / "run", longer, read_only=True) as same:

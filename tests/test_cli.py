@@ -73,7 +73,10 @@ def test_out_of_device_memory_is_one_line(saved, capsys, tmp_path, monkeypatch):
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith("error: out of device memory (RESOURCE_EXHAUSTED: Out of memory")
     assert "with XLA_PYTHON_CLIENT_MEM_FRACTION=0.9); fewer train.seeds" in err[0]
-    assert "train.seeds, train.envs_per_seed or train.buffer_size, or train.remat=true" in err[0]
+    assert (
+        "train.seeds, train.envs_per_seed or train.buffer_size, train.remat=true, or a "
+        "train.update_group below the runs, fit more" in err[0]
+    )
     if saved:
         assert err[0].endswith(f"{run_dir} keeps step 48 (--resume continues it)")
     else:
