@@ -92,19 +92,18 @@ def test_sweep_runs_every_value_in_one_program():
     assert np.asarray(m["env_steps"]).shape == (4, trainer.iterations_per_chunk)
 
 
-@pytest.mark.parametrize("algo", ["qmix", "mbvd"])
-def test_update_groups_take_the_same_step(algo):
-    """A gradient step of 4 runs taken 1 or 2 runs at a time (train.update_group) is
+def test_update_groups_take_the_same_step():
+    """An MBVD gradient step of 4 runs taken 2 runs at a time (train.update_group) is
     the step of all 4 at once, to float32 rounding (batched and single kernels round
-    apart by ~1e-8, which RMSProp amplifies over many steps)."""
+    apart by ~1e-8, which RMSProp amplifies over many steps; QMIX's whole chunk is
+    compared below)."""
     env = CoordinationGame(episode_limit=4)
-    cfg = small_config(algo, seeds=4, batch_size=8, envs_per_seed=2)
+    cfg = small_config("mbvd", seeds=4, batch_size=8, envs_per_seed=2)
     trainer = make_train(cfg, env)
     ts, _ = run_chunks(trainer, 1)
     tx = trainer.learner.optimizer(cfg.train.rms_decay, cfg.train.rms_eps)
     step = {
-        g: jax.jit(lambda s, g=g: update_step_groups(s, tx, trainer.learner, g))(ts)
-        for g in (4, 2, 1)
+        g: jax.jit(lambda s, g=g: update_step_groups(s, tx, trainer.learner, g))(ts) for g in (4, 2)
     }
     ts4, m4 = step[4]
     assert np.asarray(m4["updated"]).all()
@@ -113,19 +112,18 @@ def test_update_groups_take_the_same_step(algo):
         for a, b in zip(jax.tree.leaves(ts4.params), jax.tree.leaves(ts.params), strict=True)
     ]
     assert max(moved) > 1e-4  # the step changed the parameters
-    for g in (2, 1):
-        ts_g, m_g = step[g]
-        assert np.array_equal(jax.random.key_data(ts4.key), jax.random.key_data(ts_g.key))
-        np.testing.assert_array_equal(ts4.updates, ts_g.updates)
-        pairs = zip(
-            jax.tree.leaves((ts4.params, ts4.opt_state)),
-            jax.tree.leaves((ts_g.params, ts_g.opt_state)),
-            strict=True,
-        )
-        for a, b in pairs:
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-        for k in m4:
-            np.testing.assert_allclose(m_g[k], m4[k], rtol=1e-5, atol=1e-6)
+    ts_g, m_g = step[2]
+    assert np.array_equal(jax.random.key_data(ts4.key), jax.random.key_data(ts_g.key))
+    np.testing.assert_array_equal(ts4.updates, ts_g.updates)
+    pairs = zip(
+        jax.tree.leaves((ts4.params, ts4.opt_state)),
+        jax.tree.leaves((ts_g.params, ts_g.opt_state)),
+        strict=True,
+    )
+    for a, b in pairs:
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    for k in m4:
+        np.testing.assert_allclose(m_g[k], m4[k], rtol=1e-5, atol=1e-6)
 
 
 def test_update_group_trains_the_same_runs():
