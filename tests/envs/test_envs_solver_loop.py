@@ -100,32 +100,68 @@ def test_profile_rejects_unknown_loop():
         envs.PhysicsProfile("bad", solver_loop="for")
 
 
+# A double pendulum under gravity, integrated with RK4: no contacts, small, so the
+# two stage variants compile in seconds; its joints swing far in a few steps.
+RK4_XML = """
+<mujoco>
+  <option integrator="RK4" timestep="0.01"/>
+  <worldbody>
+    <body><joint name="a" type="hinge" axis="0 1 0" damping="0.1"/>
+      <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03"/>
+      <body pos="0.3 0 0"><joint name="b" type="hinge" axis="0 1 0" damping="0.1"/>
+        <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03"/></body>
+    </body>
+  </worldbody>
+  <actuator><motor joint="a"/><motor joint="b"/></actuator>
+</mujoco>
+"""
+
+
 @pytest.mark.skipif(not solver_loop.RK4_LOOP_AVAILABLE, reason="MJX internals moved")
 def test_rk4_stages_as_a_loop_match_mjx_unrolled_stages():
-    # The hopper integrates with RK4; 6 steps of 2 envs under varied actions, from the
-    # same reset states, on `fast` (MJX's unrolled stages) and `fast_rk4loop`.
-    keys = jax.random.split(jax.random.PRNGKey(3), 2)
-    results, jaxprs, compiled = {}, {}, {}
-    for physics in ("fast", "fast_rk4loop"):
-        env = envs.make("hopper_3x1", physics=physics)
-        assert env.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
-        s0 = jax.vmap(env.reset)(keys)
-        acts = jax.random.randint(jax.random.PRNGKey(4), (6, 2, env.num_agents), 0, 31)
-        step = jax.jit(jax.vmap(env.step)).lower(s0, acts[0]).compile()
-        s = s0
-        for a in acts:
-            s = step(s, a)
-        results[physics] = s.data
-        jaxprs[physics] = str(jax.make_jaxpr(jax.vmap(env.step))(s0, acts[0]))
-        compiled[physics] = step.as_text()
-    assert "unroll=3" in jaxprs["fast"] and "unroll=3" not in jaxprs["fast_rk4loop"]
+    # 20 steps of 2 envs under varied controls, MJX's unrolled stages against the loop.
+    m = mujoco.MjModel.from_xml_string(RK4_XML)
+    mx = mjx.put_model(m)
+    d0 = mjx.make_data(m)
+    ctrl = jax.random.uniform(jax.random.PRNGKey(4), (20, 2, m.nu), minval=-1.0, maxval=1.0)
+    d0 = jax.vmap(lambda q: d0.replace(qpos=q))(jnp.array([[0.3, -0.2], [1.0, 0.5]]))
+
+    def make_rollout():
+        def body(d, u):
+            return jax.vmap(lambda di, ui: mjx.step(mx, di.replace(ctrl=ui)))(d, u), None
+
+        return lambda d: jax.lax.scan(body, d, ctrl)[0]
+
+    results, texts = {}, {}
+    for loop in (False, True):
+        with solver_loop.looped_rk4_stages(loop):
+            # The swap acts while tracing: each variant gets a fresh function, so jit's
+            # trace cache cannot hand one variant the other's trace.
+            compiled = jax.jit(make_rollout()).lower(d0).compile()
+            texts[loop] = compiled.as_text()
+            results[loop] = compiled(d0)
     # Unrolled, XLA's program holds three more copies of a forward pass.
-    assert len(compiled["fast_rk4loop"]) < 0.7 * len(compiled["fast"])
-    ref, out = results["fast"], results["fast_rk4loop"]
-    assert float(jnp.abs(ref.qpos - s0.data.qpos).max()) > 1e-3  # the hopper moved
+    assert len(texts[True]) < 0.7 * len(texts[False])
+    ref, out = results[False], results[True]
+    assert float(jnp.abs(ref.qpos - d0.qpos).max()) > 0.1  # the pendulums swung
     for name in ("qpos", "qvel"):
         np.testing.assert_allclose(getattr(out, name), getattr(ref, name), rtol=0, atol=1e-5)
     assert solver_loop._forward.jax is jax  # MJX's module is left as it was
+
+
+@pytest.mark.skipif(not solver_loop.RK4_LOOP_AVAILABLE, reason="MJX internals moved")
+def test_env_profile_selects_the_rk4_loop():
+    # Wiring only (a trace, no compile): the hopper's step on fast_rk4loop has no
+    # unrolled RK4 stage scan; on fast it does.
+    jaxprs = {}
+    for physics in ("fast", "fast_rk4loop"):
+        env = envs.make("hopper_3x1", physics=physics)
+        assert env.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+        s = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 2))
+        a = jnp.zeros((2, env.num_agents), jnp.int32)
+        jaxprs[physics] = str(jax.make_jaxpr(jax.vmap(env.step))(s, a))
+    assert "unroll=3" in jaxprs["fast"] and "unroll=3" not in jaxprs["fast_rk4loop"]
+    assert solver_loop._forward.jax is jax
 
 
 def test_profile_rejects_unknown_rk4_stages():
