@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|target|target-short|rk4|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|g32|target|target-short|rk4|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
 #   >= 12 min: goals (with .whl), then others     >= 8 min: short (with .whl)
-#   >= 6 min: min (with .whl)
+#   >= 6.5 min: g32 (with .whl)     >= 6 min: min (with .whl)
 # (8 seeds x 32 envs, the 15,000 env steps/s goal, was measured by `min` on an H200.)
 # .whl: CPython 3.12 wheels of mujoco, mujoco-mjx and their small dependencies
 # (`pip download --no-deps`), for a GPU machine without network access whose Python lacks
@@ -182,10 +182,14 @@ case "${1:-env}" in
       --physics fast_scan --target-scan stacked paired
     ;;
   short)
-    # About 7 minutes, when little GPU time is left, the 32-seed goal first: MBVD at
+    # About 8 minutes, when little GPU time is left, the 32-seed goal first: MBVD at
     # 32 seeds x 16 envs, then hopper_3x1 at 8 x 32.
     mbvd32
     hopper32 170
+    ;;
+  g32)
+    # About 5 minutes, the least for the 32-seed goal: MBVD at 32 seeds x 16 envs alone.
+    mbvd32
     ;;
   others)
     # About 9.5 minutes: hopper_3x1 and humanoid_17x1 (the largest state) at 8 seeds x 32
