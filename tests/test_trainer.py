@@ -6,7 +6,9 @@ import pytest
 from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
+from mbvd_jax.collect import collect
 from mbvd_jax.learner import update_step_groups
+from mbvd_jax.replay import buffer_add
 from mbvd_jax.trainer import make_train
 
 
@@ -100,7 +102,12 @@ def test_update_groups_take_the_same_step():
     env = CoordinationGame(episode_limit=4)
     cfg = small_config("mbvd", seeds=4, batch_size=8, envs_per_seed=2)
     trainer = make_train(cfg, env)
-    ts, _ = run_chunks(trainer, 1)
+
+    def fill(t, key):  # a batch of random-play episodes in each run's replay
+        episodes, _ = collect(env, trainer.learner.agent, t.params["agent"], None, 1.0, key, 8)
+        return t.replace(buffer=buffer_add(t.buffer, episodes))
+
+    ts = jax.jit(jax.vmap(fill))(trainer.init(), jax.random.split(jax.random.key(0), 4))
     tx = trainer.learner.optimizer(cfg.train.rms_decay, cfg.train.rms_eps)
     step = {
         g: jax.jit(lambda s, g=g: update_step_groups(s, tx, trainer.learner, g))(ts) for g in (4, 2)
