@@ -269,6 +269,7 @@ def gradient_step(x: LearnSlice, tx: optax.GradientTransformation, learner: Lear
 
 
 def learn_slice(ts: TrainState, batch: Episode, k_loss, learner: Learner) -> LearnSlice:
+    """The part of one run's carry that its gradient step needs, with its batch."""
     return LearnSlice(
         params=ts.params,
         target_params=ts.target_params,
@@ -282,6 +283,7 @@ def learn_slice(ts: TrainState, batch: Episode, k_loss, learner: Learner) -> Lea
 
 
 def apply_step(ts: TrainState, params, opt_state, metrics) -> TrainState:
+    """One run's carry after its gradient step (:func:`gradient_step`'s outputs)."""
     return ts.replace(
         params=params,
         opt_state=opt_state,
@@ -316,7 +318,8 @@ def update_step_groups(
         params, opt_state, metrics = step(x)
     else:
         loops = runs // group
-        # [R, ...] -> [loops, group, ...] with run r = k * loops + g at [g, k].
+        # [R, ...] -> [loops, group, ...]: run r = i * loops + k sits at [k, i], so loop
+        # trip k takes the runs k, k + loops, k + 2 * loops, ...
         split = lambda a: jnp.swapaxes(a.reshape(group, loops, *a.shape[1:]), 0, 1)
         join = lambda a: jnp.swapaxes(a, 0, 1).reshape(runs, *a.shape[2:])
         out = jax.lax.map(step, jax.tree.map(split, x))
