@@ -245,8 +245,8 @@ def make_train(cfg: Config, env) -> Trainer:
             return jax.vmap(target_sync)(s, first_episode + j), m
 
         ts, upd = jax.lax.scan(update_then_sync, ts, jnp.arange(E, dtype=jnp.int32))
-        upd = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), upd)  # [E, R] -> [R, E]
-        return ts, jax.vmap(summarize)(ts, upd, stats, eps)
+        # upd leaves are [E, R]: the run axis is their second.
+        return ts, jax.vmap(summarize, in_axes=(0, 1, 0, 0))(ts, upd, stats, eps)
 
     steps_per_iter = E * env.episode_limit
     iters = max(1, cfg.run.log_every // steps_per_iter)
