@@ -21,7 +21,7 @@ from envs.physics import PROFILES, apply_profile, load_model, prune_to_foot_cont
 from envs.robots import ROBOTS
 from envs.scenarios import Overrides, Scenario
 from envs.solver_loop import bounded_solver_loop, looped_rk4_stages
-from envs.tasks import TASKS
+from envs.tasks import PREV_FIELDS, TASKS
 
 ASSETS = Path(__file__).parent / "assets"
 
@@ -105,6 +105,10 @@ class MultiAgentMujocoEnv:
             impl=self.physics.impl,
         )
         self._task = TASKS[robot.name]
+        # Whether a reset must run MJX's forward pass: the state, the observations or
+        # the first step's reward read what it computes (a step runs its own first).
+        reads = {block.field for block in self._layout.blocks} | PREV_FIELDS[robot.name]
+        self.reset_needs_forward = robot.contact_forces or bool(reads - {"qpos", "qvel"})
 
     def _build_action_tables(self, scenario: Scenario) -> None:
         m = self.mj_model
@@ -162,8 +166,17 @@ class MultiAgentMujocoEnv:
         """Per-agent observations [..., n, O] from global states [..., S]."""
         return global_state[..., self.obs_index] * self.obs_mask
 
-    def reset(self, key: jax.Array) -> EnvState:
-        """A new episode from the model's qpos0 with Gymnasium v5 reset noise."""
+    def reset(self, key: jax.Array, forward: bool = True) -> EnvState:
+        """A new episode from the model's qpos0 with Gymnasium v5 reset noise.
+
+        ``forward=False`` skips MJX's forward pass where nothing before the first
+        step reads its results (``reset_needs_forward`` is False: halfcheetah,
+        hopper, walker2d). Observations, state and every later step are the same
+        (a step computes its own forward pass from qpos, qvel and the controls), but
+        ``data``'s derived fields (``xpos``, contacts, ...) stay ``make_data``'s
+        until the first step. A compiled program that resets then holds one forward
+        pass fewer: collection and the auto-reset wrapper use it.
+        """
         key, key_qpos, key_qvel = jax.random.split(key, 3)
         m, scale = self.mj_model, self.robot.reset_noise
         qpos = m.qpos0 + jax.random.uniform(key_qpos, (m.nq,), minval=-scale, maxval=scale)
@@ -171,16 +184,19 @@ class MultiAgentMujocoEnv:
             qvel = scale * jax.random.normal(key_qvel, (m.nv,))
         else:
             qvel = jax.random.uniform(key_qvel, (m.nv,), minval=-scale, maxval=scale)
-        return self.reset_to(key, qpos, qvel)
+        return self.reset_to(key, qpos, qvel, forward)
 
-    def reset_to(self, key: jax.Array, qpos: jax.Array, qvel: jax.Array) -> EnvState:
-        """A new episode from the given physics state (qpos [nq], qvel [nv])."""
+    def reset_to(
+        self, key: jax.Array, qpos: jax.Array, qvel: jax.Array, forward: bool = True
+    ) -> EnvState:
+        """A new episode from the given physics state (qpos [nq], qvel [nv]); see `reset`."""
         data = self._data0.replace(
             qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32)
         )
-        with self._physics_tracing():
-            data = mjx.forward(self.mjx_model, data)
-        return self._initial_state(key, self._forward(data))
+        if forward or self.reset_needs_forward:
+            with self._physics_tracing():
+                data = self._forward(mjx.forward(self.mjx_model, data))
+        return self._initial_state(key, data)
 
     def from_mujoco(self, key: jax.Array, data: mujoco.MjData) -> EnvState:
         """A new episode from a MuJoCo C MjData of `mj_model` (after mj_forward).

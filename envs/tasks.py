@@ -6,7 +6,9 @@ where `prev` and `data` are the mjx.Data before and after one env step and
 ctrl, so Gymnasium's `action` and `ctrl` are the same vector). Positions are
 read from the same Data fields as Gymnasium (e.g. ant's torso `xpos`, which
 MuJoCo computes before the last substep's integration) so that rewards match.
-Tasks are looked up by robot name in `TASKS`.
+Tasks are looked up by robot name in `TASKS`; `PREV_FIELDS` names the fields of
+`prev` each one reads (a reset may skip MJX's forward pass when those are only
+qpos and qvel, envs/env.py).
 """
 
 from collections.abc import Callable
@@ -17,11 +19,13 @@ from envs.layout import read_field
 
 Task = Callable[..., tuple[jnp.ndarray, jnp.ndarray]]
 TASKS: dict[str, Task] = {}
+PREV_FIELDS: dict[str, frozenset[str]] = {}
 
 
-def register(name: str) -> Callable[[Task], Task]:
+def register(name: str, prev_fields: tuple[str, ...] = ("qpos",)) -> Callable[[Task], Task]:
     def wrap(fn: Task) -> Task:
         TASKS[name] = fn
+        PREV_FIELDS[name] = frozenset(prev_fields)
         return fn
 
     return wrap
@@ -59,7 +63,7 @@ def walker2d(model, prev, data, dt):
     return reward, ~healthy
 
 
-@register("ant")
+@register("ant", prev_fields=("xpos",))
 def ant(model, prev, data, dt):
     x_velocity = (data.xpos[1, 0] - prev.xpos[1, 0]) / dt
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
@@ -75,7 +79,7 @@ def _mass_center_x(model, data) -> jnp.ndarray:
     return jnp.sum(mass * data.xipos[:, 0]) / jnp.sum(mass)
 
 
-@register("humanoid")
+@register("humanoid", prev_fields=("xipos",))
 def humanoid(model, prev, data, dt):
     x_velocity = (_mass_center_x(model, data) - _mass_center_x(model, prev)) / dt
     healthy = (data.qpos[2] > 1.0) & (data.qpos[2] < 2.0)

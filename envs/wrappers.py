@@ -20,7 +20,9 @@ class AutoReset:
     `terminated`, `truncated`, `episode_return`, `episode_length`, and
     `final_obs` / `final_global_state` (the observation reached, to bootstrap
     from when the episode was truncated). Pure and vmap-safe: the reset is
-    computed every step and selected with `where`.
+    computed every step and selected with `where`; it skips MJX's forward pass
+    where the env allows (`env.reset(key, forward=False)`), so after a reset
+    `data`'s derived fields (xpos, contacts, ...) may be stale until the next step.
     """
 
     def __init__(self, env):
@@ -29,14 +31,17 @@ class AutoReset:
     def __getattr__(self, name):
         return getattr(self.env, name)
 
-    def reset(self, key: jax.Array) -> EnvState:
-        return self.env.reset(key)
+    def reset(self, key: jax.Array, forward: bool = True) -> EnvState:
+        return self.env.reset(key, forward)
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         stepped = self.env.step(state, actions)
         key, reset_key = jax.random.split(stepped.key)
         stepped = stepped.replace(key=key)
-        fresh = self.env.reset(reset_key).replace(
+        # The reset runs every step (then selected): without its forward pass where
+        # the env allows it (`reset`), the new episode's data gets its derived
+        # fields from its first step.
+        fresh = self.env.reset(reset_key, forward=False).replace(
             key=key,
             reward=stepped.reward,
             terminated=stepped.terminated,

@@ -149,7 +149,9 @@ def collect(
     if check_every < 1 or T % check_every:
         raise ValueError(f"check_every must divide the episode limit {T}, got {check_every}")
     key, k_reset = jax.random.split(key)
-    env_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+    # Nothing here reads the reset's derived physics (envs' `reset`): where the env
+    # can skip its forward pass, the program is a forward pass smaller.
+    env_state = jax.vmap(lambda k: env.reset(k, forward=False))(jax.random.split(k_reset, num_envs))
     ep = empty_episode(env, state_dtype, (num_envs,))
     ep = ep.replace(state=ep.state.at[:, 0].set(env_state.global_state.astype(state_dtype)))
     if env.has_action_masks:

@@ -75,7 +75,7 @@ class CoordinationGame:
             key,
         )
 
-    def reset(self, key):
+    def reset(self, key, forward=True):  # no physics: nothing to skip
         return self._state(key, jnp.int32(0), jnp.float32(0), jnp.bool_(False), jnp.bool_(False))
 
     def step(self, state, actions):

@@ -14,7 +14,7 @@ class CountingEnv:
 
     num_agents, num_actions, episode_limit = 1, 2, 3
 
-    def reset(self, key):
+    def reset(self, key, forward=True):  # no physics: nothing to skip
         key, sub = jax.random.split(key)
         episode = jax.random.uniform(sub)  # a fresh draw per reset
         obs = jnp.array([[episode, 0.0]])

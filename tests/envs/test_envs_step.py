@@ -79,6 +79,39 @@ def test_reset_and_step_under_jit_and_vmap(compiled, name):
     assert state.reward.dtype == jnp.float32 and state.step.dtype == jnp.int32
 
 
+def test_reset_needs_forward_only_where_derived_physics_is_read():
+    # Ant's reward reads the torso's xpos before the step, humanoid's the bodies'
+    # xipos, and both states hold contact forces; the planar robots read qpos / qvel.
+    needs = {name: envs.make(name).reset_needs_forward for name in DEFAULT}
+    assert needs == {
+        "halfcheetah_6x1": False,
+        "hopper_3x1": False,
+        "walker2d_6x1": False,
+        "ant_4x2": True,
+        "humanoid_17x1": True,
+    }
+
+
+@pytest.mark.parametrize("name", ["halfcheetah_6x1", "hopper_3x1", "walker2d_6x1"])
+def test_reset_without_forward_pass_steps_the_same(compiled, name):
+    c = compiled(name)
+    keys = jax.random.split(jax.random.key(3), B)
+    full = c.reset(keys)
+    lean = jax.jit(jax.vmap(lambda k: c.env.reset(k, forward=False)))(keys)
+    # The skipped pass is really skipped: derived fields keep make_data's zeros.
+    assert np.all(np.asarray(lean.data.xpos) == 0) and np.any(np.asarray(full.data.xpos) != 0)
+    np.testing.assert_array_equal(lean.global_state, full.global_state)
+    np.testing.assert_array_equal(lean.obs, full.obs)
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        actions = jnp.asarray(rng.integers(0, c.env.num_actions, (B, *c.env.action_shape)))
+        full, lean = c.step(full, actions), c.step(lean, actions)
+        for a, b in [(lean.global_state, full.global_state), (lean.reward, full.reward)]:
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(lean.data.xpos, full.data.xpos, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(lean.terminated, full.terminated)
+
+
 @pytest.mark.parametrize("name", DEFAULT)
 def test_one_step_parity_with_mamujoco(compiled, name):
     c = compiled(name)
