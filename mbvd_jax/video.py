@@ -76,7 +76,7 @@ def greedy_episode(env, agent, agent_params, norm, key) -> PhysicsTrace:
     T, n = env.episode_limit, env.num_agents
     obs_index, obs_mask = jnp.asarray(env.obs_index), jnp.asarray(env.obs_mask)
     k_reset, k_steps = jax.random.split(key)
-    first = env.reset(k_reset)
+    first = env.reset(k_reset, forward=False)  # only qpos and qvel are kept
 
     def body(carry, k_act):
         state, h, last_a, done = carry
