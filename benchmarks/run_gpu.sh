@@ -58,13 +58,13 @@ hopper32() {
 }
 # mbvd32: MBVD at 32 seeds x 16 envs with every memory lever: remat, the paired target
 # scan and a 1000-episode replay (the carry 2.6 instead of 12.8 GB; the step time does
-# not depend on the capacity), all 32 seeds' gradient steps at once, then 16 at a time
+# not depend on the capacity), 16 seeds' gradient steps at a time, then all 32 at once
 # (train.update_group: half the update's scratch). With remat alone it ran out of an
 # H100's memory at 0.75 and 0.9 of the card (2026-12-15); a row that does not fit is
 # recorded as such and the next runs.
 mbvd32() {
   bench train_32 300 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
-    --physics fast_scan --remat --target-scan paired --buffer-size 1000 --update-group 0 16
+    --physics fast_scan --remat --target-scan paired --buffer-size 1000 --update-group 16 0
 }
 # quickest JSON...: the profile with the lowest latency at batch 128 in those that exist.
 quickest() { python3 benchmarks/quickest_profile.py "$@" --batch 128 || echo fast; }
