@@ -126,9 +126,19 @@ def test_auto_target_scan_is_paired_on_cpu_and_stacked_elsewhere():
     assert learner.target_scan == resolve_target_scan("auto", jax.default_backend())
 
 
-def test_speed_knobs_keep_loss_and_gradients():
-    """Rematerialising the agent scan, unrolling it or pairing the target's carry with
-    the online one changes memory and speed only."""
+# Each knob alone; the default suite runs only the combinations (an MBVD loss
+# compiles in ~20 s on 2 cores), which change the result if any one knob does.
+SPEED_KNOBS = [
+    pytest.param({"target_scan": "stacked", "remat": True}, marks=pytest.mark.slow),
+    pytest.param({"target_scan": "stacked", "scan_unroll": 4}, marks=pytest.mark.slow),
+    pytest.param({"target_scan": "paired"}, marks=pytest.mark.slow),
+    {"target_scan": "stacked", "remat": True, "scan_unroll": 4},  # 4 does not divide T + 1
+    {"target_scan": "paired", "remat": True, "scan_unroll": 4},
+]
+
+
+@pytest.fixture(scope="module")
+def knob_loss_and_grad():
     env = CoordinationGame(num_actions=3, episode_limit=5)
     rng = np.random.default_rng(0)
     batch = Episode(
@@ -138,27 +148,33 @@ def test_speed_knobs_keep_loss_and_gradients():
         terminated=jnp.zeros((5, 4), bool).at[4, 1].set(True),
         filled=jnp.ones((5, 4), bool),
     )
+    cache = {}
 
     def loss_and_grad(train):
-        cfg = C.from_dict({"algo": "mbvd", "train": train})
-        learner = build_learner(cfg, env)
-        params = init_params(learner, env, jax.random.key(0))
-        # A target unlike the online net, so that mixing up their outputs would show.
-        target = jax.tree.map(lambda x: 0.9 * x + 0.01, params)
-        hp = hyper_from_config(cfg)
-        f = lambda p: loss_fn(p, target, batch, None, hp, jax.random.key(1), learner)
-        return jax.jit(jax.value_and_grad(f, has_aux=True))(params)
+        key = tuple(sorted(train.items()))
+        if key not in cache:
+            cfg = C.from_dict({"algo": "mbvd", "train": train})
+            learner = build_learner(cfg, env)
+            params = init_params(learner, env, jax.random.key(0))
+            # A target unlike the online net, so that mixing up their outputs would show.
+            target = jax.tree.map(lambda x: 0.9 * x + 0.01, params)
+            hp = hyper_from_config(cfg)
+            f = lambda p: loss_fn(p, target, batch, None, hp, jax.random.key(1), learner)
+            cache[key] = jax.jit(jax.value_and_grad(f, has_aux=True))(params)
+        return cache[key]
 
-    (loss0, _), grads0 = loss_and_grad({"target_scan": "stacked"})
+    return loss_and_grad
+
+
+@pytest.mark.parametrize("knobs", SPEED_KNOBS, ids=str)
+def test_speed_knobs_keep_loss_and_gradients(knob_loss_and_grad, knobs):
+    """Rematerialising the agent scan, unrolling it or pairing the target's carry with
+    the online one changes memory and speed only."""
+    (loss0, _), grads0 = knob_loss_and_grad({"target_scan": "stacked"})
     assert float(optax.tree.norm(grads0)) > 0  # a gradient that is not trivially zero
-    knobs_list = (
-        {"target_scan": "stacked", "remat": True},
-        {"target_scan": "stacked", "scan_unroll": 4},  # 4 does not divide T + 1 = 6
-        {"target_scan": "paired"},
-        {"target_scan": "paired", "remat": True, "scan_unroll": 4},
-    )
-    for knobs in knobs_list:
-        (loss1, _), grads1 = loss_and_grad(knobs)
-        np.testing.assert_allclose(loss1, loss0, rtol=1e-5, err_msg=str(knobs))
+    (loss1, _), grads1 = knob_loss_and_grad(knobs)
+    np.testing.assert_allclose(loss1, loss0, rtol=1e-5, err_msg=str(knobs))
+    for a, b in zip(jax.tree.leaves(grads1), jax.tree.leaves(grads0), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=str(knobs))
         for a, b in zip(jax.tree.leaves(grads1), jax.tree.leaves(grads0), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=str(knobs))
