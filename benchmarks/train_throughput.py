@@ -40,9 +40,6 @@ from mbvd_jax.sharding import shard_runs
 from mbvd_jax.train import setup_compile_cache
 from mbvd_jax.trainer import make_train
 
-# The leading keys of a row, in bench()'s argument order.
-ROW_KEYS = ("env", "algo", "seeds", "envs_per_seed", "devices", "physics")
-
 
 def device_bytes_in_use() -> int | None:
     try:
@@ -299,14 +296,17 @@ def main(argv=None):
                         # rows after it still run.
                         if "RESOURCE_EXHAUSTED" not in str(e):
                             raise
-                        row = dict(
-                            zip(
-                                ROW_KEYS, (env_name, algo, seeds, E, devices, physics), strict=True
-                            ),
-                            target_scan=target_scan,
-                            update_group=group,
-                            error=str(e).splitlines()[0][:400],
-                        )
+                        row = {
+                            "env": env_name,
+                            "algo": algo,
+                            "seeds": seeds,
+                            "envs_per_seed": E,
+                            "devices": devices,
+                            "physics": physics,
+                            "target_scan": target_scan,
+                            "update_group": group,
+                            "error": str(e).splitlines()[0][:400],
+                        }
                     rows.append(row)
                     print(json.dumps(row), flush=True)
                     if args.json:

@@ -108,7 +108,7 @@ class MultiAgentMujocoEnv:
         # Whether a reset must run MJX's forward pass: the state, the observations or
         # the first step's reward read what it computes (a step runs its own first).
         reads = {block.field for block in self._layout.blocks} | PREV_FIELDS[robot.name]
-        self.reset_needs_forward = robot.contact_forces or bool(reads - {"qpos", "qvel"})
+        self.reset_needs_forward = bool(reads - {"qpos", "qvel"})
 
     def _build_action_tables(self, scenario: Scenario) -> None:
         m = self.mj_model
