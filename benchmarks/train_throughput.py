@@ -3,7 +3,8 @@
     python benchmarks/train_throughput.py --envs halfcheetah_6x1 --algos qmix mbvd \
         --seeds 1 8 32 --envs-per-seed 1 --chunks 2 --json out.json
 
-Per configuration: compile time of the first chunk (compile + one run), then
+Per configuration: the first chunk's time (trace, lower, compile and its own
+run, each also on its own), then
 the steady-state time of ``--chunks`` further chunks (each chunk = ``iters``
 iterations of: collect E whole episodes, store, E gradient steps on 32
 sampled episodes, target sync). Also: time of one update alone (jitted
@@ -89,14 +90,25 @@ def bench(
     ts = shard_runs(trainer.init(), devices)
     jax.block_until_ready(ts)
     mem1 = device_bytes_in_use()
+    # The first chunk in its stages (JAX's ahead-of-time API, the same program and
+    # persistent cache as a first call): Python tracing, lowering to StableHLO, XLA's
+    # compile, and the chunk's own run.
+    stages = {}
     t0 = time.perf_counter()
-    ts, m = trainer.chunk(ts)
+    traced = trainer.chunk.trace(ts)
+    stages["trace_s"] = time.perf_counter() - t0
+    lowered = traced.lower()
+    stages["lower_s"] = time.perf_counter() - t0 - stages["trace_s"]
+    chunk = lowered.compile()
+    stages["compile_s"] = time.perf_counter() - t0 - stages["trace_s"] - stages["lower_s"]
+    ts, m = chunk(ts)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
+    stages["first_run_s"] = compile_s - sum(stages.values())
     steps0 = int(np.asarray(m["env_steps"])[:, -1].sum())
     t0 = time.perf_counter()
     for _ in range(chunks):
-        ts, m = trainer.chunk(ts)
+        ts, m = chunk(ts)
     jax.block_until_ready(m)
     run_s = time.perf_counter() - t0
     steps = int(np.asarray(m["env_steps"])[:, -1].sum()) - steps0
@@ -143,6 +155,7 @@ def bench(
         "aggregate_sps": steps / run_s,
         "per_seed_sps": steps / run_s / seeds,
         "compile_first_chunk_s": compile_s,
+        **{f"first_chunk_{k}": v for k, v in stages.items()},
         "update_s": update_s,
         "iteration_s": iteration_s,
         "collect_s": collect_s,
@@ -166,7 +179,7 @@ def print_table(rows: list[dict]) -> None:
     """The rows as a markdown table."""
     print(
         "\n| env | physics | algo | target scan | seeds | E | dev | group | agg steps/s "
-        "| update s | in-loop update s | iter s | compile s | B/step |"
+        "| update s | in-loop update s | iter s | first chunk s (trace / XLA) | B/step |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
@@ -182,7 +195,8 @@ def print_table(rows: list[dict]) -> None:
             f"| {r['env']} | {r['physics']} | {r['algo']} | {r['target_scan']} | {r['seeds']} | "
             f"{r['envs_per_seed']} | {r['devices']} | {r['update_group'] or r['seeds']} | "
             f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {in_loop} | "
-            f"{r['iteration_s']:.2f} | {r['compile_first_chunk_s']:.0f} | "
+            f"{r['iteration_s']:.2f} | {r['compile_first_chunk_s']:.0f} "
+            f"({r['first_chunk_trace_s']:.0f} / {r['first_chunk_compile_s']:.0f}) | "
             f"{r['replay_bytes_per_step']:.1f} |"
         )
 

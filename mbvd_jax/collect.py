@@ -1,15 +1,17 @@
 """Collect whole episodes with an epsilon-greedy GRU policy.
 
-One call runs ``E`` envs from reset until every one of them has terminated or
-reached the episode limit and returns them as :class:`Episode` records ready
-for replay. The loop checks for the end every ``check_every`` steps, not every
-step: on a GPU each check of a `lax.while_loop` condition is a device-to-host
-sync, while steps taken after every env has ended are masked and cost only
-their compute (docs/benchmarks.md).
+One call runs ``E`` envs from reset (for each of R runs' policies, in
+:func:`collect_runs`) until every one of them has terminated or reached the
+episode limit and returns them as :class:`Episode` records ready for replay.
+The loop checks for the end every ``check_every`` steps, not every step: on a
+GPU each check of a `lax.while_loop` condition is a device-to-host sync, while
+steps taken after every env has ended are masked and cost only their compute
+(docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 
 import jax
@@ -47,7 +49,7 @@ class Episode:
 
 @struct.dataclass
 class EpisodeStats:
-    """Per-env summaries of a collection call: ``ret [E]``, ``length [E]``."""
+    """Per-env summaries of a collection call: ``ret [..., E]``, ``length [..., E]``."""
 
     ret: jnp.ndarray
     length: jnp.ndarray
@@ -125,69 +127,143 @@ def collect(
     state_dtype=jnp.float32,
     check_every: int | None = None,
 ) -> tuple[Episode, EpisodeStats]:
-    """Run ``num_envs`` episodes to their end.
+    """Run ``num_envs`` episodes of one policy to their end.
+
+    :func:`collect_runs` for a single run; the arguments are one run's (no run axis).
+    Callers may vmap this over runs (seeds); ``check_every`` then defaults to T
+    for envs whose state cannot be selected (below).
+
+    Returns:
+      ``Episode`` records with leading axis [E] and their returns and lengths [E].
+    """
+    if check_every is None:
+        # Under a vmap a while loop's predicate is batched, and JAX selects between
+        # whole carries, env state included; MJX's Warp data (contacts shared by all
+        # worlds) cannot be selected that way, so such envs run one fixed-length loop.
+        selectable = getattr(env, "state_is_selectable", True)
+        check_every = check_interval(env.episode_limit) if selectable else env.episode_limit
+    one = partial(jax.tree.map, lambda x: x[None])
+    episodes, stats = collect_runs(
+        env,
+        agent,
+        one(agent_params),
+        one(norm),
+        jnp.asarray(epsilon)[None],
+        key[None],
+        num_envs,
+        state_dtype,
+        check_every,
+    )
+    return jax.tree.map(lambda x: x[0], (episodes, stats))
+
+
+def collect_runs(
+    env,
+    agent,
+    agent_params: Any,
+    norm: NormStats | None,
+    epsilon,
+    keys,
+    num_envs: int,
+    state_dtype=jnp.float32,
+    check_every: int | None = None,
+) -> tuple[Episode, EpisodeStats]:
+    """Run ``num_envs`` episodes for each of R runs (policies) to their end.
+
+    Each run's policy acts on its own envs, while the env steps of all runs'
+    R x E envs are one batch of R * E, in one loop whose end check reads every
+    run's envs. The same random numbers as ``jax.vmap`` of :func:`collect` over
+    the runs, so the same episodes; but under a vmap the loop's predicate is
+    batched (JAX then selects between whole carries, episode records and env
+    state included, after every trip), and the env step's batching rules are
+    traced twice, over envs and over runs, which makes the program slower to
+    trace (docs/benchmarks.md).
 
     Args:
       env: an ``envs`` environment.
-      agent: the ``AgentRNN`` module; ``agent_params`` its parameters.
-      norm: state statistics used for the agent's inputs (None: raw).
-      epsilon: exploration rate (0 for greedy evaluation); may be traced.
+      agent: the ``AgentRNN`` module; ``agent_params`` its parameters, leaves [R, ...].
+      norm: state statistics used for the agent's inputs, leaves [R, ...] (None: raw).
+      epsilon: [R] exploration rates (0 for greedy evaluation); may be traced.
+      keys: [R] PRNG keys, one per run.
       check_every: steps between checks for the end of every episode; must
-        divide the episode limit (default: ``check_interval(T)``, 50 for T = 1000;
-        T for envs whose state cannot be selected, below). ``T`` runs one
-        fixed-length loop of T steps and never checks.
+        divide the episode limit (default: ``check_interval(T)``, 50 for T = 1000).
+        ``T`` runs one fixed-length loop of T steps and never checks. The runs
+        are an axis here, so nothing needs a vmap of this function; under one,
+        envs whose state cannot be selected (``state_is_selectable``, MJX's Warp
+        backend) need ``T``, as :func:`collect` explains.
     Returns:
-      ``Episode`` records with leading axis [E] and their returns and lengths.
+      ``Episode`` records with leading axes [R, E] and their returns and lengths [R, E].
     """
     T, n, H = env.episode_limit, env.num_agents, agent.hidden_dim
+    R, E = keys.shape[0], num_envs
     if check_every is None:
-        # Under vmap (over seeds) a while loop's predicate is batched, and JAX
-        # then selects between whole carries, env state included; MJX's Warp
-        # data (contacts shared by all worlds) cannot be selected that way.
-        selectable = getattr(env, "state_is_selectable", True)
-        check_every = check_interval(T) if selectable else T
+        check_every = check_interval(T)
     if check_every < 1 or T % check_every:
         raise ValueError(f"check_every must divide the episode limit {T}, got {check_every}")
-    key, k_reset = jax.random.split(key)
+
+    def flat(tree):  # [R, E, ...] -> [R * E, ...]
+        return jax.tree.map(lambda x: x.reshape((R * E, *x.shape[2:])), tree)
+
+    def split_runs(tree):  # [R * E, ...] -> [R, E, ...]
+        return jax.tree.map(lambda x: x.reshape((R, E, *x.shape[1:])), tree)
+
+    def per_run(s):
+        # The fields read here, not the whole state: MJX's Warp data holds arrays
+        # shared by all worlds, without a leading env axis.
+        fields = ("global_state", "avail_actions", "reward", "terminated", "truncated")
+        return split_runs({f: getattr(s, f) for f in fields})
+
+    def split_keys(keys):  # per run, ``key, sub = split(key)``
+        both = jax.vmap(jax.random.split)(keys)
+        return both[:, 0], both[:, 1]
+
+    def policy(params, norm, h, state, last_a, avail, eps, key):  # one run's E envs
+        obs = env.obs_from_state(normalize(norm, state))
+        return policy_step(env, agent, params, h, obs, last_a, avail, eps, key)
+
+    keys, k_reset = split_keys(keys)
+    reset_keys = jax.vmap(lambda k: jax.random.split(k, E))(k_reset)
     # Nothing here reads the reset's derived physics (envs' `reset`): where the env
     # can skip its forward pass, the program is a forward pass smaller.
-    env_state = jax.vmap(lambda k: env.reset(k, forward=False))(jax.random.split(k_reset, num_envs))
-    ep = empty_episode(env, state_dtype, (num_envs,))
-    ep = ep.replace(state=ep.state.at[:, 0].set(env_state.global_state.astype(state_dtype)))
+    env_state = jax.vmap(lambda k: env.reset(k, forward=False))(flat(reset_keys))
+    first = per_run(env_state)
+    ep = empty_episode(env, state_dtype, (R, E))
+    ep = ep.replace(state=ep.state.at[:, :, 0].set(first["global_state"].astype(state_dtype)))
     if env.has_action_masks:
-        ep = ep.replace(avail=ep.avail.at[:, 0].set(env_state.avail_actions > 0))
+        ep = ep.replace(avail=ep.avail.at[:, :, 0].set(first["avail_actions"] > 0))
 
     def cond(c):
         t, _, _, _, done, *_ = c
         return (t < T) & ~jnp.all(done)
 
     def step(c):
-        t, env_state, h, last_a, done, key, ep, ret, length = c
-        key, k_act = jax.random.split(key)
-        obs = env.obs_from_state(normalize(norm, env_state.global_state))
-        h, actions, env_actions = policy_step(
-            env, agent, agent_params, h, obs, last_a, env_state.avail_actions, epsilon, k_act
+        t, env_state, h, last_a, done, keys, ep, ret, length = c
+        keys, k_act = split_keys(keys)
+        now = per_run(env_state)
+        h, actions, env_actions = jax.vmap(policy)(
+            agent_params, norm, h, now["global_state"], last_a, now["avail_actions"], epsilon, k_act
         )
-        nxt = jax.vmap(env.step)(env_state, env_actions)
+        nxt_state = jax.vmap(env.step)(env_state, flat(env_actions))
+        nxt = per_run(nxt_state)
         live = ~done
         # Steps after an episode's end are recorded as zeros: masked everywhere,
         # and never a source of non-finite values in masked arithmetic.
-        new_state = jnp.where(live[:, None], nxt.global_state, 0.0).astype(state_dtype)
+        new_state = jnp.where(live[..., None], nxt["global_state"], 0.0).astype(state_dtype)
         ep = ep.replace(
-            state=ep.state.at[:, t + 1].set(new_state),
-            actions=ep.actions.at[:, t].set(
-                jnp.where(live[:, None], actions, 0).astype(ep.actions.dtype)
+            state=ep.state.at[:, :, t + 1].set(new_state),
+            actions=ep.actions.at[:, :, t].set(
+                jnp.where(live[..., None], actions, 0).astype(ep.actions.dtype)
             ),
-            reward=ep.reward.at[:, t].set(jnp.where(live, nxt.reward, 0.0)),
-            terminated=ep.terminated.at[:, t].set(live & nxt.terminated),
-            filled=ep.filled.at[:, t].set(live),
+            reward=ep.reward.at[:, :, t].set(jnp.where(live, nxt["reward"], 0.0)),
+            terminated=ep.terminated.at[:, :, t].set(live & nxt["terminated"]),
+            filled=ep.filled.at[:, :, t].set(live),
         )
         if env.has_action_masks:
-            ep = ep.replace(avail=ep.avail.at[:, t + 1].set(nxt.avail_actions > 0))
-        ret = ret + jnp.where(live, nxt.reward, 0.0)
+            ep = ep.replace(avail=ep.avail.at[:, :, t + 1].set(nxt["avail_actions"] > 0))
+        ret = ret + jnp.where(live, nxt["reward"], 0.0)
         length = length + live.astype(jnp.int32)
-        done = done | nxt.terminated | nxt.truncated
-        return t + 1, nxt, h, actions, done, key, ep, ret, length
+        done = done | nxt["terminated"] | nxt["truncated"]
+        return t + 1, nxt_state, h, actions, done, keys, ep, ret, length
 
     def body(c):
         # A fixed-length chunk: XLA runs it without reading anything back.
@@ -196,13 +272,13 @@ def collect(
     carry = (
         jnp.int32(0),
         env_state,
-        jnp.zeros((num_envs, n, H)),
-        jnp.full((num_envs, ActionSlots.from_env(env).num_slots), -1, jnp.int32),
-        jnp.zeros(num_envs, jnp.bool_),
-        key,
+        jnp.zeros((R, E, n, H)),
+        jnp.full((R, E, ActionSlots.from_env(env).num_slots), -1, jnp.int32),
+        jnp.zeros((R, E), jnp.bool_),
+        keys,
         ep,
-        jnp.zeros(num_envs),
-        jnp.zeros(num_envs, jnp.int32),
+        jnp.zeros((R, E)),
+        jnp.zeros((R, E), jnp.int32),
     )
     if check_every == T:
         *_, ep, ret, length = body(carry)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mbvd_jax.algos import get_algo
-from mbvd_jax.collect import collect, empty_episode
+from mbvd_jax.collect import collect_runs, empty_episode
 from mbvd_jax.config import Config, point_config, sweep_points
 from mbvd_jax.learner import (
     Learner,
@@ -200,24 +200,29 @@ def make_train(cfg: Config, env) -> Trainer:
     group = update_group(cfg, len(runs))
 
     def collect_store(ts: TrainState):
-        """One run's collection of E episodes into its replay."""
-        key, k_collect = jax.random.split(ts.key)
-        eps = epsilon_at(ts.hp, ts.env_steps)
-        episodes, stats = collect(
+        """All runs' collection of E episodes each into their replays (leaves [R, ...])."""
+        both = jax.vmap(jax.random.split)(ts.key)
+        key, k_collect = both[:, 0], both[:, 1]
+        eps = jax.vmap(epsilon_at)(ts.hp, ts.env_steps)
+        # One env batch of R x E, not a vmap of each run's collection (collect_runs).
+        episodes, stats = collect_runs(
             env, learner.agent, ts.params["agent"], ts.norm, eps, k_collect, E, state_dtype
         )
+        return jax.vmap(store)(ts, episodes, stats, key), stats, eps
+
+    def store(ts: TrainState, episodes, stats, key):
+        """One run's E new episodes into its replay and state statistics."""
         norm = ts.norm
         if norm is not None:
             valid = jax.vmap(valid_states)(episodes.filled)
             norm = norm_update(norm, episodes.state, valid)
-        ts = ts.replace(
+        return ts.replace(
             buffer=buffer_add(ts.buffer, episodes),
             norm=norm,
             key=key,
             env_steps=ts.env_steps + stats.length.sum(),
             episodes=ts.episodes + E,
         )
-        return ts, stats, eps
 
     def summarize(ts: TrainState, upd, stats, eps):
         """One run's metrics of an iteration; ``upd`` leaves are [E] (one per update)."""
@@ -236,7 +241,7 @@ def make_train(cfg: Config, env) -> Trainer:
 
     def iteration(ts: TrainState, _):
         """All runs' iteration: collect and store, then E updates, each with its target check."""
-        ts, stats, eps = jax.vmap(collect_store)(ts)
+        ts, stats, eps = collect_store(ts)
         # Update j stands for episode (episodes before this iteration) + j + 1.
         first_episode = ts.episodes - E + 1
 
@@ -255,14 +260,15 @@ def make_train(cfg: Config, env) -> Trainer:
         ts, metrics = jax.lax.scan(iteration, ts, None, length=iters)
         return ts, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [R, iters]
 
-    def eval_run(ts, key):
-        _, stats = collect(
+    def eval_runs(ts, keys):
+        """Every run's greedy returns [R, eval_episodes]."""
+        _, stats = collect_runs(
             env,
             learner.agent,
             ts.params["agent"],
             ts.norm,
-            0.0,
-            key,
+            jnp.zeros(len(runs)),
+            keys,
             cfg.run.eval_episodes,
             state_dtype,
         )
@@ -272,7 +278,7 @@ def make_train(cfg: Config, env) -> Trainer:
         return jax.jit(jax.vmap(init_run))(keys, hypers)
 
     chunk = jax.jit(chunk_runs, donate_argnums=0)
-    evaluate_v = jax.jit(jax.vmap(eval_run))
+    evaluate_v = jax.jit(eval_runs)
 
     def evaluate(ts, key):
         return evaluate_v(ts, jax.random.split(key, len(runs)))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from toy_env import CoordinationGame
 
-from mbvd_jax.collect import check_interval, collect
+from mbvd_jax.collect import check_interval, collect, collect_runs
 from mbvd_jax.networks import AgentRNN, agent_inputs
 
 
@@ -54,6 +54,42 @@ def test_check_every_must_divide_the_limit():
         collect(env, agent, {}, None, 0.0, jax.random.key(0), 2, check_every=5)
 
 
+class MissEndsGame(CoordinationGame):
+    """Terminates when the first agent picks action 0 after step 2: lengths follow the policy."""
+
+    def step(self, state, actions):
+        nxt = super().step(state, actions)
+        end = (actions[0] == 0) & (nxt.step > 2)
+        return nxt.replace(terminated=end, truncated=nxt.truncated & ~end)
+
+
+def test_runs_collected_as_one_batch_match_a_vmap_over_runs():
+    """collect_runs (one env batch of R x E) draws what vmap(collect) draws, run by run."""
+    env = MissEndsGame(episode_limit=24)
+    agent = AgentRNN(num_actions=env.num_actions, hidden_dim=8)
+    x = agent_inputs(jnp.zeros((2, env.obs_size)), jnp.zeros(2, jnp.int32), env.num_actions)
+    init = jax.vmap(lambda k: agent.init(k, jnp.zeros((2, 8)), x))
+    params = init(jax.random.split(jax.random.key(1), 3))  # three runs' own policies
+    eps = jnp.array([0.1, 0.5, 1.0])
+    keys = jax.random.split(jax.random.key(2), 3)
+
+    def one(p, e, k):
+        return collect(env, agent, p, None, e, k, 4, check_every=4)
+
+    nested = jax.device_get(jax.jit(jax.vmap(one))(params, eps, keys))
+    batched = jax.device_get(
+        jax.jit(lambda p, e, k: collect_runs(env, agent, p, None, e, k, 4, check_every=4))(
+            params, eps, keys
+        )
+    )
+    for a, b in zip(jax.tree.leaves(nested), jax.tree.leaves(batched), strict=True):
+        assert a.shape == b.shape and a.shape[:2] == (3, 4)
+        np.testing.assert_array_equal(a, b)
+    lengths = batched[1].length
+    # Lengths differ between envs and runs, so the loop ran past some episodes' ends.
+    assert len(np.unique(lengths)) > 2 and lengths.max() < 24
+
+
 class UnselectableGame(CoordinationGame):
     state_is_selectable = False  # like MJX's Warp data (envs.MultiAgentMujocoEnv)
 
@@ -77,8 +113,7 @@ def test_unselectable_state_is_collected_in_one_fixed_length_loop():
         assert jax.device_get(run(env)(keys)).length.tolist() == [[5] * 3] * 2
 
 
-def test_collect_under_seed_vmap_on_the_warp_backend():
-    pytest.importorskip("warp")
+def _warp_hopper():
     import envs
 
     env = envs.make("hopper_3x1", physics="warp", episode_limit=8)
@@ -86,8 +121,35 @@ def test_collect_under_seed_vmap_on_the_warp_backend():
     n, m = env.num_agents, env.num_agents
     x = agent_inputs(jnp.zeros((n, env.obs_size)), jnp.zeros(m, jnp.int32), env.num_actions)
     params = agent.init(jax.random.key(0), jnp.zeros((n, 8)), x)
-    keys = jax.random.split(jax.random.key(0), 2)
-    ep, stats = jax.jit(jax.vmap(lambda k: collect(env, agent, params, None, 1.0, k, 3)))(keys)
+    return env, agent, params, jax.random.split(jax.random.key(0), 2)
+
+
+def _warp_runs(env, agent, params, keys):
+    """As the trainer collects: both runs' envs in one batch, a while loop with end checks."""
+    both = jax.tree.map(lambda x: jnp.stack([x, x]), params)
+    runs = jax.jit(lambda k: collect_runs(env, agent, both, None, jnp.ones(2), k, 3, check_every=4))
+    assert "while" in str(jax.make_jaxpr(runs)(keys))  # its predicate is not batched
+    return runs(keys)
+
+
+def test_collect_runs_on_the_warp_backend():
+    pytest.importorskip("warp")
+    ep, stats = _warp_runs(*_warp_hopper())
     assert stats.length.shape == (2, 3) and 1 <= stats.length.min() <= stats.length.max() <= 8
     np.testing.assert_array_equal(ep.filled.sum(-1), stats.length)
-    assert np.isfinite(np.asarray(ep.state)).all()
+    state, filled = np.asarray(ep.state), np.asarray(ep.filled)
+    assert np.isfinite(state).all() and state[:, :, 1].any()
+    assert not state[:, :, 1:][~filled].any()  # steps after each episode's end are zeros
+
+
+@pytest.mark.slow
+def test_warp_episodes_under_a_seed_vmap_match_one_batch():
+    """vmap(collect) on Warp data (one fixed-length loop: the state cannot be selected)
+    records the episodes that collect_runs does."""
+    pytest.importorskip("warp")
+    env, agent, params, keys = _warp_hopper()
+    ep, stats = jax.jit(jax.vmap(lambda k: collect(env, agent, params, None, 1.0, k, 3)))(keys)
+    ep2, stats2 = _warp_runs(env, agent, params, keys)
+    np.testing.assert_array_equal(stats2.length, stats.length)
+    np.testing.assert_array_equal(ep2.actions, ep.actions)
+    np.testing.assert_allclose(ep2.state, ep.state, atol=1e-5)
