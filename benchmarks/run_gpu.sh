@@ -158,18 +158,19 @@ case "${1:-env}" in
       --physics fast_scan --target-scan paired
     ;;
   rk4)
-    # About 8 minutes: the hopper's RK4 stages unrolled (MJX's way, `fast`) against a
+    # About 7 minutes: the hopper's RK4 stages unrolled (MJX's way, `fast`) against a
     # loop (`fast_rk4loop`: a smaller program): env latency at batch 8 and 128, then
-    # MBVD at 8 seeds x 32 envs on each (its first chunk, compile included), then on
-    # fast_rk4loop without autotuning.
+    # MBVD's first chunk at 8 seeds x 32 envs on each in its stages (trace, lower, XLA
+    # compile, run); then on fast_rk4loop with XLA's LLVM compilation in parallel
+    # threads (off by default) and without XLA's GPU autotuning (it times kernel
+    # variants while compiling): what each does to the 60 s first-chunk goal.
     bench env_rk4 120 env_throughput --scenarios hopper_3x1 --profiles fast fast_rk4loop $L
-    bench train_rk4 230 train_throughput --envs hopper_3x1 --algos mbvd --seeds 8 \
-      --envs-per-seed 32 $T --buffer-size 1000 --physics fast fast_rk4loop
-    # The same on fast_rk4loop without XLA's GPU autotuning (it times kernel variants
-    # while compiling): what autotuning adds to the first chunk, and what it gains.
-    XLA_FLAGS="--xla_gpu_autotune_level=0" bench train_rk4_noat 120 train_throughput \
-      --envs hopper_3x1 --algos mbvd --seeds 8 --envs-per-seed 32 $T --buffer-size 1000 \
-      --physics fast_rk4loop
+    F="--envs hopper_3x1 --algos mbvd --seeds 8 --envs-per-seed 32 --buffer-size 1000"
+    bench first_rk4 200 train_throughput $F $T --first-chunk-only --physics fast fast_rk4loop
+    XLA_FLAGS="--xla_gpu_enable_llvm_module_compilation_parallelism=true" bench first_par 100 \
+      train_throughput $F $T --first-chunk-only --physics fast_rk4loop
+    XLA_FLAGS="--xla_gpu_autotune_level=0" bench first_noat 100 train_throughput $F $T \
+      --first-chunk-only --physics fast_rk4loop
     ;;
   unroll)
     # About 4 minutes: one update's parts and its scratch memory with the agent's time

@@ -4,7 +4,7 @@
         --seeds 1 8 32 --envs-per-seed 1 --chunks 2 --json out.json
 
 Per configuration: the first chunk's time (trace, lower, compile and its own
-run, each also on its own), then
+run, each also on its own; ``--first-chunk-only`` stops there), then
 the steady-state time of ``--chunks`` further chunks (each chunk = ``iters``
 iterations of: collect E whole episodes, store, E gradient steps on 32
 sampled episodes, target sync). Also: time of one update alone (jitted
@@ -65,6 +65,7 @@ def bench(
     split=False,
     target_scan="auto",
     update_group=0,
+    first_only=False,
 ):
     env = envs.make(env_name, **({"physics": physics} if physics else {}))
     T = env.episode_limit
@@ -105,6 +106,37 @@ def bench(
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
     stages["first_run_s"] = compile_s - sum(stages.values())
+    row = {
+        "env": env_name,
+        "algo": algo,
+        "seeds": seeds,
+        "envs_per_seed": E,
+        "devices": devices,
+        "physics": env.physics.name,
+        "remat": remat,
+        "target_scan": trainer.learner.target_scan,  # "auto" resolved
+        "update_group": update_group,
+        "compile_first_chunk_s": compile_s,
+        **{f"first_chunk_{k}": v for k, v in stages.items()},
+        "replay_bytes_per_step": bytes_per_step(jax.tree.map(lambda x: x[0], ts.buffer), T),
+        "state_actions_reward_flags_bytes": (
+            env.state_size * jnp.dtype(state_dtype).itemsize + math.prod(env.action_shape) + 4 + 2
+        ),
+        "mem_per_seed_gb": None if mem0 is None else (mem1 - mem0) / seeds / 1e9,
+        "peak_gb": None,
+    }
+    if not first_only:
+        row.update(steady_state(chunk, trainer, cfg, ts, m, chunks, iters, E, seeds, split))
+    try:
+        row["peak_gb"] = jax.devices()[0].memory_stats()["peak_bytes_in_use"] / 1e9
+    except Exception:
+        pass
+    return row
+
+
+def steady_state(chunk, trainer, cfg, ts, m, chunks, iters, E, seeds, split) -> dict:
+    """Throughput of ``chunks`` runs of the compiled ``chunk`` after the first (its
+    metrics ``m``), and one update alone."""
     steps0 = int(np.asarray(m["env_steps"])[:, -1].sum())
     t0 = time.perf_counter()
     for _ in range(chunks):
@@ -135,44 +167,26 @@ def bench(
             returns = trainer.evaluate(ts, key)
         jax.block_until_ready(returns)
         collect_s = (time.perf_counter() - t0) / 2
-    one_buffer = jax.tree.map(lambda x: x[0], ts.buffer)
     # Per-seed fingerprint of the trained weights: runs of the same seeds on
     # different device counts must agree to float32 rounding.
     fingerprint = sum(
         np.abs(np.asarray(x, np.float64)).reshape(seeds, -1).sum(1)
         for x in jax.tree.leaves(ts.params)
     )
-    row = {
-        "env": env_name,
-        "algo": algo,
-        "seeds": seeds,
-        "envs_per_seed": E,
-        "devices": devices,
-        "physics": env.physics.name,
-        "remat": remat,
-        "target_scan": trainer.learner.target_scan,  # "auto" resolved
-        "update_group": update_group,
+    return {
         "aggregate_sps": steps / run_s,
         "per_seed_sps": steps / run_s / seeds,
-        "compile_first_chunk_s": compile_s,
-        **{f"first_chunk_{k}": v for k, v in stages.items()},
         "update_s": update_s,
         "iteration_s": iteration_s,
         "collect_s": collect_s,
         "in_loop_update_s": None if collect_s is None else (iteration_s - collect_s) / E,
-        "replay_bytes_per_step": bytes_per_step(one_buffer, T),
-        "state_actions_reward_flags_bytes": (
-            env.state_size * jnp.dtype(state_dtype).itemsize + math.prod(env.action_shape) + 4 + 2
-        ),
-        "mem_per_seed_gb": None if mem0 is None else (mem1 - mem0) / seeds / 1e9,
-        "peak_gb": None,
         "param_abs_sum_per_seed": [float(v) for v in fingerprint],
     }
-    try:
-        row["peak_gb"] = jax.devices()[0].memory_stats()["peak_bytes_in_use"] / 1e9
-    except Exception:
-        pass
-    return row
+
+
+def _fmt(row: dict, key: str, spec: str) -> str:
+    """A row's value in ``spec``, "-" where the row has none (``--first-chunk-only``)."""
+    return "-" if row.get(key) is None else format(row[key], spec)
 
 
 def print_table(rows: list[dict]) -> None:
@@ -190,12 +204,12 @@ def print_table(rows: list[dict]) -> None:
                 f"{r['error'][:60]} |"
             )
             continue
-        in_loop = "-" if r["in_loop_update_s"] is None else f"{r['in_loop_update_s']:.3f}"
         print(
             f"| {r['env']} | {r['physics']} | {r['algo']} | {r['target_scan']} | {r['seeds']} | "
             f"{r['envs_per_seed']} | {r['devices']} | {r['update_group'] or r['seeds']} | "
-            f"{r['aggregate_sps']:,.0f} | {r['update_s']:.3f} | {in_loop} | "
-            f"{r['iteration_s']:.2f} | {r['compile_first_chunk_s']:.0f} "
+            f"{_fmt(r, 'aggregate_sps', ',.0f')} | {_fmt(r, 'update_s', '.3f')} | "
+            f"{_fmt(r, 'in_loop_update_s', '.3f')} | {_fmt(r, 'iteration_s', '.2f')} | "
+            f"{r['compile_first_chunk_s']:.0f} "
             f"({r['first_chunk_trace_s']:.0f} / {r['first_chunk_compile_s']:.0f}) | "
             f"{r['replay_bytes_per_step']:.1f} |"
         )
@@ -208,6 +222,11 @@ def main(argv=None):
     p.add_argument("--seeds", nargs="+", type=positive_int, default=[1, 8, 32])
     p.add_argument("--envs-per-seed", nargs="+", type=positive_int, default=[1])
     p.add_argument("--chunks", type=positive_int, default=2)
+    p.add_argument(
+        "--first-chunk-only",
+        action="store_true",
+        help="time the first chunk's stages (trace, lower, compile, run) and stop there",
+    )
     p.add_argument("--iters", type=positive_int, default=2, help="iterations per chunk")
     p.add_argument("--buffer-size", type=positive_int, default=5000)
     p.add_argument(
@@ -304,6 +323,7 @@ def main(argv=None):
                             args.split,
                             target_scan,
                             group,
+                            args.first_chunk_only,
                         )
                     except Exception as e:
                         # A configuration that does not fit the card is a result too; the
