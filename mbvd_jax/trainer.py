@@ -177,9 +177,7 @@ def make_train(cfg: Config, env) -> Trainer:
     )
     keys = jnp.stack([jax.random.key(r.seed) for r in runs])
 
-    def init_run(key, hp):
-        k_params, k_run = jax.random.split(key)
-        params = init_params(learner, env, k_params)
+    def init_run(params, k_run, hp):
         opt_state = tx.init(params)
         opt_state.hyperparams["learning_rate"] = hp.lr
         opt_state.hyperparams["max_norm"] = hp.grad_clip
@@ -274,8 +272,21 @@ def make_train(cfg: Config, env) -> Trainer:
         )
         return stats.ret
 
+    # One run's parameter init, compiled once and called for each run: the flax
+    # inits' many small random draws compile in about half the time unbatched
+    # (MBVD on the 2-core CPU: 8.6 s against 19.5 s under a vmap), and the draws
+    # are the same per key either way.
+    init_one = jax.jit(lambda k: init_params(learner, env, k))
+
+    @jax.jit
+    def init_all(params, k_run, hp):
+        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *params)
+        return jax.vmap(init_run)(stacked, k_run, hp)
+
     def init():
-        return jax.jit(jax.vmap(init_run))(keys, hypers)
+        both = jax.vmap(jax.random.split)(keys)
+        k_params, k_run = both[:, 0], both[:, 1]
+        return init_all([init_one(k) for k in k_params], k_run, hypers)
 
     chunk = jax.jit(chunk_runs, donate_argnums=0)
     evaluate_v = jax.jit(eval_runs)
