@@ -1,6 +1,11 @@
 """Test-wide set-up, done before JAX is imported.
 
 - Importing mbvd_jax first sets the XLA:CPU flags every test needs.
+- XLA:CPU compiles without LLVM's optimisation passes
+  (``--xla_backend_optimization_level=0``): the suite is bound by compiles of
+  programs that then run for a few steps (on the 2-core CPU the ant's step
+  compiles in 24 s instead of 38 s). The programs compute the same operations;
+  set XLA_FLAGS with another level to test under it.
 - One persistent compilation cache for the whole session (and, through the
   environment, its subprocesses): many tests build the same small programs,
   and on a 2-core CPU each compile costs seconds.
@@ -8,6 +13,10 @@
 
 import os
 import tempfile
+
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    level = "--xla_backend_optimization_level=0"
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {level}".strip()
 
 import mbvd_jax  # noqa: F401
 

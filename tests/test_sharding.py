@@ -27,7 +27,8 @@ def test_device_count_choice():
 def test_four_devices_match_one(tmp_path):
     env = {
         **os.environ,
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+        # The session's flags (conftest.py) and four CPU devices.
+        "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4",
         "JAX_PLATFORMS": "cpu",
     }
     results = {}

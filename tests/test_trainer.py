@@ -94,11 +94,13 @@ def test_sweep_runs_every_value_in_one_program():
     assert np.asarray(m["env_steps"]).shape == (4, trainer.iterations_per_chunk)
 
 
+@pytest.mark.slow
 def test_update_groups_take_the_same_step():
     """An MBVD gradient step of 4 runs taken 2 runs at a time (train.update_group) is
     the step of all 4 at once, to float32 rounding (batched and single kernels round
-    apart by ~1e-8, which RMSProp amplifies over many steps; QMIX's whole chunk is
-    compared below)."""
+    apart by ~1e-8, which RMSProp amplifies over many steps). Slow-marked: the groups
+    split the carry's run axis whatever the algorithm's parameters, and QMIX's whole
+    chunk with groups is compared by default, below."""
     env = CoordinationGame(episode_limit=4)
     cfg = small_config("mbvd", seeds=4, batch_size=8, envs_per_seed=2)
     trainer = make_train(cfg, env)
