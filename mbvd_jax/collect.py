@@ -130,8 +130,8 @@ def collect(
     """Run ``num_envs`` episodes of one policy to their end.
 
     :func:`collect_runs` for a single run; the arguments are one run's (no run axis).
-    Callers may vmap this over runs (seeds); ``check_every`` then defaults to T
-    for envs whose state cannot be selected (below).
+    Callers may vmap this over runs (seeds), so ``check_every`` defaults to T for
+    envs whose state cannot be selected (below).
 
     Returns:
       ``Episode`` records with leading axis [E] and their returns and lengths [E].
