@@ -94,18 +94,19 @@ def bench(
     # The first chunk in its stages (JAX's ahead-of-time API, the same program and
     # persistent cache as a first call): Python tracing, lowering to StableHLO, XLA's
     # compile, and the chunk's own run.
-    stages = {}
-    t0 = time.perf_counter()
+    marks = [time.perf_counter()]
     traced = trainer.chunk.trace(ts)
-    stages["trace_s"] = time.perf_counter() - t0
+    marks.append(time.perf_counter())
     lowered = traced.lower()
-    stages["lower_s"] = time.perf_counter() - t0 - stages["trace_s"]
+    marks.append(time.perf_counter())
     chunk = lowered.compile()
-    stages["compile_s"] = time.perf_counter() - t0 - stages["trace_s"] - stages["lower_s"]
+    marks.append(time.perf_counter())
     ts, m = chunk(ts)
     jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t0
-    stages["first_run_s"] = compile_s - sum(stages.values())
+    marks.append(time.perf_counter())
+    names = ("trace_s", "lower_s", "compile_s", "first_run_s")
+    stages = dict(zip(names, np.diff(marks).tolist(), strict=True))
+    compile_s = marks[-1] - marks[0]
     row = {
         "env": env_name,
         "algo": algo,

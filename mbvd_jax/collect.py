@@ -116,6 +116,12 @@ def policy_step(env, agent, agent_params, h, obs, last_actions, avail, epsilon, 
     return h, actions, slots.env_actions(actions)
 
 
+def split_each(keys) -> tuple[jax.Array, jax.Array]:
+    """``key, sub = jax.random.split(key)`` for each of the keys [R]: two arrays [R]."""
+    both = jax.vmap(jax.random.split)(keys)
+    return both[:, 0], both[:, 1]
+
+
 def collect(
     env,
     agent,
@@ -213,15 +219,11 @@ def collect_runs(
         fields = ("global_state", "avail_actions", "reward", "terminated", "truncated")
         return split_runs({f: getattr(s, f) for f in fields})
 
-    def split_keys(keys):  # per run, ``key, sub = split(key)``
-        both = jax.vmap(jax.random.split)(keys)
-        return both[:, 0], both[:, 1]
-
     def policy(params, norm, h, state, last_a, avail, eps, key):  # one run's E envs
         obs = env.obs_from_state(normalize(norm, state))
         return policy_step(env, agent, params, h, obs, last_a, avail, eps, key)
 
-    keys, k_reset = split_keys(keys)
+    keys, k_reset = split_each(keys)
     reset_keys = jax.vmap(lambda k: jax.random.split(k, E))(k_reset)
     # Nothing here reads the reset's derived physics (envs' `reset`): where the env
     # can skip its forward pass, the program is a forward pass smaller.
@@ -238,7 +240,7 @@ def collect_runs(
 
     def step(c):
         t, env_state, h, last_a, done, keys, ep, ret, length = c
-        keys, k_act = split_keys(keys)
+        keys, k_act = split_each(keys)
         now = per_run(env_state)
         h, actions, env_actions = jax.vmap(policy)(
             agent_params, norm, h, now["global_state"], last_a, now["avail_actions"], epsilon, k_act

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mbvd_jax.algos import get_algo
-from mbvd_jax.collect import collect_runs, empty_episode
+from mbvd_jax.collect import collect_runs, empty_episode, split_each
 from mbvd_jax.config import Config, point_config, sweep_points
 from mbvd_jax.learner import (
     Learner,
@@ -199,8 +199,7 @@ def make_train(cfg: Config, env) -> Trainer:
 
     def collect_store(ts: TrainState):
         """All runs' collection of E episodes each into their replays (leaves [R, ...])."""
-        both = jax.vmap(jax.random.split)(ts.key)
-        key, k_collect = both[:, 0], both[:, 1]
+        key, k_collect = split_each(ts.key)
         eps = jax.vmap(epsilon_at)(ts.hp, ts.env_steps)
         # One env batch of R x E, not a vmap of each run's collection (collect_runs).
         episodes, stats = collect_runs(
@@ -284,8 +283,7 @@ def make_train(cfg: Config, env) -> Trainer:
         return jax.vmap(init_run)(stacked, k_run, hp)
 
     def init():
-        both = jax.vmap(jax.random.split)(keys)
-        k_params, k_run = both[:, 0], both[:, 1]
+        k_params, k_run = split_each(keys)
         return init_all([init_one(k) for k in k_params], k_run, hypers)
 
     chunk = jax.jit(chunk_runs, donate_argnums=0)
