@@ -13,7 +13,7 @@ env:  # scenario
   num_bins: 31
   # observation distance in the joint graph
   obs_k: 1
-  # physics profile: default (the scenario's), faithful, fast, fast_scan (fast with the solver loop as a scan) or warp (MJX's Warp backend, needs warp-lang)
+  # physics profile: default (the scenario's), faithful, fast, fast_scan (fast with the solver loop as a scan), fast_rk4loop (fast with RK4's stages in a loop) or warp (MJX's Warp backend, needs warp-lang); envs.PROFILES lists them
   physics: default
 
 model:  # networks
@@ -57,7 +57,7 @@ mbvd:  # imagination
 train:  # training
   # independent seeds trained side by side (vmapped)
   seeds: 1
-  # first seed; seed i of the run uses seed + i
+  # first seed; seed i of the run uses seed + i (a 32-bit PRNG seed: seed + seeds must not exceed 4294901760)
   seed: 0
   # env steps per seed
   total_steps: 2000000

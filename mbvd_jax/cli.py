@@ -31,6 +31,47 @@ class OneLineParser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
+def prng_seed(text: str) -> int:
+    """An argparse type: a PRNG seed, an integer in [0, 2**32) (JAX keys take 32 bits)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"a seed must be in [0, 2**32), got {value}")
+    return value
+
+
+def prepare_output_file(path: str | Path, flag: str) -> Path:
+    """Check, before any work, that ``path`` can be written as a file; make its folder.
+
+    Raises UsageError naming ``flag`` when the path is a directory or its folder
+    cannot be made or written (a file in the way, no permission).
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{flag} {path} is a directory, not a file")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        reason = err.strerror or type(err).__name__
+        raise UsageError(f"{flag} {path}: cannot make folder {path.parent} ({reason})") from None
+    if not os.access(path.parent, os.W_OK):
+        raise UsageError(f"{flag} {path}: its folder {path.parent} is not writable")
+    return path
+
+
+def check_run_dir(run_dir: Path) -> Path:
+    """UsageError unless ``run_dir`` is a directory holding a run (its config.yaml)."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UsageError(f"run directory {run_dir} is a file, not a directory")
+    if not run_dir.is_dir():
+        raise UsageError(f"run directory {run_dir} not found")
+    if not (run_dir / "config.yaml").is_file():
+        raise UsageError(f"{run_dir} holds no run (no config.yaml)")
+    return run_dir
+
+
 def run_main(main, argv=None) -> int:
     """Call ``main(argv)``, turning user errors into one line on stderr and exit code 2.
 
@@ -55,6 +96,10 @@ def preset_files(env_name: str, algo: str) -> list[Path]:
     return [f for f in files if f.is_file()]
 
 
+def _first_given(*values):
+    return next(v for v in values if v is not None)
+
+
 def assemble_config(
     *,
     env_name: str | None,
@@ -71,12 +116,13 @@ def assemble_config(
     env_section = user.get("env") or {}
     if not isinstance(env_section, dict):
         raise C.ConfigError(f"env: expected a mapping such as {{name: ...}}, got {env_section!r}")
-    algo = algo or user.get("algo") or C.Config().algo
-    env_name = env_name or env_section.get("name") or C.EnvConfig().name
+    # A name given but empty is an error, not a request for the default.
+    algo = _first_given(algo, user.get("algo"), C.Config().algo)
+    env_name = _first_given(env_name, env_section.get("name"), C.EnvConfig().name)
     # Checked here, before the names pick preset files.
     for field, value in (("algo", algo), ("env.name", env_name)):
-        if not isinstance(value, str):
-            raise C.ConfigError(f"{field}: expected a name (a string), got {value!r}")
+        if not isinstance(value, str) or not value.strip():
+            raise C.ConfigError(f"{field}: expected a name (a non-empty string), got {value!r}")
     data: dict = {}
     for f in preset_files(env_name, algo):
         data = C.merge(data, C.load_yaml(f))

@@ -26,6 +26,15 @@ import yaml
 TARGET_SCANS = ("auto", "stacked", "paired")
 
 
+# The largest integer a field takes unless it says otherwise: counts and sizes become
+# int32 arrays and shapes on the device, where a larger value would wrap around.
+INT_MAX = 2**31 - 1
+# Seeds of the runs stay below this: JAX's keys take a 32-bit seed, so 2**32 would give
+# seed 0's run again; the rest of the 32-bit range is left to the evaluation keys
+# (train.seed + 10,007).
+SEED_LIMIT = 2**32 - 2**16
+
+
 class ConfigError(ValueError):
     """A config problem, reported to users as one line."""
 
@@ -37,9 +46,18 @@ def _f(
     choices: tuple | None = None,
     low=None,
     low_open: bool = False,
+    high=None,
 ):
-    """A documented field. ``low`` is the smallest valid value (exclusive if ``low_open``)."""
-    meta = {"help": help, "sweep": sweep, "choices": choices, "low": low, "low_open": low_open}
+    """A documented field. ``low`` is the smallest valid value (exclusive if ``low_open``),
+    ``high`` the largest (integers default to :data:`INT_MAX`)."""
+    meta = {
+        "help": help,
+        "sweep": sweep,
+        "choices": choices,
+        "low": low,
+        "low_open": low_open,
+        "high": high,
+    }
     return field(default=default, metadata=meta)
 
 
@@ -54,7 +72,8 @@ class EnvConfig:
     physics: str = _f(
         "default",
         "physics profile: default (the scenario's), faithful, fast, fast_scan (fast with "
-        "the solver loop as a scan) or warp (MJX's Warp backend, needs warp-lang)",
+        "the solver loop as a scan), fast_rk4loop (fast with RK4's stages in a loop) or "
+        "warp (MJX's Warp backend, needs warp-lang); envs.PROFILES lists them",
     )
 
     def overrides(self) -> dict[str, Any]:
@@ -112,7 +131,13 @@ class TrainConfig:
     """Collection, replay and optimisation."""
 
     seeds: int = _f(1, "independent seeds trained side by side (vmapped)", low=1)
-    seed: int = _f(0, "first seed; seed i of the run uses seed + i", low=0)
+    seed: int = _f(
+        0,
+        "first seed; seed i of the run uses seed + i (a 32-bit PRNG seed: seed + seeds "
+        f"must not exceed {SEED_LIMIT})",
+        low=0,
+        high=SEED_LIMIT - 1,
+    )
     total_steps: int = _f(2_000_000, "env steps per seed", low=1)
     envs_per_seed: int = _f(
         1, "parallel envs per seed (E); E episodes and E updates an iteration", low=1
@@ -148,10 +173,10 @@ class TrainConfig:
     )
     buffer_size: int = _f(5000, "replay capacity in episodes", low=1)
     lr: float = _f(5e-4, "RMSProp learning rate", sweep=True, low=0.0, low_open=True)
-    rms_decay: float = _f(0.99, "RMSProp decay (alpha)", low=0.0)
+    rms_decay: float = _f(0.99, "RMSProp decay (alpha)", low=0.0, high=1.0)
     rms_eps: float = _f(1e-5, "RMSProp epsilon", low=0.0, low_open=True)
     grad_clip: float = _f(10.0, "global-norm gradient clip", sweep=True, low=0.0, low_open=True)
-    gamma: float = _f(0.99, "discount", sweep=True, low=0.0)
+    gamma: float = _f(0.99, "discount", sweep=True, low=0.0, high=1.0)
     target_update_episodes: int = _f(
         200, "hard target update interval in episodes", sweep=True, low=1
     )
@@ -236,6 +261,11 @@ def _coerce(path: str, tp, value, meta: dict):
         if value < low or (meta.get("low_open") and value == low):
             rel = ">" if meta.get("low_open") else ">="
             raise ConfigError(f"{path}: must be {rel} {low}, got {value!r}")
+    high = meta.get("high")
+    if high is None and tp is int:
+        high = INT_MAX
+    if high is not None and tp in (int, float) and value > high:
+        raise ConfigError(f"{path}: must be <= {high}, got {value!r}")
     choices = meta.get("choices")
     if choices is not None and value not in choices:
         raise ConfigError(f"{path}: {value!r} is not one of {', '.join(map(str, choices))}")
@@ -427,6 +457,17 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"unknown algorithm {cfg.algo!r}; valid: {', '.join(sorted(ALGOS))}")
     if cfg.train.batch_size > cfg.train.buffer_size:
         raise ConfigError("train.batch_size must not exceed train.buffer_size")
+    if cfg.train.seed + cfg.train.seeds > SEED_LIMIT:
+        raise ConfigError(
+            f"train.seed + train.seeds must not exceed {SEED_LIMIT} (32-bit PRNG seeds), "
+            f"got {cfg.train.seed} + {cfg.train.seeds}"
+        )
+    runs, group = run_count(cfg), cfg.train.update_group
+    if group and runs % group:
+        raise ConfigError(
+            f"train.update_group={group} does not divide the {runs} runs (sweep points x "
+            f"seeds); choose a divisor of {runs} (0 = all at once)"
+        )
     for point in sweep_points(cfg):
         where = f" (at sweep point {point})" if point else ""
         _check_point(point_config(cfg, point), where)

@@ -30,7 +30,14 @@ from typing import Any
 import numpy as np
 
 from mbvd_jax import config as C
-from mbvd_jax.cli import OneLineParser, UsageError, run_main
+from mbvd_jax.cli import (
+    OneLineParser,
+    UsageError,
+    check_run_dir,
+    prepare_output_file,
+    prng_seed,
+    run_main,
+)
 
 
 def build_parser() -> OneLineParser:
@@ -51,7 +58,7 @@ def build_parser() -> OneLineParser:
         default=0,
         help="run whose episode --video renders (index in metrics.csv's run column)",
     )
-    p.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes")
+    p.add_argument("--eval-seed", type=prng_seed, default=0, help="seed of the evaluation episodes")
     p.add_argument("--json", action="store_true", help="print one JSON line")
     p.add_argument(
         "--video",
@@ -77,10 +84,7 @@ def make_env(cfg: C.Config):
 
 
 def load_run_config(run_dir: Path) -> C.Config:
-    if not run_dir.is_dir():
-        raise UsageError(f"run directory {run_dir} not found")
-    if not (run_dir / "config.yaml").is_file():
-        raise UsageError(f"{run_dir} holds no run (no config.yaml)")
+    check_run_dir(run_dir)
     return C.from_dict(C.load_yaml(run_dir / "config.yaml"))
 
 
@@ -200,6 +204,7 @@ def main(argv=None) -> int:
             check_video_path(args.video)
         except ValueError as err:
             raise UsageError(f"--video: {err}") from None
+        prepare_output_file(args.video, "--video")
     run_dir = Path(args.run)
     cfg = load_run_config(run_dir)
     num_runs = C.run_count(cfg)

@@ -26,7 +26,7 @@ from flax import struct
 
 from mbvd_jax import config as C
 from mbvd_jax.algos import get_algo
-from mbvd_jax.cli import OneLineParser, UsageError, run_main
+from mbvd_jax.cli import OneLineParser, UsageError, prepare_output_file, prng_seed, run_main
 from mbvd_jax.collect import collect
 from mbvd_jax.evaluate import load_run_config, restore
 from mbvd_jax.learner import agent_forward, time_major, valid_states
@@ -222,7 +222,7 @@ def build_parser() -> OneLineParser:
         type=int,
         help="steps of the episode (default: the run's env.episode_limit)",
     )
-    p.add_argument("--episode-seed", type=int, default=0, help="PRNG seed of the episode")
+    p.add_argument("--episode-seed", type=prng_seed, default=0, help="PRNG seed of the episode")
     return p
 
 
@@ -247,7 +247,14 @@ def main(argv=None) -> int:
         raise UsageError(f"--episode-steps must be >= 1, got {args.episode_steps}")
     if not args.out.lower().endswith(".png"):
         raise UsageError(f"--out must name a .png file, got {args.out}")
+    prepare_output_file(args.out, "--out")
     cfg = read_config(run_dir)
+    runs = C.run_count(cfg)
+    if not 0 <= args.seed_index < runs:
+        raise UsageError(
+            f"--seed-index must be in [0, {runs - 1}] (the run has {runs} runs), "
+            f"got {args.seed_index}"
+        )
     play_cfg = cfg
     if args.episode_steps is not None:
         play_cfg = C.replace_dotted(cfg, "env.episode_limit", args.episode_steps)
@@ -257,12 +264,6 @@ def main(argv=None) -> int:
     # replay buffer, whose shape does, is not restored.
     trainer = make_train(cfg, env)
     step, ts = restore(run_dir, cfg, trainer, args.step)
-    runs = len(trainer.runs)
-    if not 0 <= args.seed_index < runs:
-        raise UsageError(
-            f"--seed-index must be in [0, {runs - 1}] (the run has {runs} runs), "
-            f"got {args.seed_index}"
-        )
     one = jax.tree.map(lambda x: x[args.seed_index], ts)
     fn = jax.jit(lambda s, key: episode_latents(trainer, s, env, key))
     lat = jax.device_get(fn(one, jax.random.key(args.episode_seed)))

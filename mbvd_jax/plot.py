@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mbvd_jax import config as C
-from mbvd_jax.cli import OneLineParser, UsageError, run_main
+from mbvd_jax.cli import OneLineParser, UsageError, check_run_dir, prepare_output_file, run_main
 
 # Figure size in inches and resolution: the PNG is FIG_SIZE * DPI pixels.
 FIG_SIZE = (7.0, 4.5)
@@ -47,10 +47,7 @@ def _number(text: str) -> float:
 def read_curves(run_dir: Path) -> list[Curve]:
     """The curves of one run directory (one per sweep point)."""
     run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise UsageError(f"run directory {run_dir} not found")
-    if not (run_dir / "config.yaml").is_file():
-        raise UsageError(f"{run_dir} holds no run (no config.yaml)")
+    check_run_dir(run_dir)
     metrics = run_dir / "metrics.csv"
     if not metrics.is_file():
         raise UsageError(f"{run_dir} has no metrics.csv")
@@ -105,7 +102,10 @@ def plot_curves(curves: list[Curve], out: Path, title: str | None = None) -> Pat
 
     fig, ax = plt.subplots(figsize=FIG_SIZE, dpi=DPI)
     for c in curves:
-        (line,) = ax.plot(c.steps, c.median, label=f"{c.label} [{c.seeds} seeds]")
+        # A marker, else a curve of one evaluation would draw nothing.
+        (line,) = ax.plot(
+            c.steps, c.median, marker="o", markersize=3, label=f"{c.label} [{c.seeds} seeds]"
+        )
         ax.fill_between(c.steps, c.low, c.high, color=line.get_color(), alpha=0.2, linewidth=0)
     ax.set_xlabel("env steps")
     ax.set_ylabel("test return (median, 25-75%)")
@@ -126,7 +126,7 @@ def build_parser() -> OneLineParser:
     p = OneLineParser(
         prog="python -m mbvd_jax.plot",
         description="Test return against env steps: median over seeds with "
-        "the 25-75%% band, one line per run directory (and sweep point).",
+        "the 25-75% band, one line per run directory (and sweep point).",
     )
     p.add_argument("runs", nargs="+", metavar="RUN", help="run directories")
     p.add_argument("--out", required=True, help="output image (PNG, or any matplotlib format)")
@@ -144,8 +144,7 @@ def check_out(out: Path) -> None:
             f"--out {out}: unknown image format {out.suffix or '(no suffix)'}; "
             f"valid: {', '.join('.' + f for f in formats)}"
         )
-    if out.is_dir():
-        raise UsageError(f"--out {out} is a directory, not an image file")
+    prepare_output_file(out, "--out")
 
 
 def main(argv=None) -> int:

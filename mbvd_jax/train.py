@@ -73,6 +73,11 @@ def make_env(cfg: C.Config):
     import envs
     from mbvd_jax.trainer import check_supported
 
+    profiles = ("default", *envs.PROFILES)
+    if cfg.env.physics not in profiles:
+        raise UsageError(
+            f"env.physics: unknown profile {cfg.env.physics!r}; valid: {', '.join(profiles)}"
+        )
     try:
         env = envs.make(cfg.env.name, **cfg.env.overrides())
         check_supported(cfg, env)

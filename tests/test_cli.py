@@ -38,6 +38,14 @@ def run(argv, capsys):
         (["--set", "env.num_bins=1"], "num_bins"),
         (["--sweep", "model.hidden_dim=32,64"], "cannot be swept"),
         (["--resume"], "--resume needs --run-dir"),
+        (["--seeds", "2", "--set", "train.update_group=3"], "update_group=3 does not divide"),
+        (["--set", "train.seed=4294967296"], "train.seed: must be <= "),
+        (["--set", "train.seed=10000000000000000000"], "train.seed: must be <= "),
+        (["--set", "train.total_steps=3000000000"], "train.total_steps: must be <= 2147483647"),
+        (["--set", "train.gamma=1.5"], "train.gamma: must be <= 1.0"),
+        (["--env", ""], "env.name: expected a name (a non-empty string)"),
+        (["--algo", ""], "algo: expected a name (a non-empty string)"),
+        (["--set", "env.physics=quick"], "env.physics: unknown profile 'quick'; valid: default, "),
         (["--bogus-flag"], "unrecognized arguments"),
     ],
 )
@@ -134,8 +142,8 @@ def test_existing_run_dir_is_never_overwritten(capsys, tmp_path):
         ("env: hopper_3x1\n", [], "env: expected a mapping"),
         ("train: 5\n", ["--set", "train.lr=0.1"], "train: expected a mapping of fields"),
         ("sweep: [1]\n", ["--sweep", "train.lr=0.1,0.2"], "sweep: expected a mapping"),
-        ("env: {name: 5}\n", [], "env.name: expected a name (a string), got 5"),
-        ("algo: [qmix]\n", [], "algo: expected a name (a string), got ['qmix']"),
+        ("env: {name: 5}\n", [], "env.name: expected a name (a non-empty string), got 5"),
+        ("algo: [qmix]\n", [], "algo: expected a name (a non-empty string), got ['qmix']"),
     ],
 )
 def test_config_file_of_the_wrong_shape(text, flags, needle, capsys, tmp_path, monkeypatch):
@@ -161,6 +169,19 @@ def test_run_dir_that_is_a_file_or_cannot_be_made(capsys, tmp_path):
     code, err = run(["--env", "hopper_3x1", "--run-dir", str(afile / "sub")], capsys)
     assert code == 2 and len(err) == 1 and "is a file" not in err[0], err
     assert "cannot create run directory" in err[0], err
+
+
+def test_overwrite_refused_by_a_config_check_keeps_the_old_run(capsys, tmp_path):
+    # The config's checks come before --overwrite deletes anything.
+    run_dir = tmp_path / "old"
+    run_dir.mkdir()
+    (run_dir / "config.yaml").write_text("precious: true\n")
+    (run_dir / "metrics.csv").write_text("step\n1\n")
+    argv = ["--seeds", "2", "--set", "train.update_group=3", "--run-dir", str(run_dir)]
+    code, err = run([*argv, "--overwrite"], capsys)
+    assert code == 2 and len(err) == 1 and "does not divide the 2 runs" in err[0], err
+    assert (run_dir / "config.yaml").read_text() == "precious: true\n"
+    assert (run_dir / "metrics.csv").read_text() == "step\n1\n"
 
 
 def test_overwrite_deletes_only_a_run_directory(capsys, tmp_path):

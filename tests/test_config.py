@@ -53,6 +53,16 @@ def test_every_preset_file_loads():
         ({"train": {"eps_start": 0.1, "eps_finish": 0.5}}, "eps_finish must not exceed"),
         ({"train": {"batch_size": 64, "buffer_size": 32}}, "batch_size must not exceed"),
         ({"env": 3}, "env: expected a mapping"),
+        ({"train": {"seeds": 4, "update_group": 3}}, "update_group=3 does not divide the 4 runs"),
+        (  # the runs are sweep points x seeds: 4 here
+            {"train": {"seeds": 2, "update_group": 3}, "sweep": {"train.lr": [1e-3, 1e-4]}},
+            "update_group=3 does not divide the 4 runs",
+        ),
+        ({"train": {"seed": 2**32 - 2**16 - 1, "seeds": 2}}, "train.seed + train.seeds must not"),
+        ({"train": {"seed": 2**32}}, "train.seed: must be <= 4294901759"),
+        ({"train": {"buffer_size": 2**31}}, "train.buffer_size: must be <= 2147483647"),
+        ({"train": {"rms_decay": 1.01}}, "train.rms_decay: must be <= 1.0"),
+        ({"sweep": {"train.gamma": [0.9, 1.2]}}, "train.gamma: must be <= 1.0"),
     ],
 )
 def test_bad_values_name_the_field(data, needle):
@@ -60,6 +70,16 @@ def test_bad_values_name_the_field(data, needle):
         C.from_dict(data)
     assert needle in str(err.value)
     assert "\n" not in str(err.value)
+
+
+def test_bounds_accept_their_edges():
+    """The largest seeds, a group that divides sweep points x seeds, gamma 1."""
+    last = 2**32 - 2**16
+    cfg = C.from_dict({"train": {"seed": last - 2, "seeds": 2, "gamma": 1.0}})
+    assert cfg.train.seed + cfg.train.seeds == last
+    swept = {"train": {"seeds": 2, "update_group": 4}, "sweep": {"train.lr": [1e-3, 1e-4]}}
+    assert C.run_count(C.from_dict(swept)) == 4
+    assert C.from_dict({"train": {"total_steps": 2**31 - 1}}).train.total_steps == 2**31 - 1
 
 
 def test_dotted_set_and_precedence(tmp_path):

@@ -177,11 +177,16 @@ def other_config(path: Path) -> None:
             "another configuration (model.hidden_dim: 64 in the checkpoint, 32 here)",
         ),
         ("no_checkpoints", [], "no checkpoints in"),
+        ("is_file", [], "is a file, not a directory"),
+        ("ok", ["--eval-seed", "4294967296"], "a seed must be in [0, 2**32)"),
+        ("ok", ["--video", "afile/e.gif"], "--video afile/e.gif: cannot make folder afile"),
     ],
 )
-def test_bad_input_is_one_line_exit_2(case, argv, needle, run_dir, body_env, tmp_path, capsys):
+def test_bad_input_is_one_line_exit_2(
+    case, argv, needle, run_dir, body_env, tmp_path, capsys, monkeypatch
+):
     path = tmp_path / "run"
-    if case != "missing":
+    if case not in ("missing", "is_file"):
         shutil.copytree(run_dir, path)
     if case == "no_config":
         (path / "config.yaml").unlink()
@@ -191,9 +196,14 @@ def test_bad_input_is_one_line_exit_2(case, argv, needle, run_dir, body_env, tmp
         other_config(path)
     if case == "no_checkpoints":
         shutil.rmtree(path / "checkpoints")
+    if case == "is_file":
+        path.write_text("precious\n")
+    monkeypatch.chdir(tmp_path)
+    Path("afile").write_text("precious\n")
     code, out, err = run(["--run", str(path), *argv], capsys)
     assert code == 2 and not out
     assert len(err) == 1 and needle in err[0], err
+    assert Path("afile").read_text() == "precious\n"
 
 
 # The evaluate CLI on the body env, as its own process.

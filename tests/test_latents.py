@@ -144,6 +144,9 @@ def test_bad_input_is_one_line_exit_2(mbvd_run, toy_make_env, tmp_path, capsys):
     check(["--run", str(run_dir), "--out", out, "--step", "7"], "no checkpoint at step 7")
     check(["--run", str(run_dir), "--out", str(tmp_path / "x.jpg")], ".png")
     check(["--run", str(run_dir)], "--out")
+    (tmp_path / "afile").write_text("precious\n")
+    check(["--run", str(run_dir), "--out", str(tmp_path / "afile" / "x.png")], "cannot make folder")
+    check(["--run", str(run_dir), "--out", out, "--episode-seed", "-1"], "a seed must be in")
 
     empty = tmp_path / "empty"
     empty.mkdir()

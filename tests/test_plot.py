@@ -81,6 +81,20 @@ def test_png_opens_with_the_figure_size(tmp_path, capsys):
         assert np.asarray(img.convert("L")).std() > 0  # something was drawn
 
 
+def test_a_curve_of_one_evaluation_is_drawn(tmp_path):
+    # One evaluation: a single point, which a plain line would not draw. Matplotlib
+    # centres a lone point in its axes (the legend goes to a corner), so the point
+    # is looked for in the middle of the image, in the first line colour.
+    run = fake_run(tmp_path / "r", seeds=1, evals=1)
+    out = plot.plot_curves(plot.read_curves(run), tmp_path / "one.png")
+    with Image.open(out) as img:
+        rgb = np.asarray(img.convert("RGB")).astype(int)
+    h, w = rgb.shape[:2]
+    middle = rgb[int(0.35 * h) : int(0.65 * h), int(0.35 * w) : int(0.65 * w)]
+    first_colour = np.array([0x1F, 0x77, 0xB4])  # matplotlib's C0
+    assert (np.abs(middle - first_colour).sum(-1) < 60).sum() >= 10
+
+
 @pytest.mark.parametrize(
     "case, needle",
     [
@@ -91,6 +105,7 @@ def test_png_opens_with_the_figure_size(tmp_path, capsys):
         ("no_out", "--out"),
         ("bad_out", "unknown image format .txt; valid: "),
         ("out_is_dir", "is a directory"),
+        ("out_under_a_file", "cannot make folder"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(case, needle, tmp_path, capsys):
@@ -104,7 +119,12 @@ def test_bad_input_is_one_line_exit_2(case, needle, tmp_path, capsys):
     if case == "no_tests":
         rows = (run / "metrics.csv").read_text().splitlines()
         (run / "metrics.csv").write_text(rows[0] + "\n")
-    out = {"bad_out": tmp_path / "x.txt", "out_is_dir": tmp_path / "x.png"}.get(case)
+    out = {
+        "bad_out": tmp_path / "x.txt",
+        "out_is_dir": tmp_path / "x.png",
+        "out_under_a_file": tmp_path / "afile" / "x.png",
+    }.get(case)
+    (tmp_path / "afile").write_text("precious\n")
     if case == "out_is_dir":
         out.mkdir()
     out = out or tmp_path / "x.png"
@@ -113,3 +133,4 @@ def test_bad_input_is_one_line_exit_2(case, needle, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0], err
     assert not (tmp_path / "x.png").is_file() and not (tmp_path / "x.txt").exists()
+    assert (tmp_path / "afile").read_text() == "precious\n"
