@@ -462,15 +462,23 @@ def validate(cfg: Config) -> None:
             f"train.seed + train.seeds must not exceed {SEED_LIMIT} (32-bit PRNG seeds), "
             f"got {cfg.train.seed} + {cfg.train.seeds}"
         )
-    runs, group = run_count(cfg), cfg.train.update_group
-    if group and runs % group:
-        raise ConfigError(
-            f"train.update_group={group} does not divide the {runs} runs (sweep points x "
-            f"seeds); choose a divisor of {runs} (0 = all at once)"
-        )
+    resolve_update_group(cfg.train.update_group, run_count(cfg))
     for point in sweep_points(cfg):
         where = f" (at sweep point {point})" if point else ""
         _check_point(point_config(cfg, point), where)
+
+
+def resolve_update_group(group: int, num_runs: int) -> int:
+    """Runs whose gradient steps run side by side: ``group`` (0 = all ``num_runs``).
+
+    ConfigError unless it divides the runs (sweep points x seeds)."""
+    group = group or num_runs
+    if num_runs % group:
+        raise ConfigError(
+            f"train.update_group={group} does not divide the {num_runs} runs (sweep points "
+            f"x seeds); choose a divisor of {num_runs} (0 = all at once)"
+        )
+    return group
 
 
 def sweep_points(cfg: Config) -> list[dict[str, Any]]:

@@ -19,7 +19,7 @@ import numpy as np
 
 from mbvd_jax.algos import get_algo
 from mbvd_jax.collect import collect_runs, empty_episode, split_each
-from mbvd_jax.config import Config, point_config, sweep_points
+from mbvd_jax.config import Config, point_config, resolve_update_group, sweep_points
 from mbvd_jax.learner import (
     Learner,
     resolve_target_scan,
@@ -72,13 +72,7 @@ def check_supported(cfg: Config, env) -> None:
 
 def update_group(cfg: Config, num_runs: int) -> int:
     """Runs whose gradient steps run side by side (``train.update_group``; 0 = all)."""
-    group = cfg.train.update_group or num_runs
-    if num_runs % group:
-        raise ValueError(
-            f"train.update_group={group} does not divide the {num_runs} runs; choose a "
-            f"divisor of {num_runs} (0 = all at once)"
-        )
-    return group
+    return resolve_update_group(cfg.train.update_group, num_runs)
 
 
 def build_learner(cfg: Config, env) -> Learner:

@@ -74,9 +74,8 @@ def test_bad_values_name_the_field(data, needle):
 
 def test_bounds_accept_their_edges():
     """The largest seeds, a group that divides sweep points x seeds, gamma 1."""
-    last = 2**32 - 2**16
-    cfg = C.from_dict({"train": {"seed": last - 2, "seeds": 2, "gamma": 1.0}})
-    assert cfg.train.seed + cfg.train.seeds == last
+    cfg = C.from_dict({"train": {"seed": C.SEED_LIMIT - 2, "seeds": 2, "gamma": 1.0}})
+    assert cfg.train.seed == 2**32 - 2**16 - 2 and cfg.train.gamma == 1.0
     swept = {"train": {"seeds": 2, "update_group": 4}, "sweep": {"train.lr": [1e-3, 1e-4]}}
     assert C.run_count(C.from_dict(swept)) == 4
     assert C.from_dict({"train": {"total_steps": 2**31 - 1}}).train.total_steps == 2**31 - 1
