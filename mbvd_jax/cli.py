@@ -43,21 +43,23 @@ def prng_seed(text: str) -> int:
 
 
 def prepare_output_file(path: str | Path, flag: str) -> Path:
-    """Check, before any work, that ``path`` can be written as a file; make its folder.
+    """Check, before any work, that ``path`` can be written as a file.
 
-    Raises UsageError naming ``flag`` when the path is a directory or its folder
-    cannot be made or written (a file in the way, no permission).
+    Makes nothing: the writer makes the missing folders once there is something to
+    write, so a command that fails later leaves no empty folder behind. Raises
+    UsageError naming ``flag`` when the path is a directory, a file stands where a
+    folder must be, or the nearest existing folder is not writable.
     """
     path = Path(path)
     if path.is_dir():
         raise UsageError(f"{flag} {path} is a directory, not a file")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        reason = err.strerror or type(err).__name__
-        raise UsageError(f"{flag} {path}: cannot make folder {path.parent} ({reason})") from None
-    if not os.access(path.parent, os.W_OK):
-        raise UsageError(f"{flag} {path}: its folder {path.parent} is not writable")
+    existing = path.parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UsageError(f"{flag} {path}: cannot make folder {path.parent} ({existing} is a file)")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {path}: its folder {existing} is not writable")
     return path
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from mbvd_jax.cli import run_main
+from mbvd_jax.cli import UsageError, prepare_output_file, run_main
 from mbvd_jax.train import main
 
 
@@ -169,6 +169,18 @@ def test_run_dir_that_is_a_file_or_cannot_be_made(capsys, tmp_path):
     code, err = run(["--env", "hopper_3x1", "--run-dir", str(afile / "sub")], capsys)
     assert code == 2 and len(err) == 1 and "is a file" not in err[0], err
     assert "cannot create run directory" in err[0], err
+
+
+def test_output_file_is_checked_without_making_anything(tmp_path):
+    out = tmp_path / "a" / "b" / "x.png"
+    assert prepare_output_file(out, "--out") == out
+    assert not (tmp_path / "a").exists()  # the writer makes the folders, once it writes
+    (tmp_path / "afile").write_text("precious\n")
+    with pytest.raises(UsageError, match=r"cannot make folder .*afile/sub \(.*afile is a file\)"):
+        prepare_output_file(tmp_path / "afile" / "sub" / "x.png", "--out")
+    with pytest.raises(UsageError, match="is a directory, not a file"):
+        prepare_output_file(tmp_path, "--out")
+    assert (tmp_path / "afile").read_text() == "precious\n"
 
 
 def test_overwrite_refused_by_a_config_check_keeps_the_old_run(capsys, tmp_path):

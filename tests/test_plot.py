@@ -127,10 +127,12 @@ def test_bad_input_is_one_line_exit_2(case, needle, tmp_path, capsys):
     (tmp_path / "afile").write_text("precious\n")
     if case == "out_is_dir":
         out.mkdir()
-    out = out or tmp_path / "x.png"
+    # A folder still to be made: a refused command must not leave it behind.
+    out = out or tmp_path / "new" / "x.png"
     argv = [str(run)] + ([] if case == "no_out" else ["--out", str(out)])
     assert run_main(plot.main, argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0], err
     assert not (tmp_path / "x.png").is_file() and not (tmp_path / "x.txt").exists()
+    assert not (tmp_path / "new").exists()
     assert (tmp_path / "afile").read_text() == "precious\n"
