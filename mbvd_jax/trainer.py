@@ -70,11 +70,6 @@ def check_supported(cfg: Config, env) -> None:
         )
 
 
-def update_group(cfg: Config, num_runs: int) -> int:
-    """Runs whose gradient steps run side by side (``train.update_group``; 0 = all)."""
-    return resolve_update_group(cfg.train.update_group, num_runs)
-
-
 def build_learner(cfg: Config, env) -> Learner:
     check_supported(cfg, env)
     algo = get_algo(cfg.algo)
@@ -189,7 +184,7 @@ def make_train(cfg: Config, env) -> Trainer:
             last_sync=jnp.int32(0),
         )
 
-    group = update_group(cfg, len(runs))
+    group = resolve_update_group(cfg.train.update_group, len(runs))
 
     def collect_store(ts: TrainState):
         """All runs' collection of E episodes each into their replays (leaves [R, ...])."""
