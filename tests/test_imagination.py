@@ -140,6 +140,10 @@ def test_method_shapes():
     )
     assert not jnp.allclose(logits[:, 0], logits[:, 1])
     assert p["params"]["prior_decoder"]["action_decoders"]["hidden"]["kernel"].shape == (N, Z, M)
+    # One action embedding shared by the agents; their codes sit side by side in the trunk.
+    prior = p["params"]["prior_net"]
+    assert prior["action_embed"]["kernel"].shape == (A, 4)
+    assert prior["trunk"]["hidden"]["kernel"].shape == (M + 4 * N, M)
 
 
 def test_parameter_count_independent_of_horizon():
