@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|g32|target|target-short|rk4|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|g32|g32-16|target|target-short|rk4|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
 #   >= 12 min: goals (with .whl), then others     >= 8 min: short (with .whl)
-#   >= 6.5 min: g32 (with .whl)     >= 6 min: min (with .whl)
+#   >= 6.5 min: g32 (with .whl)     >= 6 min: min (with .whl)     >= 5 min: g32-16 (with .whl)
 # (8 seeds x 32 envs, the 15,000 env steps/s goal, was measured by `min` on an H200.)
 # .whl: CPython 3.12 wheels of mujoco, mujoco-mjx and their small dependencies
 # (`pip download --no-deps`), for a GPU machine without network access whose Python lacks
@@ -63,8 +63,8 @@ hopper32() {
 # H100's memory at 0.75 and 0.9 of the card (2026-12-15); a row that does not fit is
 # recorded as such and the next runs.
 mbvd32() {
-  bench train_32 300 train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
-    --physics fast_scan --remat --target-scan paired --buffer-size 1000 --update-group 16 0
+  bench train_32 "${1:-300}" train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
+    --physics fast_scan --remat --target-scan paired --buffer-size 1000 --update-group ${2:-16 0}
 }
 # quickest JSON...: the profile with the lowest latency at batch 128 in those that exist.
 quickest() { python3 benchmarks/quickest_profile.py "$@" --batch 128 || echo fast; }
@@ -197,6 +197,11 @@ case "${1:-env}" in
   g32)
     # About 5 minutes, the least for the 32-seed goal: MBVD at 32 seeds x 16 envs alone.
     mbvd32
+    ;;
+  g32-16)
+    # About 3.5 minutes, when only a start's worth of time is left: g32 with 16 seeds'
+    # gradient steps at a time only (the group likelier to fit an H100).
+    mbvd32 180 16
     ;;
   others)
     # About 9.5 minutes: hopper_3x1 and humanoid_17x1 (the largest state) at 8 seeds x 32
