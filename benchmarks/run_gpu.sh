@@ -57,11 +57,11 @@ hopper32() {
     --envs-per-seed 32 $T --buffer-size 1000
 }
 # mbvd32 [SECONDS [GROUPS]]: MBVD at 32 seeds x 16 envs with every memory lever: remat,
-# the paired target scan and a 1000-episode replay (the carry 2.6 instead of 12.8 GB; the step time does
-# not depend on the capacity), 16 seeds' gradient steps at a time, then all 32 at once
-# (train.update_group: half the update's scratch). With remat alone it ran out of an
-# H100's memory at 0.75 and 0.9 of the card (2026-12-15); a row that does not fit is
-# recorded as such and the next runs. (Defaults: 300 s, groups 16 then 0.)
+# the paired target scan and a 1000-episode replay (the carry 2.6 instead of 12.8 GB;
+# the step time does not depend on the capacity), 16 seeds' gradient steps at a time,
+# then all 32 at once (train.update_group: half the update's scratch). With remat alone
+# it ran out of an H100's memory at 0.75 and 0.9 of the card (2026-12-15); a row that
+# does not fit is recorded as such and the next runs. (Defaults: 300 s, groups 16 0.)
 mbvd32() {
   bench train_32 "${1:-300}" train_throughput --algos mbvd --seeds 32 --envs-per-seed 16 $T \
     --physics fast_scan --remat --target-scan paired --buffer-size 1000 --update-group ${2:-16 0}
