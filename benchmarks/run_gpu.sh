@@ -199,8 +199,8 @@ case "${1:-env}" in
     mbvd32
     ;;
   g32-16)
-    # About 3.5 minutes, when only a start's worth of time is left: g32 with 16 seeds'
-    # gradient steps at a time only (the group likelier to fit an H100).
+    # About 3.5 minutes (5 with the machine's start), the least for the 32-seed goal: g32
+    # with 16 seeds' gradient steps at a time only (the group likelier to fit an H100).
     mbvd32 180 16
     ;;
   others)
