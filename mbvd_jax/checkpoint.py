@@ -24,6 +24,7 @@ import io
 import json
 import os
 import sys
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -158,21 +159,31 @@ def nonfinite_runs(ts) -> np.ndarray:
     return np.flatnonzero(~ok)
 
 
+def _is_late_read(unraisable) -> bool:
+    """Whether an unraisable report is a read that found Orbax's event loop closed."""
+    err = unraisable.exc_value
+    if not (isinstance(err, RuntimeError) and str(err) == "Event loop is closed"):
+        return False
+    frames = traceback.extract_tb(unraisable.exc_traceback)
+    return any(frame.name == "call_soon_threadsafe" for frame in frames)
+
+
 def _silence_late_reads() -> None:
     """Drop the reports of reads that finish after a failed restore gave up on them.
 
     When one array of a checkpoint cannot be read, Orbax stops waiting and closes
     its event loop while the other reads are still in flight; each of them then
-    reports "Event loop is closed" as an unraisable exception, dozens of
-    tracebacks after the one-line error. Only those reports are dropped.
+    fails to hand its result to the closed loop and reports "Event loop is closed"
+    as an unraisable exception, dozens of tracebacks after the one-line error.
+    Only those reports are dropped. The filter goes in before a restore starts,
+    since the first late read can land while the failure is still unwinding.
     """
     previous = sys.unraisablehook
     if getattr(previous, "_drops_late_reads", False):
         return
 
     def hook(unraisable):
-        err = unraisable.exc_value
-        if not (isinstance(err, RuntimeError) and str(err) == "Event loop is closed"):
+        if not _is_late_read(unraisable):
             previous(unraisable)
 
     hook._drops_late_reads = True
@@ -226,10 +237,10 @@ class CheckpointManager:
         self._mngr.save(step, args=ocp.args.Composite(**items))
 
     def _restore_items(self, step: int, **items):
+        _silence_late_reads()
         try:
             return self._mngr.restore(step, args=ocp.args.Composite(**items))
         except Exception as err:  # Orbax raises many types for unreadable or mismatched data
-            _silence_late_reads()
             text = str(err).strip()
             msg = text.splitlines()[0] if text else type(err).__name__
             raise CheckpointError(

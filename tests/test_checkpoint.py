@@ -4,6 +4,7 @@ Everything trains the coordination game of ``toy_env`` (4-step episodes), so a
 whole train() call compiles and runs in seconds.
 """
 
+import asyncio
 import csv
 import os
 import shutil
@@ -12,7 +13,6 @@ import subprocess
 import sys
 import textwrap
 import time
-import types
 from pathlib import Path
 
 import jax
@@ -129,16 +129,39 @@ def test_refused_resume_leaves_the_saved_config(tmp_path):
     assert (run_dir / "config.yaml").read_bytes() == saved
 
 
+class _ReportsOnCollection:
+    """Raises ``fail()`` when collected, which Python reports as unraisable."""
+
+    def __init__(self, fail):
+        self.fail = fail
+
+    def __del__(self):
+        self.fail()
+
+
+def late_read_report(loop):
+    """What a read that completes after Orbax closed ``loop`` reports."""
+    _ReportsOnCollection(lambda: loop.call_soon_threadsafe(print))
+
+
 def test_only_the_late_reads_of_a_failed_restore_are_silenced(monkeypatch):
     seen = []
-    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: seen.append(str(u.exc_value)))
     ckpt._silence_late_reads()
-    ckpt._silence_late_reads()  # installed once, however many restores fail
-    late = types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed"))
-    other = types.SimpleNamespace(exc_value=RuntimeError("disk on fire"))
-    sys.unraisablehook(late)
-    sys.unraisablehook(other)
-    assert seen == [other]
+    ckpt._silence_late_reads()  # installed once, however many restores run
+    loop = asyncio.new_event_loop()
+    loop.close()
+
+    def same_words_elsewhere():
+        raise RuntimeError("Event loop is closed")
+
+    def other():
+        raise RuntimeError("disk on fire")
+
+    late_read_report(loop)
+    _ReportsOnCollection(same_words_elsewhere)
+    _ReportsOnCollection(other)
+    assert seen == ["Event loop is closed", "disk on fire"]
 
 
 def test_restore_round_trip_without_buffer_and_config_check(tmp_path):

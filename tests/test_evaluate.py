@@ -218,7 +218,24 @@ EVAL_SCRIPT = textwrap.dedent("""
     from mbvd_jax.cli import run_main
     from test_evaluate import make_body_env
     train_mod.make_env = make_body_env
+    {prelude}
     sys.exit(run_main(evaluate.main, sys.argv[1:]))
+""")
+
+# Every restore first sees a read land on an event loop Orbax has closed: the
+# slowest order of events, where a late read of a failed restore reports before
+# the failure has reached the CLI.
+LATE_READ_FIRST = textwrap.dedent("""
+    import asyncio
+    import orbax.checkpoint as ocp
+    from test_checkpoint import late_read_report
+    closed = asyncio.new_event_loop()
+    closed.close()
+    original = ocp.CheckpointManager.restore
+    def restore(self, *args, **kwargs):
+        late_read_report(closed)
+        return original(self, *args, **kwargs)
+    ocp.CheckpointManager.restore = restore
 """)
 
 
@@ -230,6 +247,7 @@ EVAL_SCRIPT = textwrap.dedent("""
         # One array unreadable: Orbax's other reads, still in flight, must not each
         # print a traceback after the error line.
         ("no_data", [], "error: cannot restore checkpoint 32"),
+        ("no_data_late_read_first", [], "error: cannot restore checkpoint 32"),
         ("ok", ["--video", "episode.txt"], "error: --video: episode.txt: a video file must end"),
     ],
 )
@@ -244,9 +262,10 @@ def test_error_of_the_real_process_is_its_only_line(
     # In-process tests cannot see this: pytest takes the log records for itself.
     path = tmp_path / "run"
     shutil.copytree(run_dir, path)
-    if case == "no_data":
+    if case.startswith("no_data"):
         shutil.rmtree(path / "checkpoints" / "32" / "state" / "d")
-    script = EVAL_SCRIPT.format(cache=compile_cache, tests=str(TESTS))
+    prelude = LATE_READ_FIRST if case.endswith("late_read_first") else ""
+    script = EVAL_SCRIPT.format(cache=compile_cache, tests=str(TESTS), prelude=prelude)
     proc = subprocess.run(
         [sys.executable, "-c", script, "--run", str(path), *argv],
         capture_output=True,
@@ -317,7 +336,7 @@ def test_video_of_one_seed_is_written(run_dir, tmp_path, compile_cache):  # noqa
     if backend is None:
         pytest.skip("no OpenGL backend renders here (tried MUJOCO_GL=egl and osmesa)")
     out = tmp_path / "episode.mp4"
-    script = EVAL_SCRIPT.format(cache=compile_cache, tests=str(TESTS))
+    script = EVAL_SCRIPT.format(cache=compile_cache, tests=str(TESTS), prelude="")
     proc = subprocess.run(
         [
             sys.executable,
