@@ -1,13 +1,18 @@
-"""The return of the uniformly random joint policy on each task: the results' reference line.
+"""The returns of two fixed policies on each task: the results' reference lines.
 
     python benchmarks/random_policy.py --envs halfcheetah_6x1 hopper_3x1 --episodes 64
 
-Every agent draws each joint's bin uniformly from the K bins at every step (what
-epsilon-greedy with epsilon = 1 does at the start of training), over whole
-episodes of the paper's 1000-step limit, from fresh reset keys. Writes (or
-updates) ``results/random_policy.json``: {task: {mean, std, median, episodes,
-mean_length, episode_limit, seed}}, which ``python -m mbvd_jax.report`` draws as
-the random line.
+The random policy: every agent draws each joint's bin uniformly from the K bins
+at every step (what epsilon-greedy with epsilon = 1 does at the start of
+training). The zero-action policy: every joint's middle bin (torque exactly 0
+for odd K) at every step. A greedy policy that only learns to stop spending the
+control cost beats the random one on halfcheetah by about 200 per 1000 steps
+(E[a^2] = 1/3 per joint under uniform bins, cost 0.1 per unit), so the second
+line says what moving at all is worth. Both over whole episodes of the paper's
+1000-step limit, from the same fresh reset keys. Writes (or updates)
+``results/random_policy.json``: {task: {mean, std, median, episodes,
+mean_length, episode_limit, seed, zero_action: {mean, std, median,
+mean_length}}}, which ``python -m mbvd_jax.report`` draws as dashed lines.
 """
 
 from __future__ import annotations
@@ -26,8 +31,11 @@ import envs
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def random_returns(env, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Returns and lengths float32 [episodes] of uniformly random episodes, run as one batch."""
+def policy_returns(
+    env, episodes: int, seed: int, zero: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Returns and lengths float32 [episodes] of uniformly random episodes (or, with
+    ``zero``, of the middle bin everywhere), run as one batch."""
 
     def one(key):
         k_reset, k_act = jax.random.split(key)
@@ -35,7 +43,10 @@ def random_returns(env, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarra
 
         def step(carry, k):
             state, ret, length, live = carry
-            actions = jax.random.randint(k, env.action_shape, 0, env.num_actions)
+            if zero:
+                actions = jnp.full(env.action_shape, env.num_actions // 2, jnp.int32)
+            else:
+                actions = jax.random.randint(k, env.action_shape, 0, env.num_actions)
             nxt = env.step(state, actions)
             ret = ret + jnp.where(live, nxt.reward, 0.0)
             length = length + live.astype(jnp.int32)
@@ -69,7 +80,8 @@ def main(argv=None) -> int:
     for name in args.envs:
         env = envs.make(name, episode_limit=args.episode_limit)
         t0 = time.time()
-        ret, length = random_returns(env, args.episodes, args.seed)
+        ret, length = policy_returns(env, args.episodes, args.seed)
+        zret, zlength = policy_returns(env, args.episodes, args.seed, zero=True)
         table[name] = {
             "mean": round(float(ret.mean()), 3),
             "std": round(float(ret.std()), 3),
@@ -79,6 +91,12 @@ def main(argv=None) -> int:
             "episode_limit": args.episode_limit,
             "seed": args.seed,
             "device": jax.devices()[0].device_kind,
+            "zero_action": {
+                "mean": round(float(zret.mean()), 3),
+                "std": round(float(zret.std()), 3),
+                "median": round(float(np.median(zret)), 3),
+                "mean_length": round(float(zlength.mean()), 1),
+            },
         }
         print(f"{name}: {table[name]} ({time.time() - t0:.0f} s)", flush=True)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -58,6 +58,22 @@ class EpisodeStats:
     length: jnp.ndarray
 
 
+def action_magnitude(ep: Episode, valid, num_actions: int) -> jnp.ndarray:
+    """Mean squared action of each episode, [...]: the bin's place in its range,
+    u = 2 b / (K - 1) - 1 in [-1, 1], squared and averaged over the valid slots
+    (``ActionSlots.valid``, flattened [m]) of the steps taken.
+
+    1/3 for uniform random bins, 0 for the middle bin (zero torque), 1 for the
+    end bins only. The control cost is proportional to it on the MuJoCo tasks,
+    so it tells a greedy policy that thrashes between end bins from one that
+    moves little.
+    """
+    u = 2.0 * ep.actions.astype(jnp.float32) / (num_actions - 1) - 1.0  # [..., T, m]
+    w = ep.filled[..., None] & jnp.asarray(valid, bool).reshape(-1)  # [..., T, m]
+    total = (u * u * w).sum(axis=(-2, -1))
+    return total / jnp.maximum(w.sum(axis=(-2, -1)), 1)
+
+
 def action_dtype(num_actions: int):
     return jnp.uint8 if num_actions <= 256 else jnp.int32
 

@@ -20,6 +20,8 @@ LEAD_COLUMNS = [
     "train_return",
     "test_return",
     "test_return_std",
+    "test_length",
+    "test_action_sq",
     "sps",
     "wall_time",
 ]

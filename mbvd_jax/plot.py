@@ -10,6 +10,7 @@ algorithm and env of the run's ``config.yaml`` (plus the sweep values).
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import sys
 from collections.abc import Sequence
@@ -136,8 +137,9 @@ def plot_curves(
             c.steps, c.median, marker="o", markersize=3, label=f"{c.label} [{c.seeds} seeds]"
         )
         ax.fill_between(c.steps, c.low, c.high, color=line.get_color(), alpha=0.2, linewidth=0)
-    for label, value in references:
-        ax.axhline(value, color="0.3", linestyle="--", linewidth=1, label=label)
+    # One dash pattern per reference, so two lines at similar returns stay apart.
+    for (label, value), style in zip(references, itertools.cycle(("--", ":", "-.")), strict=False):
+        ax.axhline(value, color="0.3", linestyle=style, linewidth=1, label=label)
     ax.set_xlabel("env steps")
     ax.set_ylabel("test return (median, 25-75%)")
     if title:

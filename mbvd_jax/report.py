@@ -348,6 +348,10 @@ def render_summary(tasks: Sequence[TaskSummary], reps: int, sources: str) -> str
         lines += ["", f"## {t.task}", ""]
         if t.random is not None:
             lines += [f"Random policy: {_random_text(t.random)}.", ""]
+            if isinstance(t.random.get("zero_action"), dict):
+                zero = {"episodes": t.random.get("episodes"), **t.random["zero_action"]}
+                text = _random_text(zero)
+                lines += [f"Zero-action policy (every joint's middle bin): {text}.", ""]
         if t.random_note:
             lines += [t.random_note + ".", ""]
         lines += [
@@ -505,8 +509,13 @@ def group_seeds(sets: Sequence[Seeds]) -> dict[str, list[Seeds]]:
     return tasks
 
 
+def _finite(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
 def read_random(path: Path) -> dict[str, dict]:
-    """{task: {"mean": float, "std": float, "episodes": int}} from a random-policy JSON."""
+    """{task: {"mean": float, "std": float, "episodes": int}} from a random-policy JSON;
+    an entry may hold the zero-action policy's as ``zero_action: {"mean": ..., ...}``."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except OSError as err:
@@ -518,9 +527,11 @@ def read_random(path: Path) -> dict[str, dict]:
             f'{path}: expected {{task: {{"mean": ..., ...}}}}, got a {type(data).__name__}'
         )
     for task, ref in data.items():
-        mean = ref.get("mean") if isinstance(ref, dict) else None
-        if not isinstance(mean, int | float) or isinstance(mean, bool) or not math.isfinite(mean):
+        if not isinstance(ref, dict) or not _finite(ref.get("mean")):
             raise UsageError(f'{path}: task {task} has no numeric "mean"')
+        zero = ref.get("zero_action")
+        if zero is not None and not (isinstance(zero, dict) and _finite(zero.get("mean"))):
+            raise UsageError(f'{path}: task {task}\'s "zero_action" has no numeric "mean"')
     return data
 
 
@@ -629,6 +640,9 @@ def main(argv=None) -> int:
     for summary, groups in zip(summaries, tasks.values(), strict=True):
         ref = summary.random
         refs = [(f"random policy ({_random_text(ref)})", float(ref["mean"]))] if ref else []
+        if ref and isinstance(ref.get("zero_action"), dict):
+            zero = {"episodes": ref.get("episodes"), **ref["zero_action"]}
+            refs.append((f"zero action ({_random_text(zero)})", float(zero["mean"])))
         plot_curves(task_curves(groups), out / f"{safe_name(summary.task)}.png", summary.task, refs)
     sources = f"{len(run_dirs)} run directories" + (
         f", random policy from {random_path}" if random_path else ""

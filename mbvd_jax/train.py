@@ -324,7 +324,8 @@ def train(
             test = None
             if steps >= next_eval or steps >= cfg.train.total_steps:
                 eval_key, k = jax.random.split(eval_key)
-                last_test = np.asarray(trainer.evaluate(ts, k))
+                evaluation = jax.device_get(trainer.evaluate_stats(ts, k))
+                last_test = np.asarray(evaluation["returns"])
                 test = last_test
                 next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
             wall = time.perf_counter() - t_start
@@ -332,7 +333,10 @@ def train(
                 row.update(run=r, seed=runs[r].seed, sps=sps, wall_time=wall, **runs[r].point)
                 if test is not None:
                     row.update(
-                        test_return=float(test[r].mean()), test_return_std=float(test[r].std())
+                        test_return=float(test[r].mean()),
+                        test_return_std=float(test[r].std()),
+                        test_length=float(np.mean(evaluation["lengths"][r])),
+                        test_action_sq=float(np.mean(evaluation["action_sq"][r])),
                     )
             writer.write(rows, labels)
             median = (

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mbvd_jax.algos import get_algo
-from mbvd_jax.collect import collect_runs, empty_episode, split_each
+from mbvd_jax.collect import action_magnitude, collect_runs, empty_episode, split_each
 from mbvd_jax.config import Config, point_config, resolve_update_group, sweep_points
 from mbvd_jax.horizon import AdaptiveHorizon
 from mbvd_jax.learner import (
@@ -136,6 +136,8 @@ class Trainer:
       init: ``init() -> TrainState`` with a leading run axis [R].
       chunk: ``chunk(ts) -> (ts, metrics)``; metrics leaves are [R, iterations].
       evaluate: ``evaluate(ts, key) -> returns [R, eval_episodes]`` (greedy).
+      evaluate_stats: the same episodes' ``{"returns", "lengths", "action_sq"}``,
+        each [R, eval_episodes] (``action_sq``: ``collect.action_magnitude``).
       runs: the R runs, in axis order.
       iterations_per_chunk: iterations (each E episodes) per chunk call.
       update_group: runs whose gradient steps run side by side (resolved
@@ -145,6 +147,7 @@ class Trainer:
     init: Any
     chunk: Any
     evaluate: Any
+    evaluate_stats: Any
     runs: list[RunInfo]
     iterations_per_chunk: int
     learner: Learner
@@ -259,8 +262,8 @@ def make_train(cfg: Config, env) -> Trainer:
         return ts, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [R, iters]
 
     def eval_runs(ts, keys):
-        """Every run's greedy returns [R, eval_episodes]."""
-        _, stats = collect_runs(
+        """Every run's greedy returns, lengths and action magnitudes [R, eval_episodes]."""
+        episodes, stats = collect_runs(
             env,
             learner.agent,
             ts.params["agent"],
@@ -270,7 +273,8 @@ def make_train(cfg: Config, env) -> Trainer:
             cfg.run.eval_episodes,
             state_dtype,
         )
-        return stats.ret
+        magnitude = action_magnitude(episodes, learner.slots.valid, env.num_actions)
+        return {"returns": stats.ret, "lengths": stats.length, "action_sq": magnitude}
 
     # One run's parameter init, compiled once and called for each run: the flax
     # inits' many small random draws compile in about half the time unbatched
@@ -290,13 +294,17 @@ def make_train(cfg: Config, env) -> Trainer:
     chunk = jax.jit(chunk_runs, donate_argnums=0)
     evaluate_v = jax.jit(eval_runs)
 
-    def evaluate(ts, key):
+    def evaluate_stats(ts, key):
         return evaluate_v(ts, jax.random.split(key, len(runs)))
+
+    def evaluate(ts, key):
+        return evaluate_stats(ts, key)["returns"]
 
     return Trainer(
         init=init,
         chunk=chunk,
         evaluate=evaluate,
+        evaluate_stats=evaluate_stats,
         runs=runs,
         iterations_per_chunk=iters,
         learner=learner,

@@ -290,6 +290,12 @@ def check_run_dir(run_dir):
     assert {r["seed"] for r in rows} == {"0", "1"}
     assert {"env_steps", "train_return", "test_return", "loss_td", "sps"} <= set(rows[0])
     assert any(r["test_return"] for r in rows)
+    # Every evaluated row says how long the greedy episodes ran (the limit is 15)
+    # and how hard they pushed, a squared place in [-1, 1].
+    for r in rows:
+        if r["test_return"]:
+            assert 1 <= float(r["test_length"]) <= 15
+            assert 0 <= float(r["test_action_sq"]) <= 1
     assert list((run_dir / "tensorboard").iterdir())
     assert (run_dir / "checkpoints").is_dir()
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from toy_env import CoordinationGame
 
-from mbvd_jax.collect import check_interval, collect, collect_runs
+from mbvd_jax.collect import Episode, action_magnitude, check_interval, collect, collect_runs
 from mbvd_jax.networks import AgentRNN, agent_inputs
 
 
@@ -184,3 +184,31 @@ def test_collect_stores_the_observed_state_the_agents_act_on():
     np.testing.assert_array_equal(greedy(ep.state), ep.actions)
     # The clipped state would have given other actions: the check can tell them apart.
     assert (greedy(global_states(learner, ep.state)) != ep.actions).any()
+
+
+def test_action_magnitude_by_hand():
+    """K = 5 bins sit at u = -1, -0.5, 0, 0.5, 1. Episode 0 takes 2 steps of 2 slots,
+    the second slot padding: bins 0 and 3 on the valid slot, u^2 = 1 and 0.25, mean
+    0.625; its third step is not taken and its padding slot holds end bins that must
+    not count. Episode 1 takes no step: 0, not NaN."""
+    actions = jnp.array([[[0, 4], [3, 4], [4, 4]], [[4, 4], [4, 4], [4, 4]]], jnp.uint8)
+    filled = jnp.array([[True, True, False], [False, False, False]])
+    ep = Episode(
+        state=jnp.zeros((2, 4, 1)),
+        actions=actions,
+        reward=jnp.zeros((2, 3)),
+        terminated=jnp.zeros((2, 3), bool),
+        filled=filled,
+    )
+    valid = np.array([[True, False]])  # one agent, a real joint and a padding slot
+    np.testing.assert_allclose(action_magnitude(ep, valid, 5), [0.625, 0.0])
+    # Uniform bins average to 1/3 in the limit; exactly (K + 1) / (3 (K - 1)) over
+    # one of each: 0.5 for K = 5.
+    every = Episode(
+        state=jnp.zeros((1, 6, 1)),
+        actions=jnp.arange(5, dtype=jnp.uint8)[None, :, None],
+        reward=jnp.zeros((1, 5)),
+        terminated=jnp.zeros((1, 5), bool),
+        filled=jnp.ones((1, 5), bool),
+    )
+    np.testing.assert_allclose(action_magnitude(every, np.ones((1, 1), bool), 5), [0.5])

@@ -219,7 +219,16 @@ def results_tree(root):
             algo=algo,
         )
     (root / "random_policy.json").write_text(
-        json.dumps({"hopper_3x1": {"mean": 18.0, "std": 2.5, "episodes": 100}})
+        json.dumps(
+            {
+                "hopper_3x1": {
+                    "mean": 18.0,
+                    "std": 2.5,
+                    "episodes": 100,
+                    "zero_action": {"mean": 9.25, "std": 0.5},
+                }
+            }
+        )
     )
     return root
 
@@ -246,6 +255,7 @@ def test_command_writes_figure_summary_and_json(tmp_path, capsys):
     assert "| mbvd > my_vdn | 1.00 [1.00, 1.00] |" in text
     assert text.index("mbvd > qmix") < text.index("mbvd > my_vdn")  # the baseline first
     assert "Random policy: 18.00 ± 2.50 over 100 episodes." in text
+    assert "Zero-action policy (every joint's middle bin): 9.25 ± 0.50 over 100 episodes." in text
     data = json.loads((out / "marl_eval.json").read_text())
     tasks = data["MaMuJoCo-MJX"]
     assert set(tasks["hopper_3x1"]) == {"mbvd", "qmix", "my_vdn"}
@@ -276,6 +286,7 @@ def test_summary_numbers_for_auc_over_the_whole_grid(tmp_path):
         ("out_is_a_file", "is a file, not a folder"),
         ("random_missing", "--random"),
         ("random_bad", 'has no numeric "mean"'),
+        ("zero_bad", '"zero_action" has no numeric "mean"'),
         ("unknown_candidate", "--candidate sac: no such algorithm"),
         ("no_rliable", 'pip install -e ".[report]"'),
     ],
@@ -309,6 +320,10 @@ def test_bad_input_is_one_line_exit_2(case, needle, tmp_path, capsys, monkeypatc
         extra = ["--random", str(tmp_path / "none.json")]
     if case == "random_bad":
         (results / "random_policy.json").write_text('{"hopper_3x1": {"std": 1}}')
+    if case == "zero_bad":
+        (results / "random_policy.json").write_text(
+            '{"hopper_3x1": {"mean": 1, "zero_action": {"mean": "x"}}}'
+        )
     if case == "unknown_candidate":
         extra = ["--candidate", "sac"]
     if case == "no_rliable":
