@@ -53,6 +53,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--eval-every", type=int, default=25_000, help="env steps between evals")
     p.add_argument("--eval-episodes", type=int, default=8)
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=V1,V2",
+        help="train every value in one program per algorithm (the report labels each point)",
+    )
     p.add_argument("--tag", default="", help="suffix of the algorithm folders (a variant)")
     p.add_argument("--results", default=str(ROOT / "results"), help="evidence folder")
     p.add_argument("--work", default="/tmp/mbvd_reproduce", help="run directories")
@@ -125,6 +132,8 @@ def train_command(args: argparse.Namespace, algo: str, run_dir: Path) -> list[st
     ]
     for s in sets:
         cmd += ["--set", s]
+    for s in args.sweep:
+        cmd += ["--sweep", s]
     return cmd
 
 
