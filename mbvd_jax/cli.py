@@ -42,6 +42,18 @@ def prng_seed(text: str) -> int:
     return value
 
 
+def _check_can_make(folder: Path, flag: str, path: Path) -> None:
+    """UsageError naming ``flag`` unless ``folder`` exists or can be made (its nearest
+    existing ancestor is a writable folder); makes nothing."""
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UsageError(f"{flag} {path}: cannot make folder {folder} ({existing} is a file)")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {path}: folder {existing} is not writable")
+
+
 def prepare_output_file(path: str | Path, flag: str) -> Path:
     """Check, before any work, that ``path`` can be written as a file.
 
@@ -53,13 +65,17 @@ def prepare_output_file(path: str | Path, flag: str) -> Path:
     path = Path(path)
     if path.is_dir():
         raise UsageError(f"{flag} {path} is a directory, not a file")
-    existing = path.parent
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        raise UsageError(f"{flag} {path}: cannot make folder {path.parent} ({existing} is a file)")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise UsageError(f"{flag} {path}: its folder {existing} is not writable")
+    _check_can_make(path.parent, flag, path)
+    return path
+
+
+def prepare_output_folder(path: str | Path, flag: str) -> Path:
+    """Check, before any work, that ``path`` is a folder or can be made one; makes
+    nothing (as :func:`prepare_output_file`)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{flag} {path} is a file, not a folder")
+    _check_can_make(path, flag, path)
     return path
 
 

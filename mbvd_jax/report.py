@@ -50,7 +50,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import re
 import sys
 from collections.abc import Iterator, Sequence
@@ -60,7 +59,13 @@ from pathlib import Path
 import numpy as np
 
 from mbvd_jax import config as C
-from mbvd_jax.cli import OneLineParser, UsageError, prepare_output_file, run_main
+from mbvd_jax.cli import (
+    OneLineParser,
+    UsageError,
+    prepare_output_file,
+    prepare_output_folder,
+    run_main,
+)
 from mbvd_jax.plot import Curve, plot_curves, quartiles, read_test_returns
 
 # The evaluations averaged into a seed's final return: one evaluation is a few
@@ -563,20 +568,6 @@ def safe_name(task: str) -> str:
     return re.sub(r"[^\w.-]", "_", task)
 
 
-def check_out_folder(out: Path) -> Path:
-    """UsageError unless ``out`` is a folder, or one that can be made; makes nothing."""
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} is a file, not a folder")
-    existing = out
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        raise UsageError(f"--out {out}: cannot make folder {out} ({existing} is a file)")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise UsageError(f"--out {out}: folder {existing} is not writable")
-    return out
-
-
 def build_parser() -> OneLineParser:
     p = OneLineParser(
         prog="python -m mbvd_jax.report",
@@ -613,7 +604,7 @@ def main(argv=None) -> int:
     if args.reps < 1:
         raise UsageError(f"--reps must be at least 1, got {args.reps}")
     require_rliable()
-    out = check_out_folder(Path(args.out))
+    out = prepare_output_folder(args.out, "--out")
     summary_path = prepare_output_file(out / "summary.md", "--out")
     json_path = prepare_output_file(
         Path(args.json) if args.json else out / "marl_eval.json", "--json"
