@@ -6,11 +6,12 @@
 # and config.yaml land in
 # $OUT/TASK/<algo>/ as they train (the layout of results/, two folders down so they come
 # back), with reproduce.json and the log; copy $OUT/TASK into results/ and commit it.
-# Planned phases (docs/results.md, "GPU plan"):
-#   bash benchmarks/gpu_reproduce.sh halfcheetah_6x1           # mbvd qmix vdn, 5 seeds, 1M steps
-#   bash benchmarks/gpu_reproduce.sh hopper_3x1                # as far as the deadline allows
+# Planned phases (docs/results.md, "GPU plan"), one algorithm per call: processes
+# sharing a card time-share it, so one program per call is the fastest layout.
+#   bash benchmarks/gpu_reproduce.sh halfcheetah_6x1 --algos mbvd   # then qmix, vdn
+#   bash benchmarks/gpu_reproduce.sh hopper_3x1 --algos mbvd        # as far as the deadline allows
 #   bash benchmarks/gpu_reproduce.sh halfcheetah_6x1 --algos qmix --envs-per-seed 1 \
-#     --total-steps 100000 --tag e1                            # the faithful protocol, then
+#     --total-steps 100000 --tag e1                                # the faithful protocol, then
 #   bash benchmarks/gpu_reproduce.sh halfcheetah_6x1 --algos qmix --total-steps 100000 --tag e32
 set -uo pipefail
 task=${1:?usage: gpu_reproduce.sh TASK [reproduce.py args...]}; shift
