@@ -107,13 +107,6 @@ def run_main(main, argv=None) -> int:
         return 130
 
 
-def preset_files(env_name: str, algo: str) -> list[Path]:
-    """The repository's scenario and algorithm YAMLs that apply, if present."""
-    safe_name = env_name.replace("|", "_")
-    files = [CONFIG_DIR / "algo" / f"{algo}.yaml", CONFIG_DIR / "env" / f"{safe_name}.yaml"]
-    return [f for f in files if f.is_file()]
-
-
 def _first_given(*values):
     return next(v for v in values if v is not None)
 
@@ -127,7 +120,7 @@ def assemble_config(
     sweeps: list[str],
     extra: dict,
 ) -> C.Config:
-    """Defaults < algo and scenario presets < --config files, in order < flags < --set < --sweep."""
+    """Defaults < --config files, in order < flags < --set < --sweep."""
     user: dict = {}
     for path in config_files:
         user = C.merge(user, C.load_yaml(path))
@@ -137,14 +130,11 @@ def assemble_config(
     # A name given but empty is an error, not a request for the default.
     algo = _first_given(algo, user.get("algo"), C.Config().algo)
     env_name = _first_given(env_name, env_section.get("name"), C.EnvConfig().name)
-    # Checked here, before the names pick preset files.
+    # Checked here, before anything is built from them.
     for field, value in (("algo", algo), ("env.name", env_name)):
         if not isinstance(value, str) or not value.strip():
             raise C.ConfigError(f"{field}: expected a name (a non-empty string), got {value!r}")
-    data: dict = {}
-    for f in preset_files(env_name, algo):
-        data = C.merge(data, C.load_yaml(f))
-    data = C.merge(data, user)
+    data = user
     data = C.set_dotted(data, "algo", algo)
     data = C.set_dotted(data, "env.name", env_name)
     for key, value in extra.items():

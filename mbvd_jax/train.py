@@ -27,8 +27,7 @@ def build_parser() -> OneLineParser:
     p = OneLineParser(
         prog="python -m mbvd_jax.train",
         description="Train a value-decomposition learner on a multi-agent MuJoCo (MJX) task. "
-        "Config precedence: defaults < configs/algo/ALGO.yaml < configs/env/ENV.yaml < "
-        "--config < flags < --set < --sweep.",
+        "Config precedence: defaults < --config < flags < --set < --sweep.",
         epilog="Algorithms (--algo):\n  "
         + "\n  ".join(f"{name:<8} {spec.summary}" for name, spec in ALGOS.items())
         + "\n\nConfig fields (set with --set section.key=value):\n  "
