@@ -79,6 +79,16 @@ def prepare_output_folder(path: str | Path, flag: str) -> Path:
     return path
 
 
+def check_seed_index(index: int, num_runs: int) -> int:
+    """UsageError unless ``index`` picks one of a run directory's ``num_runs`` runs."""
+    if not 0 <= index < num_runs:
+        raise UsageError(
+            f"--seed-index {index} is out of range: the run holds {num_runs} runs "
+            f"(0..{num_runs - 1})"
+        )
+    return index
+
+
 def check_run_dir(run_dir: Path) -> Path:
     """UsageError unless ``run_dir`` is a directory holding a run (its config.yaml)."""
     if run_dir.exists() and not run_dir.is_dir():

@@ -34,6 +34,7 @@ from mbvd_jax.cli import (
     OneLineParser,
     UsageError,
     check_run_dir,
+    check_seed_index,
     prepare_output_file,
     prng_seed,
     run_main,
@@ -217,12 +218,7 @@ def main(argv=None) -> int:
         prepare_output_file(args.video, "--video")
     run_dir = Path(args.run)
     cfg = load_run_config(run_dir)
-    num_runs = C.run_count(cfg)
-    if not 0 <= args.seed_index < num_runs:
-        raise UsageError(
-            f"--seed-index {args.seed_index} is out of range: the run holds "
-            f"{num_runs} runs (0..{num_runs - 1})"
-        )
+    check_seed_index(args.seed_index, C.run_count(cfg))
     if args.video and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
         # Must precede the first import of mujoco, which reads it once.
         os.environ["MUJOCO_GL"] = "egl"

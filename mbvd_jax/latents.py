@@ -26,7 +26,14 @@ from flax import struct
 
 from mbvd_jax import config as C
 from mbvd_jax.algos import get_algo
-from mbvd_jax.cli import OneLineParser, UsageError, prepare_output_file, prng_seed, run_main
+from mbvd_jax.cli import (
+    OneLineParser,
+    UsageError,
+    check_seed_index,
+    prepare_output_file,
+    prng_seed,
+    run_main,
+)
 from mbvd_jax.collect import collect
 from mbvd_jax.evaluate import load_run_config, restore
 from mbvd_jax.learner import agent_forward, time_major, valid_states
@@ -251,12 +258,7 @@ def main(argv=None) -> int:
         raise UsageError(f"--out must name a .png file, got {args.out}")
     prepare_output_file(args.out, "--out")
     cfg = read_config(run_dir)
-    runs = C.run_count(cfg)
-    if not 0 <= args.seed_index < runs:
-        raise UsageError(
-            f"--seed-index must be in [0, {runs - 1}] (the run has {runs} runs), "
-            f"got {args.seed_index}"
-        )
+    check_seed_index(args.seed_index, C.run_count(cfg))
     play_cfg = cfg
     if args.episode_steps is not None:
         play_cfg = C.replace_dotted(cfg, "env.episode_limit", args.episode_steps)

@@ -436,25 +436,24 @@ def main(argv=None) -> int:
         "train.total_steps": args.total_steps,
         "run.devices": args.devices,
     }
+    config_files = args.config
     if (
         args.resume
         and args.run_dir
         and (Path(args.run_dir) / "config.yaml").is_file()
         and not (args.env or args.algo or args.config or args.set or args.sweep)
     ):
-        cfg = C.from_dict(C.load_yaml(Path(args.run_dir) / "config.yaml"))
-        for key, value in extra.items():
-            if value is not None:
-                cfg = C.replace_dotted(cfg, key, value)
-    else:
-        cfg = assemble_config(
-            env_name=args.env,
-            algo=args.algo,
-            config_files=args.config,
-            sets=args.set,
-            sweeps=args.sweep,
-            extra=extra,
-        )
+        # A bare --resume continues the saved config; the same assembly as a fresh
+        # run's, so --seeds and --total-steps are checked and coerced alike.
+        config_files = [str(Path(args.run_dir) / "config.yaml")]
+    cfg = assemble_config(
+        env_name=args.env,
+        algo=args.algo,
+        config_files=config_files,
+        sets=args.set,
+        sweeps=args.sweep,
+        extra=extra,
+    )
     # Bad scenarios and device counts fail before the run directory is touched.
     env = make_env(cfg)
     check_devices(cfg)
