@@ -99,6 +99,8 @@ train:  # training
   grad_clip: 10.0
   # discount (sweepable)
   gamma: 0.99
+  # TD(lambda) targets over the stored episode: 0 is the paper's one-step target, 1 the discounted return to the episode's end (bootstrapped there) (sweepable)
+  td_lambda: 0.0
   # hard target update interval in episodes (sweepable)
   target_update_episodes: 200
   # epsilon at the start of annealing (sweepable)

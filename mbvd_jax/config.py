@@ -220,6 +220,14 @@ class TrainConfig:
     rms_eps: float = _f(1e-5, "RMSProp epsilon", low=0.0, low_open=True)
     grad_clip: float = _f(10.0, "global-norm gradient clip", sweep=True, low=0.0, low_open=True)
     gamma: float = _f(0.99, "discount", sweep=True, low=0.0, high=1.0)
+    td_lambda: float = _f(
+        0.0,
+        "TD(lambda) targets over the stored episode: 0 is the paper's one-step target, "
+        "1 the discounted return to the episode's end (bootstrapped there)",
+        sweep=True,
+        low=0.0,
+        high=1.0,
+    )
     target_update_episodes: int = _f(
         200, "hard target update interval in episodes", sweep=True, low=1
     )

@@ -13,7 +13,13 @@ from flax import struct
 from mbvd_jax.algos import AlgoSpec
 from mbvd_jax.collect import Episode
 from mbvd_jax.horizon import AdaptiveHorizon
-from mbvd_jax.losses import double_q_next_actions, gather_q, masked_mean, td_loss, td_targets
+from mbvd_jax.losses import (
+    double_q_next_actions,
+    gather_q,
+    lambda_targets,
+    masked_mean,
+    td_loss,
+)
 from mbvd_jax.networks import AgentRNN, agent_inputs, unroll_agent, unroll_agent_pair
 from mbvd_jax.normalize import normalize
 from mbvd_jax.replay import buffer_can_sample, buffer_sample
@@ -196,7 +202,8 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     next_q_tot = learner.mixer.apply(
         target_params["mixer"], target_chosen, jax.lax.stop_gradient(mixer_state[1:])
     )
-    y = td_targets(batch.reward, batch.terminated.astype(jnp.float32), next_q_tot, hp.gamma)
+    terminated = batch.terminated.astype(jnp.float32)
+    y = lambda_targets(batch.reward, terminated, next_q_tot, hp.gamma, hp.td_lambda)
     mask = batch.filled.astype(jnp.float32)
     td = td_loss(q_tot, y, mask)
     metrics["loss_td"] = td

@@ -36,6 +36,31 @@ def td_targets(
     return rewards + gamma * not_done * next_q_tot
 
 
+def lambda_targets(
+    rewards: jax.Array, terminated: jax.Array, next_q_tot: jax.Array, gamma, lam
+) -> jax.Array:
+    """TD(lambda) targets over whole episodes, all `[T, B]` (time axis 0).
+
+    `y_t = r_t + gamma (1 - terminated_t) ((1 - lam) next_q_tot_t + lam y_{t+1})`,
+    with `y_T = next_q_tot_{T-1}` past the last step: lam = 0 is :func:`td_targets`
+    (returned exactly, so the paper's setting is unchanged), lam = 1 the discounted
+    rewards to the end of the stored episode plus its bootstrap there. A
+    termination cuts both the bootstrap and the recursion, so the steps after an
+    episode's end (padding) never reach the steps before it. `gamma` and `lam`
+    may be traced (per-seed sweeps).
+    """
+    not_done = 1.0 - terminated.astype(rewards.dtype)
+
+    def back(later, xs):
+        r, nd, q_next = xs
+        y = r + gamma * nd * ((1.0 - lam) * q_next + lam * later)
+        return y, y
+
+    _, ys = jax.lax.scan(back, next_q_tot[-1], (rewards, not_done, next_q_tot), reverse=True)
+    one_step = td_targets(rewards, terminated, next_q_tot, gamma)
+    return jnp.where(lam > 0, ys, one_step)
+
+
 def double_q_next_actions(online_qs_next: jax.Array, avail_next: jax.Array) -> jax.Array:
     """Greedy next actions of the online net over available actions.
 

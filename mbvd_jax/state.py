@@ -22,6 +22,7 @@ class HyperParams:
     lr: jnp.ndarray
     grad_clip: jnp.ndarray
     gamma: jnp.ndarray
+    td_lambda: jnp.ndarray
     target_update_episodes: jnp.ndarray
     eps_start: jnp.ndarray
     eps_finish: jnp.ndarray
@@ -41,6 +42,7 @@ HYPER_SECTIONS = {
     "lr": "train",
     "grad_clip": "train",
     "gamma": "train",
+    "td_lambda": "train",
     "target_update_episodes": "train",
     "eps_start": "train",
     "eps_finish": "train",

@@ -11,6 +11,7 @@ from mbvd_jax.learner import loss_fn, resolve_target_scan
 from mbvd_jax.losses import (
     double_q_next_actions,
     gather_q,
+    lambda_targets,
     masked_mean,
     td_loss,
     td_targets,
@@ -41,6 +42,27 @@ def test_td_targets_traced_gamma():
     ys = f(REWARDS, TERMINATED, NEXT_Q, jnp.array([0.0, GAMMA]))
     np.testing.assert_allclose(ys[0], REWARDS)
     np.testing.assert_allclose(ys[1], td_targets(REWARDS, TERMINATED, NEXT_Q, GAMMA))
+
+
+def test_lambda_targets_by_hand():
+    """y_t = r_t + .5 (1 - term_t) ((1 - lam) Q'_t + lam y_{t+1}), y_4 = Q'_3."""
+    y = lambda_targets(REWARDS, TERMINATED, NEXT_Q, GAMMA, 0.5)
+    # b=0: t3 9 + .5 (.5*5 + .5*5) = 11.5; t2 9 + .5 (2.5 + 5.75) = 13.125;
+    #      t1 terminal: 2 (the padding after it cannot reach it); t0 1 + .5 (5 + 1) = 4.
+    # b=1: t3 1 + .5 (1 + 1) = 2; every earlier step .5 + .5 (.5*4 + .5*2) = 2.
+    np.testing.assert_allclose(y, [[4.0, 2.0], [2.0, 2.0], [13.125, 2.0], [11.5, 2.0]])
+    # lam = 1: discounted rewards to the end, bootstrapped there (b=1: 2, 1.5, 1.25, 1.125).
+    y1 = lambda_targets(REWARDS, TERMINATED, NEXT_Q, GAMMA, 1.0)
+    np.testing.assert_allclose(y1[:, 1], [1.125, 1.25, 1.5, 2.0])
+    np.testing.assert_allclose(y1[:2, 0], [2.0, 2.0])
+
+
+def test_lambda_zero_is_the_one_step_target_exactly():
+    lams = jnp.array([0.0, 0.5])
+    f = jax.jit(jax.vmap(lambda_targets, in_axes=(None, None, None, None, 0)))
+    ys = f(REWARDS, TERMINATED, NEXT_Q, GAMMA, lams)  # traced lam, as in a sweep
+    np.testing.assert_array_equal(ys[0], td_targets(REWARDS, TERMINATED, NEXT_Q, GAMMA))
+    np.testing.assert_allclose(ys[1], lambda_targets(REWARDS, TERMINATED, NEXT_Q, GAMMA, 0.5))
 
 
 def test_td_loss_by_hand():
@@ -82,6 +104,12 @@ def test_learner_td_loss_counts_filled_steps_only():
     assert float(metrics["loss_td"]) == pytest.approx(27.0 / 5.0, rel=1e-6)
     assert float(loss) == pytest.approx(27.0 / 5.0, rel=1e-6)  # VDN: no other terms
     assert float(metrics["q_tot_mean"]) == pytest.approx(15.0 / 5.0, rel=1e-6)
+    # train.td_lambda = 1: targets are the discounted rewards to the episode's end,
+    # bootstrapped there: episode 0 (1 + .5 * 2, 2) = (2, 2), episode 1 (1, 2, 4).
+    # Squared errors 1, 16, 1, 1, 1.
+    hp = hyper_from_config(C.replace_dotted(cfg, "train.td_lambda", 1.0))
+    _, metrics = loss_fn(params, params, batch, None, hp, jax.random.key(1), learner)
+    assert float(metrics["loss_td"]) == pytest.approx(20.0 / 5.0, rel=1e-6)
 
 
 def test_td_loss_stops_gradient_on_targets():
