@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.cli import (
     OneLineParser,
     UsageError,
-    check_run_dir,
     check_seed_index,
     prepare_output_file,
     prng_seed,
@@ -82,39 +82,6 @@ def build_parser() -> OneLineParser:
     return p
 
 
-def make_env(cfg: C.Config):
-    """The run's env (a hook tests replace; resolved at call time)."""
-    from mbvd_jax import train as train_mod
-
-    return train_mod.make_env(cfg)
-
-
-def load_run_config(run_dir: Path) -> C.Config:
-    check_run_dir(run_dir)
-    return C.from_dict(C.load_yaml(run_dir / "config.yaml"))
-
-
-def restore(run_dir: Path, cfg: C.Config, trainer, step: int | None):
-    """``(step, ts)``: the checkpointed carry of every run, without the replay buffers."""
-    import jax
-
-    from mbvd_jax import checkpoint as ckpt
-
-    # An abstract template: init() would allocate every run's replay buffer for nothing.
-    template = jax.eval_shape(trainer.init).replace(buffer=None)
-    try:
-        with ckpt.CheckpointManager(run_dir, cfg, read_only=True) as manager:
-            if step is not None:  # named by the user: that one or an error, no fallback
-                step, ts, _ = manager.restore(template, step=step, with_buffer=False)
-                return step, ts
-            got = manager.restore_readable(template, with_buffer=False)
-    except ckpt.CheckpointError as err:
-        raise UsageError(str(err)) from None
-    if got.unreadable:  # left as they are: evaluation changes nothing in the run
-        print(ckpt.fallback_note(manager.directory, got.unreadable, got.step), file=sys.stderr)
-    return got.step, got.state
-
-
 @dataclass
 class Evaluation:
     """What :func:`evaluate_run` found: the JSON summary and what produced it."""
@@ -135,22 +102,18 @@ def evaluate_run(
     """Greedy returns of every run of a checkpoint (the Python API of this command)."""
     import jax
 
-    from mbvd_jax.train import run_labels
-    from mbvd_jax.trainer import make_train
-
     run_dir = Path(run_dir)
-    cfg = load_run_config(run_dir)
+    cfg = build.load_run_config(run_dir)
     if episodes is not None:
         cfg = C.replace_dotted(cfg, "run.eval_episodes", episodes)
-    env = env if env is not None else make_env(cfg)
-    trainer = make_train(cfg, env)
-    step, ts = restore(run_dir, cfg, trainer, step)
+    env, trainer = build.build(cfg, env)
+    step, ts = build.restore(run_dir, cfg, trainer, step)
     returns = np.asarray(trainer.evaluate(ts, jax.random.key(eval_seed)), np.float64)
     means = returns.mean(axis=1)
     summary = {
         "step": int(step),
         "episodes": int(returns.shape[1]),
-        "labels": run_labels(trainer.runs),
+        "labels": build.run_labels(trainer.runs),
         "returns": returns.tolist(),
         "mean": means.tolist(),
         "std": returns.std(axis=1).tolist(),
@@ -217,7 +180,7 @@ def main(argv=None) -> int:
             raise UsageError(f"--video: {err}") from None
         prepare_output_file(args.video, "--video")
     run_dir = Path(args.run)
-    cfg = load_run_config(run_dir)
+    cfg = build.load_run_config(run_dir)
     check_seed_index(args.seed_index, C.run_count(cfg))
     if args.video and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
         # Must precede the first import of mujoco, which reads it once.

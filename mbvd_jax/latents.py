@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.algos import get_algo
 from mbvd_jax.cli import (
@@ -35,7 +36,6 @@ from mbvd_jax.cli import (
     run_main,
 )
 from mbvd_jax.collect import collect
-from mbvd_jax.evaluate import load_run_config, restore
 from mbvd_jax.learner import agent_forward, time_major, valid_states
 from mbvd_jax.networks import AgentRNN
 from mbvd_jax.normalize import normalize
@@ -237,7 +237,7 @@ def build_parser() -> OneLineParser:
 
 def read_config(run_dir: Path) -> C.Config:
     """The saved config of a run directory, refused unless its algorithm has latents."""
-    cfg = load_run_config(run_dir)
+    cfg = build.load_run_config(run_dir)
     if not has_latents(cfg.algo):
         raise UsageError(
             f"algorithm {cfg.algo!r} trains no world model, so it has no latents "
@@ -248,9 +248,6 @@ def read_config(run_dir: Path) -> C.Config:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from mbvd_jax import train as train_mod
-    from mbvd_jax.trainer import make_train
-
     run_dir = Path(args.run)
     if args.episode_steps is not None and args.episode_steps < 1:
         raise UsageError(f"--episode-steps must be >= 1, got {args.episode_steps}")
@@ -262,12 +259,11 @@ def main(argv=None) -> int:
     play_cfg = cfg
     if args.episode_steps is not None:
         play_cfg = C.replace_dotted(cfg, "env.episode_limit", args.episode_steps)
-    env = train_mod.make_env(play_cfg)
     # Parameters and normaliser do not depend on the episode length, so the
     # trainer of the saved config can be built on the env that plays; the
     # replay buffer, whose shape does, is not restored.
-    trainer = make_train(cfg, env)
-    step, ts = restore(run_dir, cfg, trainer, args.step)
+    env, trainer = build.build(cfg, build.make_env(play_cfg))
+    step, ts = build.restore(run_dir, cfg, trainer, args.step)
     one = jax.tree.map(lambda x: x[args.seed_index], ts)
     fn = jax.jit(lambda s, key: episode_latents(trainer, s, env, key))
     lat = jax.device_get(fn(one, jax.random.key(args.episode_seed)))

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.algos import ALGOS
 from mbvd_jax.cli import OneLineParser, UsageError, assemble_config, run_main
@@ -38,6 +39,13 @@ def build_parser() -> OneLineParser:
     p.add_argument("--algo", help=f"algorithm, default {C.Config().algo}: {', '.join(ALGOS)}")
     p.add_argument("--seeds", type=int, help="seeds trained side by side (train.seeds)")
     p.add_argument("--total-steps", type=int, help="env steps per seed (train.total_steps)")
+    p.add_argument(
+        "--envs-per-seed",
+        type=int,
+        help="parallel envs per seed, E (train.envs_per_seed): an iteration collects E "
+        "episodes per seed, then takes E gradient steps; a chunk holds "
+        "run.log_every // (E x episode_limit) iterations",
+    )
     p.add_argument(
         "--config",
         action="append",
@@ -75,23 +83,6 @@ def build_parser() -> OneLineParser:
     )
     p.add_argument("--devices", type=int, help="devices to shard runs over (run.devices)")
     return p
-
-
-def make_env(cfg: C.Config):
-    import envs
-    from mbvd_jax.trainer import check_supported
-
-    profiles = ("default", *envs.PROFILES)
-    if cfg.env.physics not in profiles:
-        raise UsageError(
-            f"env.physics: unknown profile {cfg.env.physics!r}; valid: {', '.join(profiles)}"
-        )
-    try:
-        env = envs.make(cfg.env.name, **cfg.env.overrides())
-        check_supported(cfg, env)
-    except ValueError as err:
-        raise UsageError(str(err).splitlines()[0]) from None
-    return env
 
 
 def check_devices(cfg: C.Config) -> None:
@@ -191,14 +182,6 @@ class TrainResult:
     test_returns: np.ndarray | None  # [R, eval_episodes] of the last evaluation
 
 
-def run_labels(runs) -> list[str]:
-    labels = []
-    for r in runs:
-        parts = [f"{k}={v}" for k, v in r.point.items()]
-        labels.append("/".join([*parts, f"seed{r.seed}"]))
-    return labels
-
-
 def _restore_for_resume(manager, template, step: int | None):
     """``(step, state, extra)`` of the checkpoint a resume continues from; None if none is saved.
 
@@ -260,7 +243,7 @@ def train(
     from mbvd_jax.sharding import shard_runs
     from mbvd_jax.trainer import make_train
 
-    env = env if env is not None else make_env(cfg)
+    env = env if env is not None else build.make_env(cfg)
     run_dir = Path(run_dir)
     if not resume:
         # First, so that even a run that fails to compile is one --overwrite may replace.
@@ -268,7 +251,7 @@ def train(
 
     trainer = make_train(cfg, env)
     runs = trainer.runs
-    labels = run_labels(runs)
+    labels = build.run_labels(runs)
     manager = ckpt.CheckpointManager(run_dir, cfg)
     ts = trainer.init()
     last_test = None
@@ -425,7 +408,8 @@ def _out_of_memory(err: Exception, cfg: C.Config, run_dir: Path) -> UsageError |
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    for name, low in (("seeds", 1), ("total_steps", 1), ("devices", 0), ("step", 0)):
+    bounds = (("seeds", 1), ("total_steps", 1), ("envs_per_seed", 1), ("devices", 0), ("step", 0))
+    for name, low in bounds:
         v = getattr(args, name)
         if v is not None and v < low:
             raise UsageError(f"--{name.replace('_', '-')} must be >= {low}, got {v}")
@@ -434,6 +418,7 @@ def main(argv=None) -> int:
     extra = {
         "train.seeds": args.seeds,
         "train.total_steps": args.total_steps,
+        "train.envs_per_seed": args.envs_per_seed,
         "run.devices": args.devices,
     }
     config_files = args.config
@@ -455,7 +440,7 @@ def main(argv=None) -> int:
         extra=extra,
     )
     # Bad scenarios and device counts fail before the run directory is touched.
-    env = make_env(cfg)
+    env = build.make_env(cfg)
     check_devices(cfg)
     run_dir = prepare_run_dir(cfg, args.run_dir, args.resume, args.overwrite)
     setup_compile_cache(cfg.run.compile_cache)

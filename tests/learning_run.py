@@ -16,7 +16,7 @@ import jax
 import numpy as np
 
 from mbvd_jax import config as C
-from mbvd_jax.train import make_env
+from mbvd_jax.build import make_env
 from mbvd_jax.trainer import make_train
 
 TOTAL = 20_000  # env steps per seed

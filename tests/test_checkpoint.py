@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from toy_env import CoordinationGame
 
+import mbvd_jax.build as build_mod
 from mbvd_jax import checkpoint as ckpt
 from mbvd_jax import config as C
 from mbvd_jax.cli import UsageError
@@ -160,7 +161,8 @@ TRAIN_SCRIPT = textwrap.dedent("""
     import mbvd_jax.train as train_mod
     from mbvd_jax.cli import run_main
     from toy_env import CoordinationGame
-    train_mod.make_env = lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
+    import mbvd_jax.build as build_mod
+    build_mod.make_env = lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
     {prelude}
     sys.exit(run_main(train_mod.main, sys.argv[1:]))
 """)
@@ -264,7 +266,7 @@ def test_refused_resume_is_one_line_and_changes_nothing(
     from mbvd_jax.cli import run_main
 
     monkeypatch.setattr(
-        train_mod, "make_env", lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
+        build_mod, "make_env", lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
     )
     run_dir = tmp_path / "run"
     shutil.copytree(stopped, run_dir)

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+import mbvd_jax.build as build_mod
 from mbvd_jax.cli import UsageError, prepare_output_file, run_main
 from mbvd_jax.train import main
 
@@ -33,6 +34,7 @@ def run(argv, capsys):
         (["--set", "train.batch_size=0"], "train.batch_size: must be >= 1"),
         (["--seeds", "0"], "--seeds must be >= 1"),
         (["--total-steps", "-5"], "--total-steps must be >= 1"),
+        (["--envs-per-seed", "0"], "--envs-per-seed must be >= 1"),
         (["--devices", "-1"], "--devices must be >= 0"),
         (["--devices", "64"], "run.devices=64 but only"),
         (["--set", "env.num_bins=1"], "num_bins"),
@@ -240,6 +242,8 @@ def _short_run_argv(run_dir, env="hopper_3x1"):
         "2",
         "--total-steps",
         "60",
+        "--envs-per-seed",
+        "2",
         "--set",
         "env.episode_limit=15",
         "--set",
@@ -263,13 +267,12 @@ def _short_run_argv(run_dir, env="hopper_3x1"):
 
 def test_short_run_leaves_a_run_directory(tmp_path, monkeypatch):
     """The whole command on the coordination game (compiles in seconds)."""
-    import mbvd_jax.train as train_mod
 
     sys.path.insert(0, str(Path(__file__).parent))
     from toy_env import CoordinationGame
 
     monkeypatch.setattr(
-        train_mod, "make_env", lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
+        build_mod, "make_env", lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
     )
     run_dir = tmp_path / "run"
     assert main(_short_run_argv(run_dir)) == 0
@@ -286,6 +289,7 @@ def test_short_real_run_on_hopper(tmp_path):
 def check_run_dir(run_dir):
     cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert cfg["env"]["episode_limit"] == 15 and cfg["algo"] == "qmix"
+    assert cfg["train"]["envs_per_seed"] == 2  # the flag's field
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert {r["seed"] for r in rows} == {"0", "1"}
     assert {"env_steps", "train_return", "test_return", "loss_td", "sps"} <= set(rows[0])
@@ -311,7 +315,8 @@ from toy_env import CoordinationGame
 
 events = Counter()
 jax.monitoring.register_event_listener(lambda name, **kw: events.update([name]))
-train_mod.make_env = lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
+import mbvd_jax.build as build_mod
+build_mod.make_env = lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
 setup = train_mod.setup_compile_cache
 
 

@@ -26,6 +26,7 @@ from test_checkpoint import (
 )
 from toy_env import CoordinationGame
 
+import mbvd_jax.build as build_mod
 import mbvd_jax.train as train_mod
 from mbvd_jax import config as C
 from mbvd_jax import evaluate, video
@@ -111,7 +112,7 @@ def run_dir(trained):
 
 @pytest.fixture
 def body_env(monkeypatch):
-    monkeypatch.setattr(train_mod, "make_env", make_body_env)
+    monkeypatch.setattr(build_mod, "make_env", make_body_env)
 
 
 def run(argv, capsys):
@@ -241,7 +242,8 @@ EVAL_SCRIPT = textwrap.dedent("""
     from mbvd_jax import evaluate
     from mbvd_jax.cli import run_main
     from test_evaluate import make_body_env
-    train_mod.make_env = make_body_env
+    import mbvd_jax.build as build_mod
+    build_mod.make_env = make_body_env
     {prelude}
     sys.exit(run_main(evaluate.main, sys.argv[1:]))
 """)
@@ -404,7 +406,7 @@ def test_video_of_one_seed_is_written(run_dir, tmp_path, compile_cache):  # noqa
 
 def test_video_needs_a_mujoco_env(run_dir, monkeypatch, capsys, tmp_path):
     monkeypatch.setattr(
-        train_mod, "make_env", lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
+        build_mod, "make_env", lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
     )
     code, _, err = run(["--run", str(run_dir), "--video", str(tmp_path / "v.mp4")], capsys)
     assert code == 2 and err == ["error: --video: this env has no MuJoCo model to render"]

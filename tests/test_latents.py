@@ -7,11 +7,12 @@ import pytest
 import yaml
 from toy_env import CoordinationGame
 
+import mbvd_jax.build as build_mod
 import mbvd_jax.train as train_mod
 from mbvd_jax import config as C
 from mbvd_jax import latents
+from mbvd_jax.build import restore
 from mbvd_jax.cli import run_main
-from mbvd_jax.evaluate import restore
 from mbvd_jax.imagination import WorldModel
 from mbvd_jax.networks import AgentRNN
 from mbvd_jax.trainer import make_train
@@ -64,7 +65,7 @@ def mbvd_run(tmp_path_factory):
 
 @pytest.fixture
 def toy_make_env(monkeypatch):
-    monkeypatch.setattr(train_mod, "make_env", toy_env_for)
+    monkeypatch.setattr(build_mod, "make_env", toy_env_for)
 
 
 def run_cli(argv, capsys):

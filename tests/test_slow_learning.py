@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mbvd_jax import config as C
-from mbvd_jax.train import make_env
+from mbvd_jax.build import make_env
 from mbvd_jax.trainer import make_train
 
 pytestmark = pytest.mark.slow

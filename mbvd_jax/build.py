@@ -1,0 +1,82 @@
+"""The host side's one path from a config, or a run directory, to a running program.
+
+Every command goes through here: ``train`` builds the env and the trainer of a
+fresh config; ``evaluate`` and ``latents`` (and video) read a run directory's
+saved config, build the same and restore its checkpoint. :func:`make_env` is
+the one place a config becomes an env, so tests replace it here to run the
+commands on a toy env.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from mbvd_jax import config as C
+from mbvd_jax.cli import UsageError, check_run_dir
+
+
+def make_env(cfg: C.Config):
+    """The config's env, or a one-line UsageError naming what is wrong with it."""
+    import envs
+    from mbvd_jax.trainer import check_supported
+
+    profiles = ("default", *envs.PROFILES)
+    if cfg.env.physics not in profiles:
+        raise UsageError(
+            f"env.physics: unknown profile {cfg.env.physics!r}; valid: {', '.join(profiles)}"
+        )
+    try:
+        env = envs.make(cfg.env.name, **cfg.env.overrides())
+        check_supported(cfg, env)
+    except ValueError as err:
+        raise UsageError(str(err).splitlines()[0]) from None
+    return env
+
+
+def build(cfg: C.Config, env=None):
+    """``(env, trainer)`` of a config; ``env`` given, the trainer is built on it."""
+    from mbvd_jax.trainer import make_train
+
+    env = env if env is not None else make_env(cfg)
+    return env, make_train(cfg, env)
+
+
+def run_labels(runs) -> list[str]:
+    """One label per run, its sweep values and seed: ``train.lr=0.001/seed0``."""
+    labels = []
+    for r in runs:
+        parts = [f"{k}={v}" for k, v in r.point.items()]
+        labels.append("/".join([*parts, f"seed{r.seed}"]))
+    return labels
+
+
+def load_run_config(run_dir: Path) -> C.Config:
+    """The saved config of a run directory (UsageError unless it holds a run)."""
+    check_run_dir(run_dir)
+    return C.from_dict(C.load_yaml(run_dir / "config.yaml"))
+
+
+def restore(run_dir: Path, cfg: C.Config, trainer, step: int | None):
+    """``(step, ts)``: the checkpointed carry of every run, without the replay buffers.
+
+    ``step`` None: the newest checkpoint that restores, with a one-line note
+    naming the ones skipped; a step named is that one or a UsageError.
+    """
+    import jax
+
+    from mbvd_jax import checkpoint as ckpt
+
+    # An abstract template: init() would allocate every run's replay buffer for nothing.
+    template = jax.eval_shape(trainer.init).replace(buffer=None)
+    try:
+        with ckpt.CheckpointManager(run_dir, cfg, read_only=True) as manager:
+            if step is not None:  # named by the user: that one or an error, no fallback
+                step, ts, _ = manager.restore(template, step=step, with_buffer=False)
+                return step, ts
+            got = manager.restore_readable(template, with_buffer=False)
+    except ckpt.CheckpointError as err:
+        raise UsageError(str(err)) from None
+    if got.unreadable:  # left as they are: evaluation changes nothing in the run
+        print(ckpt.fallback_note(manager.directory, got.unreadable, got.step), file=sys.stderr)
+    return got.step, got.state
