@@ -31,6 +31,7 @@ _import_mjx_quietly()
 
 from envs.env import EnvState, MultiAgentMujocoEnv  # noqa: E402
 from envs.physics import PROFILES, PhysicsProfile  # noqa: E402
+from envs.protocol import MultiAgentEnv, check_env  # noqa: E402
 from envs.scenarios import list_scenarios, resolve, validate  # noqa: E402
 from envs.wrappers import AutoReset  # noqa: E402
 
@@ -38,8 +39,10 @@ __all__ = [
     "PROFILES",
     "AutoReset",
     "EnvState",
+    "MultiAgentEnv",
     "MultiAgentMujocoEnv",
     "PhysicsProfile",
+    "check_env",
     "list_scenarios",
     "make",
 ]

@@ -165,7 +165,7 @@ def collect(
         # Under a vmap a while loop's predicate is batched, and JAX selects between
         # whole carries, env state included; MJX's Warp data (contacts shared by all
         # worlds) cannot be selected that way, so such envs run one fixed-length loop.
-        selectable = getattr(env, "state_is_selectable", True)
+        selectable = env.state_is_selectable
         check_every = check_interval(env.episode_limit) if selectable else env.episode_limit
     one = partial(jax.tree.map, lambda x: x[None])
     episodes, stats = collect_runs(

@@ -49,13 +49,9 @@ class ActionSlots:
     def from_env(cls, env) -> ActionSlots:
         """From ``env.action_shape`` ((n,) or (n, J)) and ``env.agent_actuators`` (-1: pad)."""
         n = env.num_agents
-        shape = tuple(getattr(env, "action_shape", (n,)))
+        shape = tuple(env.action_shape)
         joints = 1 if len(shape) == 1 else int(shape[1])
-        actuators = getattr(env, "agent_actuators", None)
-        if actuators is None or joints == 1:
-            valid = np.ones((n, joints), bool)
-        else:
-            valid = np.asarray(actuators).reshape(n, joints) >= 0
+        valid = np.asarray(env.agent_actuators).reshape(n, joints) >= 0
         return cls(n, joints, valid)
 
     @property

@@ -72,6 +72,9 @@ def check_supported(cfg: Config, env) -> None:
 
 
 def build_learner(cfg: Config, env) -> Learner:
+    from envs.protocol import check_env
+
+    check_env(env)  # once, here: the rest of the program reads the env's members directly
     check_supported(cfg, env)
     algo = get_algo(cfg.algo)
     slots = ActionSlots.from_env(env)

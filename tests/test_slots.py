@@ -17,7 +17,10 @@ def padded():
 
 
 def test_one_joint_per_agent_is_the_identity():
-    slots = ActionSlots.from_env(types.SimpleNamespace(num_agents=3))
+    env = types.SimpleNamespace(
+        num_agents=3, action_shape=(3,), agent_actuators=np.arange(3).reshape(3, 1)
+    )
+    slots = ActionSlots.from_env(env)
     q = jnp.arange(12.0).reshape(3, 4)
     assert slots.num_slots == 3 and slots.joints == 1
     np.testing.assert_array_equal(slots.slot_q(q), q)

@@ -40,6 +40,7 @@ class ToyState:
 
 class CoordinationGame:
     has_action_masks = False
+    state_is_selectable = True
 
     def __init__(
         self,

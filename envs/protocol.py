@@ -1,0 +1,81 @@
+"""What the trainer reads of an env: the contract every env of the suite keeps.
+
+`MultiAgentEnv` names each member; `check_env` checks an env against it once,
+where a program is built, so the code that runs the env reads its members
+directly. An env of one's own (a test's toy game, another simulator) is
+trained on when it has all of them.
+
+Shapes: n agents, K actions (bins) per joint, O padded observation size, S
+state size, J joints per agent.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class MultiAgentEnv(Protocol):
+    """The members of an env that the trainer uses.
+
+    Attributes:
+      num_agents: n.
+      num_actions: K, actions per joint.
+      obs_size: O, per-agent observation size (padded).
+      state_size: S, size of the observed and of the global state.
+      episode_limit: T, steps before an episode is truncated.
+      action_shape: (n,) with one joint per agent, else (n, J).
+      agent_actuators: int32 [n, J], each slot's actuator, -1 for padding slots.
+      obs_index: int32 [n, O], the observed-state entry of each observation entry.
+      obs_mask: float32 [n, O], 1 for real observation entries, 0 for padding.
+      state_clip: float32 [S], the global state's clip of the observed state
+        (+inf where it does not clip).
+      has_action_masks: whether ``avail_actions`` can hold zeros.
+      state_is_selectable: whether ``jnp.where(done, a, b)`` merges two batched
+        states leaf by leaf (False on MJX's Warp backend).
+    """
+
+    num_agents: int
+    num_actions: int
+    obs_size: int
+    state_size: int
+    episode_limit: int
+    action_shape: tuple[int, ...]
+    agent_actuators: np.ndarray
+    obs_index: np.ndarray
+    obs_mask: np.ndarray
+    state_clip: np.ndarray
+    has_action_masks: bool
+    state_is_selectable: bool
+
+    def reset(self, key, forward: bool = True) -> Any:
+        """A fresh state; ``forward=False`` may skip work nothing reads (collection's)."""
+
+    def step(self, state, actions) -> Any:
+        """The next state under int32 ``actions`` of ``action_shape``."""
+
+    def obs_from_state(self, obs_state):
+        """Observations [..., n, O] of observed states [..., S]."""
+
+    def global_from_state(self, obs_state):
+        """Global states [..., S] of observed states [..., S]."""
+
+
+MEMBERS = (
+    *MultiAgentEnv.__annotations__,
+    "reset",
+    "step",
+    "obs_from_state",
+    "global_from_state",
+)
+
+
+def check_env(env) -> None:
+    """TypeError naming every member of :class:`MultiAgentEnv` that ``env`` lacks."""
+    missing = [name for name in MEMBERS if not hasattr(env, name)]
+    if missing:
+        raise TypeError(
+            f"{type(env).__name__} is not an envs.MultiAgentEnv: it has no " + ", ".join(missing)
+        )
