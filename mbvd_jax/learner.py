@@ -19,6 +19,7 @@ from mbvd_jax.losses import (
     lambda_targets,
     masked_mean,
     td_loss,
+    td_targets,
 )
 from mbvd_jax.networks import AgentRNN, agent_inputs, unroll_agent, unroll_agent_pair
 from mbvd_jax.normalize import normalize
@@ -54,6 +55,10 @@ class Learner:
     remat: bool = False  # recompute the agent scan's activations in the backward pass
     target_scan: str = "stacked"  # "stacked" or "paired" (agent_forward)
     adaptive: AdaptiveHorizon | None = None  # None: fixed horizon (mbvd_jax/horizon.py)
+    # Whether any run may have train.td_lambda > 0: only then does the loss run the
+    # targets' reverse time scan (T more sequential steps per update); else the
+    # one-step targets, the program as it was before the option existed.
+    td_lambda: bool = False
 
     def optimizer(self, decay: float, eps: float) -> optax.GradientTransformation:
         """RMSProp (PyTorch's form: eps outside the root) after global-norm clipping.
@@ -203,7 +208,10 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
         target_params["mixer"], target_chosen, jax.lax.stop_gradient(mixer_state[1:])
     )
     terminated = batch.terminated.astype(jnp.float32)
-    y = lambda_targets(batch.reward, terminated, next_q_tot, hp.gamma, hp.td_lambda)
+    if learner.td_lambda:
+        y = lambda_targets(batch.reward, terminated, next_q_tot, hp.gamma, hp.td_lambda)
+    else:
+        y = td_targets(batch.reward, terminated, next_q_tot, hp.gamma)
     mask = batch.filled.astype(jnp.float32)
     td = td_loss(q_tot, y, mask)
     metrics["loss_td"] = td

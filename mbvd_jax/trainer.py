@@ -128,6 +128,8 @@ def build_learner(cfg: Config, env) -> Learner:
         remat=cfg.train.remat,
         target_scan=resolve_target_scan(cfg.train.target_scan, jax.default_backend()),
         adaptive=adaptive,
+        td_lambda=cfg.train.td_lambda > 0
+        or any(v > 0 for v in cfg.sweep.get("train.td_lambda", ())),
     )
 
 

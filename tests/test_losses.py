@@ -107,9 +107,15 @@ def test_learner_td_loss_counts_filled_steps_only():
     # train.td_lambda = 1: targets are the discounted rewards to the episode's end,
     # bootstrapped there: episode 0 (1 + .5 * 2, 2) = (2, 2), episode 1 (1, 2, 4).
     # Squared errors 1, 16, 1, 1, 1.
-    hp = hyper_from_config(C.replace_dotted(cfg, "train.td_lambda", 1.0))
-    _, metrics = loss_fn(params, params, batch, None, hp, jax.random.key(1), learner)
+    lam_cfg = C.replace_dotted(cfg, "train.td_lambda", 1.0)
+    lam_learner = build_learner(lam_cfg, env)
+    assert lam_learner.td_lambda and not learner.td_lambda  # the scan only where asked
+    hp = hyper_from_config(lam_cfg)
+    _, metrics = loss_fn(params, params, batch, None, hp, jax.random.key(1), lam_learner)
     assert float(metrics["loss_td"]) == pytest.approx(20.0 / 5.0, rel=1e-6)
+    # A sweep with a lambda above 0 builds the lambda program for all of its runs.
+    swept = C.from_dict({"algo": "vdn", "sweep": {"train.td_lambda": [0.0, 0.5]}})
+    assert build_learner(swept, env).td_lambda
 
 
 def test_td_loss_stops_gradient_on_targets():
