@@ -5,11 +5,12 @@
 The random policy: every agent draws each joint's bin uniformly from the K bins
 at every step (what epsilon-greedy with epsilon = 1 does at the start of
 training). The zero-action policy: every joint's middle bin (torque exactly 0
-for odd K) at every step. A greedy policy that only learns to stop spending the
-control cost beats the random one on halfcheetah by about 200 per 1000 steps
-(E[a^2] = 1/3 per joint under uniform bins, cost 0.1 per unit), so the second
-line says what moving at all is worth. Both over whole episodes of the paper's
-1000-step limit, from the same fresh reset keys. Writes (or updates)
+for odd K) at every step. On halfcheetah uniform bins cost 0.1 x 6 joints x
+E[u^2] = 0.213 per step in control alone (E[u^2] = (K + 1) / (3 (K - 1)) = 0.356
+at K = 31), 213 per 1000 steps: a greedy policy can beat the random one by
+that much without moving, so the second line says what moving is worth. Both
+over whole episodes of the paper's 1000-step limit, from the same fresh reset
+keys. Writes (or updates)
 ``results/random_policy.json``: {task: {mean, std, median, episodes,
 mean_length, episode_limit, seed, zero_action: {mean, std, median,
 mean_length}}}, which ``python -m mbvd_jax.report`` draws as dashed lines.
@@ -63,6 +64,16 @@ def policy_returns(
     return np.asarray(ret), np.asarray(length)
 
 
+def summary(ret: np.ndarray, length: np.ndarray) -> dict[str, float]:
+    """Mean, std and median return and mean length of a batch of episodes."""
+    return {
+        "mean": round(float(ret.mean()), 3),
+        "std": round(float(ret.std()), 3),
+        "median": round(float(np.median(ret)), 3),
+        "mean_length": round(float(length.mean()), 1),
+    }
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -80,23 +91,13 @@ def main(argv=None) -> int:
     for name in args.envs:
         env = envs.make(name, episode_limit=args.episode_limit)
         t0 = time.time()
-        ret, length = policy_returns(env, args.episodes, args.seed)
-        zret, zlength = policy_returns(env, args.episodes, args.seed, zero=True)
         table[name] = {
-            "mean": round(float(ret.mean()), 3),
-            "std": round(float(ret.std()), 3),
-            "median": round(float(np.median(ret)), 3),
+            **summary(*policy_returns(env, args.episodes, args.seed)),
             "episodes": args.episodes,
-            "mean_length": round(float(length.mean()), 1),
             "episode_limit": args.episode_limit,
             "seed": args.seed,
             "device": jax.devices()[0].device_kind,
-            "zero_action": {
-                "mean": round(float(zret.mean()), 3),
-                "std": round(float(zret.std()), 3),
-                "median": round(float(np.median(zret)), 3),
-                "mean_length": round(float(zlength.mean()), 1),
-            },
+            "zero_action": summary(*policy_returns(env, args.episodes, args.seed, zero=True)),
         }
         print(f"{name}: {table[name]} ({time.time() - t0:.0f} s)", flush=True)
     out.parent.mkdir(parents=True, exist_ok=True)

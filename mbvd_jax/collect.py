@@ -63,10 +63,10 @@ def action_magnitude(ep: Episode, valid, num_actions: int) -> jnp.ndarray:
     u = 2 b / (K - 1) - 1 in [-1, 1], squared and averaged over the valid slots
     (``ActionSlots.valid``, flattened [m]) of the steps taken.
 
-    1/3 for uniform random bins, 0 for the middle bin (zero torque), 1 for the
-    end bins only. The control cost is proportional to it on the MuJoCo tasks,
-    so it tells a greedy policy that thrashes between end bins from one that
-    moves little.
+    (K + 1) / (3 (K - 1)) for uniform random bins (0.356 at K = 31, 1/3 in the
+    limit), 0 for the middle bin (zero torque), 1 for the end bins only. The
+    control cost is proportional to it on the MuJoCo tasks, so it tells a greedy
+    policy that thrashes between end bins from one that moves little.
     """
     u = 2.0 * ep.actions.astype(jnp.float32) / (num_actions - 1) - 1.0  # [..., T, m]
     w = ep.filled[..., None] & jnp.asarray(valid, bool).reshape(-1)  # [..., T, m]

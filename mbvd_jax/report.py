@@ -353,8 +353,8 @@ def render_summary(tasks: Sequence[TaskSummary], reps: int, sources: str) -> str
         lines += ["", f"## {t.task}", ""]
         if t.random is not None:
             lines += [f"Random policy: {_random_text(t.random)}.", ""]
-            if isinstance(t.random.get("zero_action"), dict):
-                zero = {"episodes": t.random.get("episodes"), **t.random["zero_action"]}
+            zero = zero_reference(t.random)
+            if zero is not None:
                 text = _random_text(zero)
                 lines += [f"Zero-action policy (every joint's middle bin): {text}.", ""]
         if t.random_note:
@@ -384,6 +384,14 @@ def render_summary(tasks: Sequence[TaskSummary], reps: int, sources: str) -> str
                 f"| {c.candidate} > {c.other} | {_num(c.p)} [{_num(c.low)}, {_num(c.high)}] |"
             )
     return "\n".join(lines) + "\n"
+
+
+def zero_reference(ref: dict | None) -> dict | None:
+    """The zero-action policy's entry of a task's reference entry (None if it has none),
+    with the episode count they share."""
+    if ref is None or ref.get("zero_action") is None:
+        return None
+    return {"episodes": ref.get("episodes"), **ref["zero_action"]}
 
 
 def _random_text(ref: dict) -> str:
@@ -631,8 +639,8 @@ def main(argv=None) -> int:
     for summary, groups in zip(summaries, tasks.values(), strict=True):
         ref = summary.random
         refs = [(f"random policy ({_random_text(ref)})", float(ref["mean"]))] if ref else []
-        if ref and isinstance(ref.get("zero_action"), dict):
-            zero = {"episodes": ref.get("episodes"), **ref["zero_action"]}
+        zero = zero_reference(ref)
+        if zero is not None:
             refs.append((f"zero action ({_random_text(zero)})", float(zero["mean"])))
         plot_curves(task_curves(groups), out / f"{safe_name(summary.task)}.png", summary.task, refs)
     sources = f"{len(run_dirs)} run directories" + (

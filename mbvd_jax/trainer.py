@@ -128,8 +128,7 @@ def build_learner(cfg: Config, env) -> Learner:
         remat=cfg.train.remat,
         target_scan=resolve_target_scan(cfg.train.target_scan, jax.default_backend()),
         adaptive=adaptive,
-        td_lambda=cfg.train.td_lambda > 0
-        or any(v > 0 for v in cfg.sweep.get("train.td_lambda", ())),
+        td_lambda=any(point_config(cfg, p).train.td_lambda > 0 for p in sweep_points(cfg)),
     )
 
 
