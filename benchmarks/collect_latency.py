@@ -23,8 +23,8 @@ from profiles import add_extra_profile_arg, register_extra_profiles
 import envs
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main
-from mbvd_jax.collect import collect
-from mbvd_jax.trainer import build_learner, init_params
+from mbvd_jax.core.collect import collect
+from mbvd_jax.core.program import build_learner, init_params
 
 
 def bench(scenario, physics, batch, check_every, repeats):

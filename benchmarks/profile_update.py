@@ -32,11 +32,11 @@ from _timing import timed
 import envs
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main
-from mbvd_jax.collect import empty_episode
 from mbvd_jax.config import TARGET_SCANS
-from mbvd_jax.learner import agent_forward, loss_fn, time_major
-from mbvd_jax.state import hyper_from_config
-from mbvd_jax.trainer import build_learner, init_params
+from mbvd_jax.core.collect import empty_episode
+from mbvd_jax.core.learner import agent_forward, loss_fn, time_major
+from mbvd_jax.core.program import build_learner, init_params
+from mbvd_jax.core.state import hyper_from_config
 
 
 def median_s(fn, *args) -> float:

@@ -32,14 +32,14 @@ from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
 from mbvd_jax import config as C
-from mbvd_jax.algos import ALGOS
 from mbvd_jax.cli import OneLineParser, run_main
 from mbvd_jax.config import TARGET_SCANS
-from mbvd_jax.learner import update_step_groups
-from mbvd_jax.replay import bytes_per_step
+from mbvd_jax.core.algos import ALGOS
+from mbvd_jax.core.learner import update_step_groups
+from mbvd_jax.core.program import make_train
+from mbvd_jax.core.replay import bytes_per_step
+from mbvd_jax.loop import setup_compile_cache
 from mbvd_jax.sharding import shard_runs
-from mbvd_jax.train import setup_compile_cache
-from mbvd_jax.trainer import make_train
 
 
 def device_bytes_in_use() -> int | None:

@@ -1,7 +1,7 @@
 # mbvd_jax: every config field with its default (paper hyperparameters).
 # Override with --config FILE.yaml, --set section.key=value or --sweep.
 
-# algorithm (see `mbvd_jax.algos.ALGOS`)
+# algorithm (see `mbvd_jax.core.algos.ALGOS`)
 algo: mbvd
 
 env:  # scenario

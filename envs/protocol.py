@@ -6,7 +6,8 @@ directly. An env of one's own (a test's toy game, another simulator) is
 trained on when it has all of them.
 
 Shapes: n agents, K actions (bins) per joint, O padded observation size, S
-state size, J joints per agent.
+state size, J joints per agent. Replay stores the observed state [S] alone; the
+agents' observations and the mixer's global state are the env's own maps of it.
 """
 
 from __future__ import annotations
@@ -28,10 +29,6 @@ class MultiAgentEnv(Protocol):
       episode_limit: T, steps before an episode is truncated.
       action_shape: (n,) with one joint per agent, else (n, J).
       agent_actuators: int32 [n, J], each slot's actuator, -1 for padding slots.
-      obs_index: int32 [n, O], the observed-state entry of each observation entry.
-      obs_mask: float32 [n, O], 1 for real observation entries, 0 for padding.
-      state_clip: float32 [S], the global state's clip of the observed state
-        (+inf where it does not clip).
       has_action_masks: whether ``avail_actions`` can hold zeros.
       state_is_selectable: whether ``jnp.where(done, a, b)`` merges two batched
         states leaf by leaf (False on MJX's Warp backend).
@@ -44,9 +41,6 @@ class MultiAgentEnv(Protocol):
     episode_limit: int
     action_shape: tuple[int, ...]
     agent_actuators: np.ndarray
-    obs_index: np.ndarray
-    obs_mask: np.ndarray
-    state_clip: np.ndarray
     has_action_masks: bool
     state_is_selectable: bool
 
@@ -57,10 +51,12 @@ class MultiAgentEnv(Protocol):
         """The next state under int32 ``actions`` of ``action_shape``."""
 
     def obs_from_state(self, obs_state):
-        """Observations [..., n, O] of observed states [..., S]."""
+        """Observations [..., n, O] of observed states [..., S]; jittable, and linear
+        entry by entry (a gather), so normalised states give normalised observations."""
 
     def global_from_state(self, obs_state):
-        """Global states [..., S] of observed states [..., S]."""
+        """Global states [..., S] of observed states [..., S]; jittable. Where the two
+        are the same it returns its input itself (the learner then normalises once)."""
 
 
 MEMBERS = (

@@ -19,7 +19,7 @@ from mbvd_jax.cli import UsageError, check_run_dir
 def make_env(cfg: C.Config):
     """The config's env, or a one-line UsageError naming what is wrong with it."""
     import envs
-    from mbvd_jax.trainer import check_supported
+    from mbvd_jax.core.program import check_supported
 
     profiles = ("default", *envs.PROFILES)
     if cfg.env.physics not in profiles:
@@ -36,7 +36,7 @@ def make_env(cfg: C.Config):
 
 def build(cfg: C.Config, env=None):
     """``(env, trainer)`` of a config; ``env`` given, the trainer is built on it."""
-    from mbvd_jax.trainer import make_train
+    from mbvd_jax.core.program import make_train
 
     env = env if env is not None else make_env(cfg)
     return env, make_train(cfg, env)

@@ -24,9 +24,6 @@ that restores, and a resume moves the unreadable newer ones aside (see
 
 from __future__ import annotations
 
-import csv
-import io
-import json
 import logging
 import os
 import sys
@@ -40,20 +37,6 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from mbvd_jax import config as C
-
-# Config entries that may change between a checkpoint and its restore: the run
-# length, the Python-side cadence of logging, evaluation and saving, and the
-# update's speed knobs (how the gradient is computed, not its value; a run
-# saved before they existed has none). Every other field shapes the carry or
-# its meaning.
-CONFIG_FREE_KEYS = (
-    "train.total_steps",
-    "train.remat",
-    "train.scan_unroll",
-    "train.target_scan",
-    "train.update_group",
-)
-CONFIG_FREE_SECTIONS = ("run",)
 
 
 class CheckpointError(ValueError):
@@ -180,38 +163,6 @@ def _to_devices(template, tree):
     )
 
 
-def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict) and v:
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def config_record(cfg: C.Config) -> dict:
-    """The config as JSON data (what a checkpoint's ``config`` item holds)."""
-    return json.loads(json.dumps(C.to_dict(cfg)))
-
-
-def config_difference(saved: dict, cfg: C.Config, where: str = "the checkpoint") -> str | None:
-    """The first field where ``saved`` (a config record, from ``where``) and ``cfg`` differ.
-
-    None when they agree on every field outside CONFIG_FREE_KEYS / _SECTIONS.
-    """
-    there, here = _flatten(saved), _flatten(config_record(cfg))
-    for key in sorted(set(there) | set(here)):
-        if key in CONFIG_FREE_KEYS or key.split(".")[0] in CONFIG_FREE_SECTIONS:
-            continue
-        if key not in there or key not in here or there[key] != here[key]:
-            return (
-                f"{key}: {there.get(key, '(absent)')!r} in {where}, "
-                f"{here.get(key, '(absent)')!r} here"
-            )
-    return None
-
-
 @jax.jit
 def _finite_per_run(tree):
     leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
@@ -331,7 +282,7 @@ class CheckpointManager:
         items = {
             "state": ocp.args.StandardSave(to_saveable(ts.replace(buffer=None))),
             "extra": ocp.args.JsonSave(record),
-            "config": ocp.args.JsonSave(config_record(self.cfg)),
+            "config": ocp.args.JsonSave(C.config_record(self.cfg)),
         }
         if self.save_buffer:
             items["buffer"] = ocp.args.StandardSave(ts.buffer)
@@ -359,7 +310,7 @@ class CheckpointManager:
         saved = self._restore_items(step, config=ocp.args.JsonRestore())["config"]
         if not isinstance(saved, dict):
             raise UnreadableCheckpoint(step, self.directory, "no config record")
-        diff = config_difference(saved, self.cfg)
+        diff = C.config_difference(saved, self.cfg)
         if diff is not None:
             raise CheckpointError(f"checkpoint {step} was saved by another configuration ({diff})")
         return step
@@ -459,40 +410,3 @@ class CheckpointManager:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def trim_metrics(path: Path, episodes: int) -> None:
-    """Drop the rows of ``metrics.csv`` logged after a checkpoint (and any torn last line).
-
-    A run killed after its latest checkpoint, or resumed from an older one (an
-    unreadable newest step, ``--step``), has logged chunks that the resumed run
-    logs again; rows are matched by the ``episodes`` counter, which every run
-    shares: pass that of the state actually restored.
-    """
-    path = Path(path)
-    if not path.is_file():
-        return
-    with path.open(newline="") as f:
-        rows = list(csv.reader(f))
-    if not rows:
-        return
-    header, body = rows[0], rows[1:]
-    if "episodes" not in header:
-        return
-    col = header.index("episodes")
-    keep = []
-    for row in body:
-        if len(row) != len(header):
-            continue
-        try:
-            if int(float(row[col])) <= episodes:
-                keep.append(row)
-        except ValueError:
-            continue
-    if len(keep) == len(body):
-        return
-    buf = io.StringIO()
-    csv.writer(buf).writerows([header, *keep])
-    tmp = path.with_suffix(".csv.tmp")
-    tmp.write_text(buf.getvalue())
-    os.replace(tmp, path)

@@ -1,9 +1,7 @@
-"""Typed run configuration: frozen dataclasses, YAML loading, dotted overrides.
+"""Run configuration: YAML loading, dotted overrides, sweeps, validation, comparison.
 
-A config is a tree of frozen dataclasses. Every field carries its help text in
-``metadata["help"]``; fields that may take a list of values in one program
-(a sweep along the vmapped run axis) carry ``metadata["sweep"] = True``. Those
-are exactly the numeric hyperparameters that change no array shape.
+The fields themselves, typed and documented, are mbvd_jax/config_fields.py
+(re-exported here, so ``config.Config`` and the rest are one import away).
 
 Loading is strict: an unknown key, a wrong type or an out-of-range value raises
 :class:`ConfigError` with a one-line message naming the field.
@@ -13,268 +11,28 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
 import typing
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-# How the learner's scan unrolls the target agent beside the online one (learner.agent_forward;
-# "auto" picks one per backend, learner.resolve_target_scan).
-TARGET_SCANS = ("auto", "stacked", "paired")
-# Rollout horizon: one k for every state, or one per state from the world model's uncertainty
-# (mbvd_jax/horizon.py), estimated by a learned error predictor or an ensemble of prior heads.
-HORIZON_MODES = ("fixed", "adaptive")
-HORIZON_ESTIMATES = ("error", "ensemble")
-
-
-# The largest integer a field takes unless it says otherwise: counts and sizes become
-# int32 arrays and shapes on the device, where a larger value would wrap around.
-INT_MAX = 2**31 - 1
-# Seeds of the runs stay below this: JAX's keys take a 32-bit seed, so 2**32 would give
-# seed 0's run again; the rest of the 32-bit range is left to the evaluation keys
-# (train.seed + 10,007).
-SEED_LIMIT = 2**32 - 2**16
-
-
-class ConfigError(ValueError):
-    """A config problem, reported to users as one line."""
-
-
-def _f(
-    default,
-    help: str,
-    sweep: bool = False,
-    choices: tuple | None = None,
-    low=None,
-    low_open: bool = False,
-    high=None,
-):
-    """A documented field. ``low`` is the smallest valid value (exclusive if ``low_open``),
-    ``high`` the largest (integers default to :data:`INT_MAX`)."""
-    meta = {
-        "help": help,
-        "sweep": sweep,
-        "choices": choices,
-        "low": low,
-        "low_open": low_open,
-        "high": high,
-    }
-    return field(default=default, metadata=meta)
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """The scenario and its overrides, passed to ``envs.make``."""
-
-    name: str = _f("halfcheetah_6x1", "scenario name (see `envs.list_scenarios()`)")
-    episode_limit: int = _f(1000, "steps before an episode is truncated", low=1)
-    num_bins: int = _f(31, "atomic actions per joint (K)", low=2)
-    obs_k: int = _f(1, "observation distance in the joint graph", low=0)
-    physics: str = _f(
-        "default",
-        "physics profile: default (the scenario's), faithful, fast, fast_scan (fast with "
-        "the solver loop as a scan), fast_rk4loop (fast with RK4's stages in a loop) or "
-        "warp (MJX's Warp backend, needs warp-lang); envs.PROFILES lists them",
-    )
-
-    def overrides(self) -> dict[str, Any]:
-        out = {"episode_limit": self.episode_limit, "num_bins": self.num_bins, "obs_k": self.obs_k}
-        if self.physics != "default":
-            out["physics"] = self.physics
-        return out
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Agent network and mixer sizes."""
-
-    hidden_dim: int = _f(64, "agent GRU hidden size (H)", low=1)
-    mixer_embed_dim: int = _f(32, "QMIX mixing embedding width", low=1)
-    hypernet_dim: int = _f(64, "QMIX hypernetwork hidden width", low=1)
-    mixer_init: str = _f(
-        "pytorch",
-        "initialisation of the QMIX hypernetworks: pytorch (kernel and bias uniform in "
-        "+-1/sqrt(fan_in), as PyMARL's) or flax (LeCun normal, zero bias: a 6.6x larger "
-        "initial gain from agent Qs to Q_tot; docs/results.md)",
-        choices=("pytorch", "flax"),
-    )
-
-
-@dataclass(frozen=True)
-class MBVDConfig:
-    """The imagination module (used by mbvd, qmix_rs and qmix_ls)."""
-
-    horizon: int = _f(3, "imagined rollout horizon k (fixed mode)", low=1)
-    latent_per_agent: int = _f(8, "latent size per agent z (joint latent n*z)", low=1)
-    mlp_dim: int = _f(128, "hidden width of the world-model MLPs (M)", low=1)
-    kl_alpha: float = _f(0.3, "KL balancing: weight of the posterior side", sweep=True, low=0.0)
-    posterior_input: str = _f(
-        "target", "hidden states the posterior encodes", choices=("target", "online")
-    )
-    prior_input: str = _f(
-        "sample",
-        "posterior latent the prior learns from: sample (paper) or mean (what rollouts feed it)",
-        choices=("sample", "mean"),
-    )
-    fa_head: bool = _f(False, "learn a feasible-action head and act on its mask in imagination")
-    prior_action_loss: str = _f("ce", "prior action reconstruction loss", choices=("ce", "mse"))
-    w_rc: float = _f(1.0, "weight of the posterior reconstruction loss", sweep=True, low=0.0)
-    w_rc_prior: float = _f(1.0, "weight of the prior reconstruction loss", sweep=True, low=0.0)
-    w_kl: float = _f(1.0, "weight of the KL terms", sweep=True, low=0.0)
-    w_kl_std: float = _f(
-        1.0,
-        "factor on KL(prior || N(0, I)) within the KL terms (it pulls imagined latents to 0)",
-        sweep=True,
-        low=0.0,
-    )
-    td_through_prior: bool = _f(
-        True,
-        "TD loss trains the prior through the rollout (paper); false keeps it a pure world model",
-    )
-    w_fa: float = _f(1.0, "weight of the feasible-action loss", sweep=True, low=0.0)
-    horizon_mode: str = _f(
-        "fixed",
-        "fixed: every rollout imagines `horizon` steps (paper); adaptive: rollouts imagine "
-        "`max_horizon` steps and each (episode, step) keeps those before its uncertainty "
-        "estimate passes the threshold (docs/mbvd.md); mbvd only",
-        choices=HORIZON_MODES,
-    )
-    max_horizon: int = _f(8, "adaptive mode only: steps every rollout imagines", low=1)
-    horizon_target: float = _f(
-        3.0,
-        "adaptive mode only: mean chosen horizon over the batch's states; the threshold is "
-        "the quantile of the estimates that gives it (1 to max_horizon)",
-        sweep=True,
-        low=1.0,
-    )
-    horizon_estimate: str = _f(
-        "error",
-        "adaptive mode only: uncertainty of an imagined step, error (a learned predictor of "
-        "the imagination error) or ensemble (disagreement of prior mean heads)",
-        choices=HORIZON_ESTIMATES,
-    )
-    ensemble_size: int = _f(
-        5, "adaptive mode with horizon_estimate=ensemble only: prior mean heads", low=2
-    )
-    w_horizon: float = _f(
-        1.0, "adaptive mode only: weight of the uncertainty estimator's loss", sweep=True, low=0.0
-    )
-
-    @property
-    def rollout_steps(self) -> int:
-        """Steps every imagined rollout takes: ``horizon``, or ``max_horizon`` in adaptive mode."""
-        return self.max_horizon if self.horizon_mode == "adaptive" else self.horizon
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Collection, replay and optimisation."""
-
-    seeds: int = _f(1, "independent seeds trained side by side (vmapped)", low=1)
-    seed: int = _f(
-        0,
-        "first seed; seed i of the run uses seed + i (a 32-bit PRNG seed: seed + seeds "
-        f"must not exceed {SEED_LIMIT})",
-        low=0,
-        high=SEED_LIMIT - 1,
-    )
-    total_steps: int = _f(2_000_000, "env steps per seed", low=1)
-    envs_per_seed: int = _f(
-        1, "parallel envs per seed (E); E episodes and E updates an iteration", low=1
-    )
-    batch_size: int = _f(32, "episodes per gradient step", low=1)
-    remat: bool = _f(
-        False,
-        "recompute the agent scan's activations in the backward pass instead of "
-        "storing them: same gradients, less update memory (for many seeds on one card)",
-    )
-    scan_unroll: int = _f(
-        1,
-        "time steps per loop trip of the learner's agent scan (lax.scan unroll): "
-        "same results, fewer sequential trips per update",
-        low=1,
-    )
-    target_scan: str = _f(
-        "auto",
-        "how the learner unrolls the target agent beside the online one: stacked "
-        "(one vmapped scan of both parameter sets, one kernel chain) or paired (one "
-        "scan, two carries: the target half keeps no activations and gets no backward "
-        "pass); same results. auto: paired on a CPU, where it is faster, stacked on "
-        "other backends",
-        choices=TARGET_SCANS,
-    )
-    update_group: int = _f(
-        0,
-        "runs (sweep points x seeds) whose gradient steps run side by side, the rest "
-        "waiting in a loop; must divide the runs. 0: all at once. Same results; the "
-        "update's scratch memory grows with this, not with the runs (for many seeds on "
-        "one card)",
-        low=0,
-    )
-    buffer_size: int = _f(5000, "replay capacity in episodes", low=1)
-    lr: float = _f(5e-4, "RMSProp learning rate", sweep=True, low=0.0, low_open=True)
-    rms_decay: float = _f(0.99, "RMSProp decay (alpha)", low=0.0, high=1.0)
-    rms_eps: float = _f(1e-5, "RMSProp epsilon", low=0.0, low_open=True)
-    grad_clip: float = _f(10.0, "global-norm gradient clip", sweep=True, low=0.0, low_open=True)
-    gamma: float = _f(0.99, "discount", sweep=True, low=0.0, high=1.0)
-    td_lambda: float = _f(
-        0.0,
-        "TD(lambda) targets over the stored episode: 0 is the paper's one-step target, "
-        "1 the discounted return to the episode's end (bootstrapped there)",
-        sweep=True,
-        low=0.0,
-        high=1.0,
-    )
-    target_update_episodes: int = _f(
-        200, "hard target update interval in episodes", sweep=True, low=1
-    )
-    eps_start: float = _f(1.0, "epsilon at the start of annealing", sweep=True, low=0.0)
-    eps_finish: float = _f(0.05, "epsilon after annealing", sweep=True, low=0.0)
-    eps_anneal_steps: int = _f(50_000, "env steps of linear epsilon annealing", sweep=True, low=1)
-    normalize: bool = _f(
-        True,
-        "running mean/variance normalisation of the state, and so of the observations gathered "
-        "from it (the paper: all state features normalised); statistics are checkpointed",
-    )
-    state_dtype: str = _f(
-        "float32", "dtype of stored states in replay", choices=("float32", "bfloat16", "float16")
-    )
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """Logging, evaluation and checkpoints (the Python side between chunks)."""
-
-    log_every: int = _f(10_000, "env steps per seed between log points (one jitted chunk)", low=1)
-    eval_every: int = _f(50_000, "env steps per seed between greedy evaluations", low=1)
-    eval_episodes: int = _f(8, "greedy episodes per seed at each evaluation", low=1)
-    save_every: int = _f(200_000, "env steps per seed between checkpoints", low=1)
-    keep_checkpoints: int = _f(3, "checkpoints kept (latest N)", low=1)
-    save_buffer: bool = _f(True, "include the replay buffer in checkpoints (exact resume)")
-    tensorboard: bool = _f(True, "write TensorBoard event files")
-    progress: bool = _f(True, "show a progress bar")
-    compile_cache: str = _f(
-        "auto", "JAX persistent compilation cache: auto (user cache), none, or a directory"
-    )
-    devices: int = _f(0, "devices to shard the run axis over (0 = all local devices)", low=0)
-
-
-@dataclass(frozen=True)
-class Config:
-    """A whole training run."""
-
-    algo: str = _f("mbvd", "algorithm (see `mbvd_jax.algos.ALGOS`)")
-    env: EnvConfig = field(default_factory=EnvConfig, metadata={"help": "scenario"})
-    model: ModelConfig = field(default_factory=ModelConfig, metadata={"help": "networks"})
-    mbvd: MBVDConfig = field(default_factory=MBVDConfig, metadata={"help": "imagination"})
-    train: TrainConfig = field(default_factory=TrainConfig, metadata={"help": "training"})
-    run: RunConfig = field(default_factory=RunConfig, metadata={"help": "logging and saving"})
-    sweep: dict = field(
-        default_factory=dict, metadata={"help": "dotted sweepable field -> list of values"}
-    )
+from mbvd_jax.config_fields import (  # noqa: F401 (the schema, re-exported)
+    HORIZON_ESTIMATES,
+    HORIZON_MODES,
+    INT_MAX,
+    SEED_LIMIT,
+    TARGET_SCANS,
+    Config,
+    ConfigError,
+    EnvConfig,
+    MBVDConfig,
+    ModelConfig,
+    RunConfig,
+    TrainConfig,
+)
 
 
 def _hints(cls) -> dict[str, Any]:
@@ -512,7 +270,7 @@ def _check_point(cfg: Config, where: str) -> None:
 
 def validate(cfg: Config) -> None:
     """Cross-field checks that single fields cannot make, at every sweep point."""
-    from mbvd_jax.algos import ALGOS
+    from mbvd_jax.core.algos import ALGOS
 
     if cfg.algo not in ALGOS:
         raise ConfigError(f"unknown algorithm {cfg.algo!r}; valid: {', '.join(sorted(ALGOS))}")
@@ -624,3 +382,50 @@ def default_yaml() -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+# Config entries that may change between a checkpoint and its restore: the run
+# length, the Python-side cadence of logging, evaluation and saving, and the
+# update's speed knobs (how the gradient is computed, not its value; a run
+# saved before they existed has none). Every other field shapes the carry or
+# its meaning.
+CONFIG_FREE_KEYS = (
+    "train.total_steps",
+    "train.remat",
+    "train.scan_unroll",
+    "train.target_scan",
+    "train.update_group",
+)
+CONFIG_FREE_SECTIONS = ("run",)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_record(cfg: Config) -> dict:
+    """The config as JSON data (what a checkpoint's ``config`` item holds)."""
+    return json.loads(json.dumps(to_dict(cfg)))
+
+
+def config_difference(saved: dict, cfg: Config, where: str = "the checkpoint") -> str | None:
+    """The first field where ``saved`` (a config record, from ``where``) and ``cfg`` differ.
+
+    None when they agree on every field outside CONFIG_FREE_KEYS / _SECTIONS.
+    """
+    there, here = _flatten(saved), _flatten(config_record(cfg))
+    for key in sorted(set(there) | set(here)):
+        if key in CONFIG_FREE_KEYS or key.split(".")[0] in CONFIG_FREE_SECTIONS:
+            continue
+        if key not in there or key not in here or there[key] != here[key]:
+            return (
+                f"{key}: {there.get(key, '(absent)')!r} in {where}, "
+                f"{here.get(key, '(absent)')!r} here"
+            )
+    return None

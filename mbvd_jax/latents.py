@@ -26,7 +26,6 @@ from flax import struct
 
 from mbvd_jax import build
 from mbvd_jax import config as C
-from mbvd_jax.algos import get_algo
 from mbvd_jax.cli import (
     OneLineParser,
     UsageError,
@@ -35,10 +34,11 @@ from mbvd_jax.cli import (
     prng_seed,
     run_main,
 )
-from mbvd_jax.collect import collect
-from mbvd_jax.learner import agent_forward, time_major, valid_states
-from mbvd_jax.networks import AgentRNN
-from mbvd_jax.normalize import normalize
+from mbvd_jax.core.algos import get_algo
+from mbvd_jax.core.collect import collect
+from mbvd_jax.core.learner import agent_forward, time_major, valid_states
+from mbvd_jax.core.networks import AgentRNN
+from mbvd_jax.core.normalize import normalize
 
 # Figure size in inches and resolution: the PNG is FIGSIZE * DPI pixels
 # (saved without tight cropping, so the size does not depend on the data).
@@ -76,7 +76,7 @@ def episode_latents(trainer, ts, env, key) -> EpisodeLatents:
     """Play one greedy episode and compute its real and imagined latents.
 
     Args:
-      trainer: the :class:`mbvd_jax.trainer.Trainer` of the run's config.
+      trainer: the :class:`mbvd_jax.core.program.Trainer` of the run's config.
       ts: one run's ``TrainState`` (no run axis; the buffer is not read).
       env: the env to play (its ``episode_limit`` sets T).
       key: PRNG key of the episode.
@@ -86,7 +86,7 @@ def episode_latents(trainer, ts, env, key) -> EpisodeLatents:
     online hidden states as ``mbvd.posterior_input`` says), so these are the
     latents the mixer's aggregator was trained on.
     """
-    from mbvd_jax.imagination import WorldModel, imagine
+    from mbvd_jax.core.imagination import WorldModel, imagine
 
     learner = trainer.learner
     if learner.world_model is None or not learner.algo.world_model:

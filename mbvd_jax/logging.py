@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -139,3 +141,40 @@ class Progress:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
+
+
+def trim_metrics(path: Path, episodes: int) -> None:
+    """Drop the rows of ``metrics.csv`` logged after a checkpoint (and any torn last line).
+
+    A run killed after its latest checkpoint, or resumed from an older one (an
+    unreadable newest step, ``--step``), has logged chunks that the resumed run
+    logs again; rows are matched by the ``episodes`` counter, which every run
+    shares: pass that of the state actually restored.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    header, body = rows[0], rows[1:]
+    if "episodes" not in header:
+        return
+    col = header.index("episodes")
+    keep = []
+    for row in body:
+        if len(row) != len(header):
+            continue
+        try:
+            if int(float(row[col])) <= episodes:
+                keep.append(row)
+        except ValueError:
+            continue
+    if len(keep) == len(body):
+        return
+    buf = io.StringIO()
+    csv.writer(buf).writerows([header, *keep])
+    tmp = path.with_suffix(".csv.tmp")
+    tmp.write_text(buf.getvalue())
+    os.replace(tmp, path)

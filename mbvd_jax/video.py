@@ -1,6 +1,6 @@
 """Render a greedy episode offscreen with MuJoCo's renderer, to MP4 (or GIF).
 
-The episode runs in JAX (:func:`greedy_episode`, one ``lax.scan`` that keeps
+The episode runs in JAX (:func:`greedy_episode`, collection's rollout keeping
 the physics state of every step); the frames are drawn afterwards on the
 host, by copying each step's ``qpos``/``qvel`` into a C ``MjData``, running
 ``mj_forward`` and rendering (:func:`render_frames`).
@@ -24,6 +24,7 @@ to the requested name.
 from __future__ import annotations
 
 import sys
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -32,9 +33,7 @@ import numpy as np
 from flax import struct
 
 from mbvd_jax.cli import UsageError
-from mbvd_jax.collect import policy_step
-from mbvd_jax.normalize import normalize
-from mbvd_jax.slots import ActionSlots
+from mbvd_jax.core.collect import collect_runs
 
 # Frames per second of a video when the env does not say its control step.
 DEFAULT_FPS = 20.0
@@ -64,47 +63,28 @@ class PhysicsTrace:
 def greedy_episode(env, agent, agent_params, norm, key) -> PhysicsTrace:
     """One greedy (epsilon 0) episode of one run, keeping every step's physics state.
 
-    The policy is exactly that of :func:`mbvd_jax.collect.collect` at epsilon 0;
-    a fixed-length scan (not collect's while loop) so every step's state can be
-    stacked. After the episode ends the state is frozen, never stepped on.
+    Collection's own rollout (:func:`mbvd_jax.core.collect.collect_runs`) at epsilon 0
+    with one env, tracing each step's ``qpos``/``qvel``: the policy a video
+    shows is the one evaluation measures.
 
     Args:
       env: an env whose states carry ``data.qpos`` and ``data.qvel``.
       agent, agent_params: the ``AgentRNN`` and one run's parameters.
       norm: that run's state statistics (None: raw inputs).
     """
-    T, n = env.episode_limit, env.num_agents
-    obs_index, obs_mask = jnp.asarray(env.obs_index), jnp.asarray(env.obs_mask)
-    k_reset, k_steps = jax.random.split(key)
-    first = env.reset(k_reset, forward=False)  # only qpos and qvel are kept
-
-    def body(carry, k_act):
-        state, h, last_a, done = carry
-        obs = normalize(norm, state.obs_state)[..., obs_index] * obs_mask
-        avail = state.avail_actions[None]
-        h, actions, env_actions = policy_step(
-            env, agent, agent_params, h, obs[None], last_a[None], avail, 0.0, k_act
-        )
-        actions = actions[0]
-        nxt = env.step(state, env_actions[0])
-        state = jax.tree.map(lambda old, new: jnp.where(done, old, new), state, nxt)
-        reward = jnp.where(done, 0.0, nxt.reward)
-        live = ~done
-        done = done | nxt.terminated | nxt.truncated
-        return (state, h, actions, done), (state.data.qpos, state.data.qvel, reward, live)
-
-    carry = (
-        first,
-        jnp.zeros((1, n, agent.hidden_dim)),
-        jnp.full((ActionSlots.from_env(env).num_slots,), -1, jnp.int32),
-        jnp.bool_(False),
+    one = partial(jax.tree.map, lambda x: x[None])
+    ep, stats, (qpos, qvel) = collect_runs(
+        env,
+        agent,
+        one(agent_params),
+        one(norm),
+        jnp.zeros((1,)),
+        key[None],
+        num_envs=1,
+        trace=lambda s: (s.data.qpos, s.data.qvel),
     )
-    _, (qpos, qvel, reward, live) = jax.lax.scan(body, carry, jax.random.split(k_steps, T))
     return PhysicsTrace(
-        qpos=jnp.concatenate([first.data.qpos[None], qpos]),
-        qvel=jnp.concatenate([first.data.qvel[None], qvel]),
-        reward=reward,
-        length=live.sum().astype(jnp.int32),
+        qpos=qpos[0, 0], qvel=qvel[0, 0], reward=ep.reward[0, 0], length=stats.length[0, 0]
     )
 
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from mbvd_jax import config as C
 from mbvd_jax.build import make_env
-from mbvd_jax.trainer import make_train
+from mbvd_jax.core.program import make_train
 
 TOTAL = 20_000  # env steps per seed
 EVAL_FROM = 12_000  # greedy evaluations after each chunk from here on

@@ -16,8 +16,8 @@ from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
 from mbvd_jax.checkpoint import CheckpointManager
+from mbvd_jax.core.program import make_train
 from mbvd_jax.sharding import shard_runs
-from mbvd_jax.trainer import make_train
 
 
 def devices_of(tree) -> set:
@@ -51,7 +51,7 @@ def main(devices: int, out: str) -> None:
     cfg = C.from_dict(
         {
             "algo": "mbvd",
-            # Raw states, as the other toy-game tests (test_trainer.py): normalised, one
+            # Raw states, as the other toy-game tests (test_program.py): normalised, one
             # run per device and four vmapped runs drifted 9e-3 apart in the kernel
             # over this run, past what the rounding bound below allows.
             "train": {"seeds": 4, "buffer_size": 64, "batch_size": 8, "normalize": False},

@@ -12,7 +12,7 @@ import pytest
 from test_imagination import A, B, M, S, T, Z, make_batch, make_wm, q_fn, rand
 
 from mbvd_jax.config import MBVDConfig
-from mbvd_jax.horizon import (
+from mbvd_jax.core.horizon import (
     ESTIMATORS,
     AdaptiveHorizon,
     Rollout,
@@ -22,7 +22,7 @@ from mbvd_jax.horizon import (
     masked_aggregate,
     threshold,
 )
-from mbvd_jax.imagination import WorldModel, world_model_forward
+from mbvd_jax.core.imagination import WorldModel, world_model_forward
 
 K = 4  # max_horizon of these tests
 MBVD = MBVDConfig(horizon_mode="adaptive", max_horizon=K, horizon_target=2.0, ensemble_size=3)
@@ -300,10 +300,10 @@ def fixed_mode_case():
     from toy_env import CoordinationGame
 
     from mbvd_jax import config as C
-    from mbvd_jax.collect import Episode
-    from mbvd_jax.learner import loss_fn
-    from mbvd_jax.state import hyper_from_config
-    from mbvd_jax.trainer import build_learner, init_params
+    from mbvd_jax.core.collect import Episode
+    from mbvd_jax.core.learner import loss_fn
+    from mbvd_jax.core.program import build_learner, init_params
+    from mbvd_jax.core.state import hyper_from_config
 
     env = CoordinationGame(num_actions=4, episode_limit=5)
     cfg = C.from_dict({"algo": "mbvd"})

@@ -24,7 +24,9 @@ import mbvd_jax.build as build_mod
 from mbvd_jax import checkpoint as ckpt
 from mbvd_jax import config as C
 from mbvd_jax.cli import UsageError
-from mbvd_jax.train import NonFiniteLoss, prepare_run_dir, train
+from mbvd_jax.logging import trim_metrics
+from mbvd_jax.loop import NonFiniteLoss, train
+from mbvd_jax.train import prepare_run_dir
 
 TESTS = Path(__file__).resolve().parent
 
@@ -222,7 +224,7 @@ def test_resume_falls_back_past_an_unreadable_checkpoint(
     # Continued exactly as the run made straight through from step 48, its logs too
     # (the rows logged after 48 by the stopped run were dropped and logged again).
     cfg = toy_config()
-    from mbvd_jax.trainer import make_train
+    from mbvd_jax.core.program import make_train
 
     with ckpt.CheckpointManager(run_dir, cfg, read_only=True) as manager:
         template = make_train(cfg, CoordinationGame(episode_limit=4)).init()
@@ -287,7 +289,7 @@ def test_a_step_set_aside_no_longer_stops_saves_below_it(stopped, tmp_path):
     cfg = toy_config()
     run_dir = tmp_path / "run"
     shutil.copytree(stopped, run_dir)
-    from mbvd_jax.trainer import make_train
+    from mbvd_jax.core.program import make_train
 
     template = make_train(cfg, CoordinationGame(episode_limit=4)).init()
     with ckpt.CheckpointManager(run_dir, cfg) as manager:
@@ -414,7 +416,7 @@ def test_restore_round_trip_without_buffer_and_config_check(tmp_path):
     cfg = toy_config(total_steps=32, save_buffer=False)
     env = CoordinationGame(episode_limit=4)
     result = train(cfg, new_dir(cfg, tmp_path / "run"), env=env)
-    from mbvd_jax.trainer import make_train
+    from mbvd_jax.core.program import make_train
 
     trainer = make_train(cfg, env)
     template = trainer.init()
@@ -474,7 +476,7 @@ def test_restore_round_trip_without_buffer_and_config_check(tmp_path):
 def test_trim_metrics_drops_rows_past_the_checkpoint_and_torn_lines(tmp_path):
     path = tmp_path / "metrics.csv"
     path.write_text("run,seed,episodes,x\n0,0,4,1\n1,1,4,2\n0,0,8,3\n1,1,8,4\n0,0,1")
-    ckpt.trim_metrics(path, 4)
+    trim_metrics(path, 4)
     assert path.read_text().splitlines() == ["run,seed,episodes,x", "0,0,4,1", "1,1,4,2"]
 
 
@@ -486,7 +488,7 @@ SIGKILL_SCRIPT = textwrap.dedent("""
     sys.path.insert(0, {tests!r})
     from test_checkpoint import toy_config
     from toy_env import CoordinationGame
-    from mbvd_jax.train import train
+    from mbvd_jax.loop import train
     train(toy_config(total_steps=10**9, save_every=16, keep_checkpoints=3), {run_dir!r},
           env=CoordinationGame(episode_limit=4))
 """)
@@ -589,7 +591,7 @@ def test_nonfinite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_pat
         "stopped, last good checkpoint: step 16"
     )
     assert saved_steps(tmp_path / "run") == [16]  # none of the diverged state at step 32
-    from mbvd_jax.trainer import make_train
+    from mbvd_jax.core.program import make_train
 
     with ckpt.CheckpointManager(tmp_path / "run", cfg, read_only=True) as manager:
         _, ts, _ = manager.restore(make_train(cfg, env).init())

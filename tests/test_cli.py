@@ -70,7 +70,7 @@ def assert_refused_in_one_line(argv, needle, capsys, cwd):
 def test_out_of_device_memory_is_one_line(saved, capsys, tmp_path, monkeypatch):
     import jax
 
-    import mbvd_jax.train as train_mod
+    import mbvd_jax.loop as loop_mod
 
     def exhausted(cfg, run_dir, **_):
         if saved:
@@ -78,7 +78,7 @@ def test_out_of_device_memory_is_one_line(saved, capsys, tmp_path, monkeypatch):
             (run_dir / "checkpoints" / "64.orbax-checkpoint-tmp-1").mkdir()  # unfinished
         raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 9 bytes.\n")
 
-    monkeypatch.setattr(train_mod, "train", exhausted)
+    monkeypatch.setattr(loop_mod, "train", exhausted)
     monkeypatch.delenv("XLA_PYTHON_CLIENT_MEM_FRACTION", raising=False)
     run_dir = tmp_path / "run"
     code, err = run(["--env", "hopper_3x1", "--run-dir", str(run_dir)], capsys)
@@ -109,12 +109,12 @@ def test_device_memory_fraction_is_set_unless_the_user_set_it(monkeypatch):
 def test_other_runtime_errors_keep_their_traceback(tmp_path, monkeypatch):
     import jax
 
-    import mbvd_jax.train as train_mod
+    import mbvd_jax.loop as loop_mod
 
     def broken(cfg, run_dir, **_):
         raise jax.errors.JaxRuntimeError("INTERNAL: something else")
 
-    monkeypatch.setattr(train_mod, "train", broken)
+    monkeypatch.setattr(loop_mod, "train", broken)
     with pytest.raises(jax.errors.JaxRuntimeError, match="INTERNAL"):
         run_main(main, ["--env", "hopper_3x1", "--run-dir", str(tmp_path / "run")])
 
@@ -310,6 +310,7 @@ from collections import Counter
 import jax
 import jax.monitoring
 sys.path.insert(0, {tests!r})
+import mbvd_jax.loop as loop_mod
 import mbvd_jax.train as train_mod
 from toy_env import CoordinationGame
 
@@ -317,7 +318,7 @@ events = Counter()
 jax.monitoring.register_event_listener(lambda name, **kw: events.update([name]))
 import mbvd_jax.build as build_mod
 build_mod.make_env = lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
-setup = train_mod.setup_compile_cache
+setup = loop_mod.setup_compile_cache
 
 
 def setup_every_program(where):
@@ -327,7 +328,7 @@ def setup_every_program(where):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
 
-train_mod.setup_compile_cache = setup_every_program
+loop_mod.setup_compile_cache = setup_every_program
 argv = {argv!r}
 assert train_mod.main(argv) == 0
 print(json.dumps(dict(events)))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from toy_env import CoordinationGame
 
-from mbvd_jax.collect import Episode, action_magnitude, check_interval, collect, collect_runs
-from mbvd_jax.networks import AgentRNN, agent_inputs
+from mbvd_jax.core.collect import Episode, action_magnitude, check_interval, collect, collect_runs
+from mbvd_jax.core.networks import AgentRNN, agent_inputs
 
 
 def test_check_interval_divides_the_limit():
@@ -160,20 +160,24 @@ def test_collect_stores_the_observed_state_the_agents_act_on():
     clips it (to 1, as walker2d's clips joint velocities): the stored rows are the
     env's ``obs_state`` and the greedy actions are the learner's agent pass over them."""
     from mbvd_jax import config as C
-    from mbvd_jax.learner import agent_forward, global_states
-    from mbvd_jax.trainer import build_learner, init_params
+    from mbvd_jax.core.learner import agent_forward
+    from mbvd_jax.core.program import build_learner, init_params
 
     env = CoordinationGame(num_actions=4, episode_limit=6, observed_scale=3.0)
     learner = build_learner(C.from_dict({"algo": "vdn"}), env)
-    np.testing.assert_array_equal(learner.state_clip, np.ones(4, np.float32))
-    assert build_learner(C.from_dict({"algo": "vdn"}), CoordinationGame()).state_clip is None
+    global_states = learner.global_from_state
+    probe = jnp.array([3.0, -3.0, 0.5, 0.0])
+    np.testing.assert_array_equal(global_states(probe), [1.0, -1.0, 0.5, 0.0])
+    # Where nothing clips, the stored state is the global state, as it is.
+    unclipped = build_learner(C.from_dict({"algo": "vdn"}), CoordinationGame())
+    assert unclipped.global_from_state(probe) is probe
     params = init_params(learner, env, jax.random.key(3))["agent"]
     ep, _ = jax.jit(lambda k: collect(env, learner.agent, params, None, 0.0, k, 4))(
         jax.random.key(5)
     )
     state = np.asarray(ep.state)  # [E, T+1, S]; every step is filled (no termination)
     np.testing.assert_array_equal(np.sort(state, axis=-1)[..., -2:], [[[0.0, 3.0]] * 7] * 4)
-    np.testing.assert_array_equal(global_states(learner, ep.state), state / 3.0)
+    np.testing.assert_array_equal(global_states(ep.state), state / 3.0)
 
     def greedy(states):  # [E, T+1, S] -> greedy slot actions [E, T, m] of the agent pass
         tm = jnp.swapaxes(states, 0, 1)
@@ -183,7 +187,7 @@ def test_collect_stores_the_observed_state_the_agents_act_on():
 
     np.testing.assert_array_equal(greedy(ep.state), ep.actions)
     # The clipped state would have given other actions: the check can tell them apart.
-    assert (greedy(global_states(learner, ep.state)) != ep.actions).any()
+    assert (greedy(global_states(ep.state)) != ep.actions).any()
 
 
 def test_action_magnitude_by_hand():

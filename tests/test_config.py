@@ -31,7 +31,7 @@ def test_default_yaml_is_in_sync_and_documents_every_field():
     )
     assert "  # KL balancing: weight of the posterior side (sweepable)\n  kl_alpha: 0.3\n" in text
     assert "  # hidden states the posterior encodes (one of target, online)\n" in text
-    assert "# algorithm (see `mbvd_jax.algos.ALGOS`)\nalgo: mbvd\n" in text
+    assert "# algorithm (see `mbvd_jax.core.algos.ALGOS`)\nalgo: mbvd\n" in text
 
 
 def test_every_preset_file_loads():

@@ -27,6 +27,7 @@ from test_checkpoint import (
 from toy_env import CoordinationGame
 
 import mbvd_jax.build as build_mod
+import mbvd_jax.loop as loop
 import mbvd_jax.train as train_mod
 from mbvd_jax import config as C
 from mbvd_jax import evaluate, video
@@ -102,7 +103,7 @@ def trained(tmp_path_factory):
     )
     path = tmp_path_factory.mktemp("eval") / "run"
     path = train_mod.prepare_run_dir(cfg, str(path), resume=False, overwrite=False)
-    return cfg, train_mod.train(cfg, path, env=make_body_env(cfg))
+    return cfg, loop.train(cfg, path, env=make_body_env(cfg))
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +136,7 @@ def test_json_has_one_list_of_returns_per_run(trained, run_dir, body_env, capsys
     # training, taken from memory: the restored checkpoint is that carry.
     import jax
 
-    from mbvd_jax.trainer import make_train
+    from mbvd_jax.core.program import make_train
 
     cfg, final = trained
     cfg = C.replace_dotted(cfg, "run.eval_episodes", 3)
@@ -338,7 +339,7 @@ def test_writer_makes_mp4_or_gif_from_frames(tmp_path, monkeypatch):
 def test_greedy_episode_keeps_each_steps_physics_state():
     import jax
 
-    from mbvd_jax.trainer import build_learner, init_params
+    from mbvd_jax.core.program import build_learner, init_params
 
     env = BodyGame(episode_limit=4)
     cfg = C.from_dict({"algo": "vdn"})

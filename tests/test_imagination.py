@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbvd_jax.imagination import WorldModel, future_window, world_model_forward
-from mbvd_jax.imagination import imagine as imagine_eager
+from mbvd_jax.core.imagination import WorldModel, future_window, world_model_forward
+from mbvd_jax.core.imagination import imagine as imagine_eager
 
 N, A, H, ZA, S, M = 3, 5, 16, 4, 7, 32  # agents, actions, hidden, latent per agent, state, width
 Z = N * ZA

@@ -8,14 +8,14 @@ import yaml
 from toy_env import CoordinationGame
 
 import mbvd_jax.build as build_mod
-import mbvd_jax.train as train_mod
+import mbvd_jax.loop as loop
 from mbvd_jax import config as C
 from mbvd_jax import latents
 from mbvd_jax.build import restore
 from mbvd_jax.cli import run_main
-from mbvd_jax.imagination import WorldModel
-from mbvd_jax.networks import AgentRNN
-from mbvd_jax.trainer import make_train
+from mbvd_jax.core.imagination import WorldModel
+from mbvd_jax.core.networks import AgentRNN
+from mbvd_jax.core.program import make_train
 
 pytest.importorskip("sklearn")
 
@@ -58,7 +58,7 @@ def mbvd_run(tmp_path_factory):
     cfg = toy_config()
     run_dir = tmp_path_factory.mktemp("latents") / "run"
     run_dir.mkdir()
-    result = train_mod.train(cfg, run_dir, env=toy_env_for(cfg))
+    result = loop.train(cfg, run_dir, env=toy_env_for(cfg))
     assert result.env_steps == 60
     return cfg, run_dir
 

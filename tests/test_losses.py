@@ -6,9 +6,9 @@ import pytest
 from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
-from mbvd_jax.collect import Episode
-from mbvd_jax.learner import loss_fn, resolve_target_scan
-from mbvd_jax.losses import (
+from mbvd_jax.core.collect import Episode
+from mbvd_jax.core.learner import loss_fn, resolve_target_scan
+from mbvd_jax.core.losses import (
     double_q_next_actions,
     gather_q,
     lambda_targets,
@@ -16,8 +16,8 @@ from mbvd_jax.losses import (
     td_loss,
     td_targets,
 )
-from mbvd_jax.state import hyper_from_config
-from mbvd_jax.trainer import build_learner, init_params
+from mbvd_jax.core.program import build_learner, init_params
+from mbvd_jax.core.state import hyper_from_config
 
 # T = 4 steps, B = 2 episodes.
 # Episode b=0 terminates at t=1; t=2,3 are unfilled padding.
@@ -226,7 +226,7 @@ def test_mixer_reads_the_global_state_and_agents_the_observed_state(algo):
     State statistics that are not the identity check that the clip comes before
     the normalisation, the mixer's input being ``normalize(clip(stored))``.
     """
-    from mbvd_jax.normalize import NormStats
+    from mbvd_jax.core.normalize import NormStats
 
     env = CoordinationGame(num_actions=3, episode_limit=3, observed_scale=3.0)
     cfg = C.from_dict({"algo": algo, "mbvd": {"horizon": 2}})

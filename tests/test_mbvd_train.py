@@ -4,13 +4,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import test_trainer
+import test_program
 from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
-from mbvd_jax.learner import loss_fn, time_major
-from mbvd_jax.replay import buffer_sample
-from mbvd_jax.trainer import make_train
+from mbvd_jax.core.learner import loss_fn, time_major
+from mbvd_jax.core.program import make_train
+from mbvd_jax.core.replay import buffer_sample
 
 
 def cfg_for(algo, **mbvd):
@@ -117,7 +117,7 @@ def test_mbvd_learns_the_coordination_game():
     0.071 and 0.072 (mean over the first chunk's updates, the two seeds) to 0.030
     and 0.027 in the last of 8 chunks: last/first 0.42 and 0.37 (2-core CPU).
     """
-    _, history = test_trainer.train_to_optimum(CoordinationGame(episode_limit=4), "mbvd", 8)
+    _, history = test_program.train_to_optimum(CoordinationGame(episode_limit=4), "mbvd", 8)
     chunks = [np.asarray(m["loss_rc"]) for m in history]
     assert len(chunks) == 8
     first, last = chunks[0], chunks[-1]  # [R, iterations]; NaN before the first update

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbvd_jax.networks import (
+from mbvd_jax.core.networks import (
     MIXERS,
     AgentRNN,
     QMixer,

@@ -6,8 +6,8 @@ import numpy as np
 from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
-from mbvd_jax.normalize import CLIP, NormStats, norm_init, norm_update, normalize
-from mbvd_jax.trainer import make_train
+from mbvd_jax.core.normalize import CLIP, NormStats, norm_init, norm_update, normalize
+from mbvd_jax.core.program import make_train
 
 
 def moments(x):

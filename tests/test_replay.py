@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbvd_jax.replay import (
+from mbvd_jax.core.replay import (
     buffer_add,
     buffer_can_sample,
     buffer_init,

@@ -1,11 +1,11 @@
-"""Action slots (mbvd_jax/slots.py): layout, masks, utilities, by hand."""
+"""Action slots (mbvd_jax/core/slots.py): layout, masks, utilities, by hand."""
 
 import types
 
 import jax.numpy as jnp
 import numpy as np
 
-from mbvd_jax.slots import ActionSlots
+from mbvd_jax.core.slots import ActionSlots
 
 
 def padded():

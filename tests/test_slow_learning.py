@@ -12,7 +12,7 @@ import pytest
 
 from mbvd_jax import config as C
 from mbvd_jax.build import make_env
-from mbvd_jax.trainer import make_train
+from mbvd_jax.core.program import make_train
 
 pytestmark = pytest.mark.slow
 

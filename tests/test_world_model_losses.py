@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mbvd_jax.world_model_losses import (
+from mbvd_jax.core.world_model_losses import (
     action_reconstruction_loss,
     balanced_kl,
     bce_with_logits,

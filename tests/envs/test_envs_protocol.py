@@ -36,7 +36,7 @@ def test_a_missing_member_is_named():
 
 def test_the_trainer_checks_the_env_once_it_is_built():
     from mbvd_jax import config as C
-    from mbvd_jax.trainer import make_train
+    from mbvd_jax.core.program import make_train
 
     broken = CoordinationGame()
     del broken.state_clip  # an env of one's own that forgot a member

@@ -15,24 +15,23 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from mbvd_jax.algos import get_algo
-from mbvd_jax.collect import action_magnitude, collect_runs, empty_episode, split_each
 from mbvd_jax.config import Config, point_config, resolve_update_group, sweep_points
-from mbvd_jax.horizon import AdaptiveHorizon
-from mbvd_jax.learner import (
+from mbvd_jax.core.algos import get_algo
+from mbvd_jax.core.collect import action_magnitude, collect_runs, empty_episode, split_each
+from mbvd_jax.core.horizon import AdaptiveHorizon
+from mbvd_jax.core.learner import (
     Learner,
     resolve_target_scan,
     target_sync,
     update_step_groups,
     valid_states,
 )
-from mbvd_jax.networks import AgentRNN, make_mixer
-from mbvd_jax.normalize import norm_init, norm_update
-from mbvd_jax.replay import buffer_add, buffer_init
-from mbvd_jax.slots import ActionSlots
-from mbvd_jax.state import TrainState, epsilon_at, hyper_from_config
+from mbvd_jax.core.networks import AgentRNN, make_mixer
+from mbvd_jax.core.normalize import norm_init, norm_update
+from mbvd_jax.core.replay import buffer_add, buffer_init
+from mbvd_jax.core.slots import ActionSlots
+from mbvd_jax.core.state import TrainState, epsilon_at, hyper_from_config
 
 STATE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
@@ -83,7 +82,7 @@ def build_learner(cfg: Config, env) -> Learner:
         adaptive = AdaptiveHorizon(cfg.mbvd.horizon_estimate)
         estimator_fields = adaptive.estimator.world_model_fields(cfg.mbvd)
     if algo.aggregate is not None:
-        from mbvd_jax.imagination import WorldModel
+        from mbvd_jax.core.imagination import WorldModel
 
         world_model = WorldModel(
             num_agents=env.num_agents,
@@ -106,16 +105,14 @@ def build_learner(cfg: Config, env) -> Learner:
         }
     return Learner(
         algo=algo,
-        # One Q head per joint of an agent (mbvd_jax/slots.py).
+        # One Q head per joint of an agent (mbvd_jax/core/slots.py).
         agent=AgentRNN(num_actions=slots.joints * env.num_actions, hidden_dim=cfg.model.hidden_dim),
         mixer=make_mixer(algo.mixer, **mixer_kw),
         world_model=world_model,
         num_agents=env.num_agents,
         num_actions=env.num_actions,
-        obs_index=np.asarray(env.obs_index),
-        obs_mask=np.asarray(env.obs_mask),
-        # Nothing to clip (every robot but walker2d): the loss keeps no clip.
-        state_clip=None if np.isinf(env.state_clip).all() else np.asarray(env.state_clip),
+        obs_from_state=env.obs_from_state,
+        global_from_state=env.global_from_state,
         has_action_masks=bool(env.has_action_masks),
         batch_size=cfg.train.batch_size,
         horizon=cfg.mbvd.rollout_steps,

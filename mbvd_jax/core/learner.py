@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -10,10 +11,10 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from mbvd_jax.algos import AlgoSpec
-from mbvd_jax.collect import Episode
-from mbvd_jax.horizon import AdaptiveHorizon
-from mbvd_jax.losses import (
+from mbvd_jax.core.algos import AlgoSpec
+from mbvd_jax.core.collect import Episode
+from mbvd_jax.core.horizon import AdaptiveHorizon
+from mbvd_jax.core.losses import (
     double_q_next_actions,
     gather_q,
     lambda_targets,
@@ -21,11 +22,11 @@ from mbvd_jax.losses import (
     td_loss,
     td_targets,
 )
-from mbvd_jax.networks import AgentRNN, agent_inputs, unroll_agent, unroll_agent_pair
-from mbvd_jax.normalize import normalize
-from mbvd_jax.replay import buffer_can_sample, buffer_sample
-from mbvd_jax.slots import ActionSlots
-from mbvd_jax.state import HyperParams, TrainState
+from mbvd_jax.core.networks import AgentRNN, agent_inputs, unroll_agent, unroll_agent_pair
+from mbvd_jax.core.normalize import normalize
+from mbvd_jax.core.replay import buffer_can_sample, buffer_sample
+from mbvd_jax.core.slots import ActionSlots
+from mbvd_jax.core.state import HyperParams, TrainState
 
 
 @dataclass(frozen=True)
@@ -38,11 +39,10 @@ class Learner:
     world_model: Any  # WorldModel or None
     num_agents: int
     num_actions: int
-    obs_index: Any  # np.int32 [n, O]
-    obs_mask: Any  # np.float32 [n, O]
-    # np.float32 [S]: the env's `state_clip`, the clip that makes the global state of a
-    # stored (observed) state; None where it clips nothing (global = stored).
-    state_clip: Any
+    # The env's own maps from a stored (observed) state [..., S]: the agents'
+    # observations [..., n, O] and the global state [..., S] (envs.MultiAgentEnv).
+    obs_from_state: Callable
+    global_from_state: Callable
     has_action_masks: bool
     batch_size: int
     horizon: int  # steps imagined: mbvd.horizon, or mbvd.max_horizon in adaptive mode
@@ -50,11 +50,11 @@ class Learner:
     prior_action_loss: str
     prior_input: str
     td_through_prior: bool
-    slots: ActionSlots  # one discrete choice per joint (mbvd_jax/slots.py)
+    slots: ActionSlots  # one discrete choice per joint (mbvd_jax/core/slots.py)
     scan_unroll: int = 1  # time steps per trip of the agent's time scan
     remat: bool = False  # recompute the agent scan's activations in the backward pass
     target_scan: str = "stacked"  # "stacked" or "paired" (agent_forward)
-    adaptive: AdaptiveHorizon | None = None  # None: fixed horizon (mbvd_jax/horizon.py)
+    adaptive: AdaptiveHorizon | None = None  # None: fixed horizon (mbvd_jax/core/horizon.py)
     # Whether any run may have train.td_lambda > 0: only then does the loss run the
     # targets' reverse time scan (T more sequential steps per update); else the
     # one-step targets, the program as it was before the option existed.
@@ -92,15 +92,6 @@ def time_major(batch: Episode) -> Episode:
     return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), batch)
 
 
-def global_states(learner: Learner, stored: jnp.ndarray) -> jnp.ndarray:
-    """Global states [..., S] of stored (observed) states [..., S], as the env's
-    ``global_from_state`` makes them: what the mixer and the world model read."""
-    if learner.state_clip is None:
-        return stored
-    bound = jnp.asarray(learner.state_clip, stored.dtype)
-    return jnp.clip(stored, -bound, bound)
-
-
 def valid_states(filled: jnp.ndarray) -> jnp.ndarray:
     """[T+1, B]: state t is real (t = 0, or step t-1 was taken)."""
     return jnp.concatenate([jnp.ones_like(filled[:1]), filled], axis=0)
@@ -125,7 +116,7 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
     """
     T1, B = states.shape[:2]
     n, A, m = learner.num_agents, learner.num_actions, learner.slots.num_slots
-    obs = states[..., jnp.asarray(learner.obs_index)] * jnp.asarray(learner.obs_mask)
+    obs = learner.obs_from_state(states)
     last = jnp.concatenate([jnp.full((1, B, m), -1, jnp.int32), actions.astype(jnp.int32)], 0)
     inputs = agent_inputs(obs, last, A)
     h0 = jnp.zeros((B, n, learner.agent.hidden_dim))
@@ -162,11 +153,11 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     """
     # Agents gather from the observed state; the mixer and the world model read the
     # global state, the observed one clipped (walker2d's qvel). Both are standardised
-    # with the statistics of the stored (observed) state (mbvd_jax/normalize.py).
+    # with the statistics of the stored (observed) state (mbvd_jax/core/normalize.py).
     obs_states = normalize(norm, batch.state)
-    states = obs_states
-    if learner.state_clip is not None:
-        states = normalize(norm, global_states(learner, batch.state))
+    global_raw = learner.global_from_state(batch.state)
+    # An env whose global state is the stored one returns its input: normalised once.
+    states = obs_states if global_raw is batch.state else normalize(norm, global_raw)
     actions = batch.actions.astype(jnp.int32)
     hs, qs, target_hs, target_qs = agent_forward(
         learner, params["agent"], target_params["agent"], obs_states, actions
@@ -233,7 +224,7 @@ def world_model_terms(
     hp: HyperParams,
 ):
     """Aggregated rollout state [T+1, B, S] and the world-model losses."""
-    from mbvd_jax.imagination import world_model_forward
+    from mbvd_jax.core.imagination import world_model_forward
 
     agent, agent_params = learner.agent, params["agent"]
 

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mbvd_jax.world_model_losses import masked_mean
+from mbvd_jax.core.world_model_losses import masked_mean
 
 # The error predictor regresses log(distance + eps): latents are O(1), and eps keeps the
 # log finite where a rollout lands on the real latent.

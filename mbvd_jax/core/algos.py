@@ -10,7 +10,7 @@ class AlgoSpec:
     """One value-decomposition variant.
 
     Attributes:
-      mixer: name in ``mbvd_jax.networks.MIXERS``.
+      mixer: name in ``mbvd_jax.core.networks.MIXERS``.
       aggregate: what the rollout aggregator reads, or None for no aggregator:
         ``"imagine"`` (k imagined latents, MBVD), ``"real_states"`` (the stored
         next k global states, QMIX-RS) or ``"real_latents"`` (posterior latents

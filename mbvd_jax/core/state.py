@@ -7,8 +7,8 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
-from mbvd_jax.normalize import NormStats
-from mbvd_jax.replay import EpisodeBuffer
+from mbvd_jax.core.normalize import NormStats
+from mbvd_jax.core.replay import EpisodeBuffer
 
 
 @struct.dataclass

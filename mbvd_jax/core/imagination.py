@@ -15,8 +15,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mbvd_jax.horizon import AdaptiveHorizon, ErrorHead, PriorHeads, Rollout, cut_rollout
-from mbvd_jax.world_model_losses import (
+from mbvd_jax.core.horizon import AdaptiveHorizon, ErrorHead, PriorHeads, Rollout, cut_rollout
+from mbvd_jax.core.world_model_losses import (
     action_reconstruction_loss,
     balanced_kl,
     bce_with_logits,
@@ -82,7 +82,7 @@ class _PriorDecoder(nn.Module):
     """Reconstructs the prior's inputs (s_hat_{t-1}, u_{t-1}) from a prior sample.
 
     The m action decoders (one per action slot: per agent, or per joint of an
-    agent that drives several, mbvd_jax/slots.py) have distinct parameters
+    agent that drives several, mbvd_jax/core/slots.py) have distinct parameters
     (``nn.vmap`` over a leading slot axis of every kernel, e.g. ``hidden.kernel
     [m, Z, M]``); all read the same joint sample.
     """
@@ -143,7 +143,7 @@ class WorldModel(nn.Module):
     use_fa_head: bool = False
     aggregate_states: bool = False
     num_action_slots: int = 0  # m; 0 means one per agent
-    # Adaptive horizon's estimators (mbvd_jax/horizon.py), absent at 0: the error head's
+    # Adaptive horizon's estimators (mbvd_jax/core/horizon.py), absent at 0: the error head's
     # step count k, and the number of extra prior mean heads.
     error_head_steps: int = 0
     prior_heads: int = 0
@@ -256,7 +256,7 @@ def imagine(
       params: ``WorldModel`` variables.
       module: the ``WorldModel``.
       q_fn: online agent Q head in slot form, ``[..., n, H] -> [..., m, A]``
-        (m action slots, m = n with one joint per agent; mbvd_jax/slots.py).
+        (m action slots, m = n with one joint per agent; mbvd_jax/core/slots.py).
       latent0: ``[..., Z]`` posterior mean at t.
       h0: ``[..., n, H]`` online agent hidden states at t.
       avail: ``[..., m, A]`` real available actions of each slot at t (bool or 0/1).
@@ -366,7 +366,7 @@ def world_model_forward(
       adaptive: the adaptive horizon's static options (``imagine`` mode only; None: every
         rollout aggregates all ``horizon`` steps). With them ``horizon`` is the steps
         imagined, K, and each (episode, step) aggregates the steps before its
-        uncertainty estimate passes the threshold (mbvd_jax/horizon.py).
+        uncertainty estimate passes the threshold (mbvd_jax/core/horizon.py).
       horizon_target: the adaptive horizon's mean chosen horizon, may be traced.
 
     Returns:

@@ -6,10 +6,10 @@ import pytest
 from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
-from mbvd_jax.collect import collect
-from mbvd_jax.learner import update_step_groups
-from mbvd_jax.replay import buffer_add
-from mbvd_jax.trainer import make_train
+from mbvd_jax.core.collect import collect
+from mbvd_jax.core.learner import update_step_groups
+from mbvd_jax.core.program import make_train
+from mbvd_jax.core.replay import buffer_add
 
 
 def small_config(algo="qmix", **train):

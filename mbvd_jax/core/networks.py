@@ -16,7 +16,7 @@ class AgentRNN(nn.Module):
     """Per-agent recurrent Q network: Dense(H) -> ReLU -> GRUCell(H) -> Dense(A).
 
     `num_actions` is the head's width: K per joint times the joints per agent
-    (one Q per action of each of the agent's slots, mbvd_jax/slots.py).
+    (one Q per action of each of the agent's slots, mbvd_jax/core/slots.py).
 
     Parameters are shared by all agents: agents are only a leading batch axis of
     `h` and `x`. Submodules are named in `setup` so that `q_values` reuses the
@@ -48,7 +48,7 @@ def agent_inputs(obs: jax.Array, last_actions: jax.Array, num_actions: int) -> j
     Args:
       obs: `[..., n, O]` float.
       last_actions: `[..., m]` int, one per action slot (`m = n * J`, agent-major;
-        `m = n` with one joint per agent, mbvd_jax/slots.py); -1 means "no action
+        `m = n` with one joint per agent, mbvd_jax/core/slots.py); -1 means "no action
         yet" (t = 0) and maps to an all-zero one-hot, because `jax.nn.one_hot`
         zeroes out-of-range ids.
       num_actions: A, actions per slot.

@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mbvd_jax.networks import agent_inputs
-from mbvd_jax.normalize import NormStats, normalize
-from mbvd_jax.slots import ActionSlots
+from mbvd_jax.core.networks import agent_inputs
+from mbvd_jax.core.normalize import NormStats, normalize
+from mbvd_jax.core.slots import ActionSlots
 
 
 @struct.dataclass
@@ -35,7 +35,7 @@ class Episode:
         after the last one. It equals the global state except where the global
         state clips an entry the agents observe raw (walker2d's joint velocities).
       actions: [T, m] joint action, one entry per action slot (m = n with one
-        joint per agent; mbvd_jax/slots.py), uint8 when K <= 256.
+        joint per agent; mbvd_jax/core/slots.py), uint8 when K <= 256.
       reward: [T] shared reward.
       terminated: [T] the step ended the episode by termination (not truncation).
       filled: [T] the step was taken (False after the episode ended).
@@ -192,7 +192,8 @@ def collect_runs(
     num_envs: int,
     state_dtype=jnp.float32,
     check_every: int | None = None,
-) -> tuple[Episode, EpisodeStats]:
+    trace=None,
+):
     """Run ``num_envs`` episodes for each of R runs (policies) to their end.
 
     Each run's policy acts on its own envs, while the env steps of all runs'
@@ -217,12 +218,18 @@ def collect_runs(
         are an axis here, so nothing needs a vmap of this function; under one,
         envs whose state cannot be selected (``state_is_selectable``, MJX's Warp
         backend) need ``T``, as :func:`collect` explains.
+      trace: optional ``env_state -> pytree`` of one env's state, kept for every
+        step (video keeps the physics state this way); it runs one fixed-length
+        loop of T steps, and entries after an episode's end repeat its last state.
     Returns:
-      ``Episode`` records with leading axes [R, E] and their returns and lengths [R, E].
+      ``Episode`` records with leading axes [R, E] and their returns and lengths [R, E];
+      with ``trace``, also the traced pytree with leading axes [R, E, T+1].
     """
     T, n, H = env.episode_limit, env.num_agents, agent.hidden_dim
     R, E = keys.shape[0], num_envs
-    if check_every is None:
+    if trace is not None:
+        check_every = T
+    elif check_every is None:
         check_every = check_interval(T)
     if check_every < 1 or T % check_every:
         raise ValueError(f"check_every must divide the episode limit {T}, got {check_every}")
@@ -243,6 +250,9 @@ def collect_runs(
         obs = env.obs_from_state(normalize(norm, obs_state))
         return policy_step(env, agent, params, h, obs, last_a, avail, eps, key)
 
+    def traced(s):  # [R * E] env states -> [R, E, ...] traced pytree
+        return split_runs(jax.vmap(trace)(s))
+
     keys, k_reset = split_each(keys)
     reset_keys = jax.vmap(lambda k: jax.random.split(k, E))(k_reset)
     # Nothing here reads the reset's derived physics (envs' `reset`): where the env
@@ -254,12 +264,19 @@ def collect_runs(
     if env.has_action_masks:
         ep = ep.replace(avail=ep.avail.at[:, :, 0].set(first["avail_actions"] > 0))
 
+    kept = None
+    if trace is not None:
+        kept = jax.tree.map(
+            lambda x: jnp.zeros((R, E, T + 1, *x.shape[2:]), x.dtype).at[:, :, 0].set(x),
+            traced(env_state),
+        )
+
     def cond(c):
         t, _, _, _, done, *_ = c
         return (t < T) & ~jnp.all(done)
 
     def step(c):
-        t, env_state, h, last_a, done, keys, ep, ret, length = c
+        t, env_state, h, last_a, done, keys, ep, ret, length, kept = c
         keys, k_act = split_each(keys)
         now = per_run(env_state)
         h, actions, env_actions = jax.vmap(policy)(
@@ -285,7 +302,15 @@ def collect_runs(
         ret = ret + jnp.where(live, nxt["reward"], 0.0)
         length = length + live.astype(jnp.int32)
         done = done | nxt["terminated"] | nxt["truncated"]
-        return t + 1, nxt_state, h, actions, done, keys, ep, ret, length
+        if kept is not None:
+            kept = jax.tree.map(
+                lambda buf, new: buf.at[:, :, t + 1].set(
+                    jnp.where(live.reshape(R, E, *(1,) * (new.ndim - 2)), new, buf[:, :, t])
+                ),
+                kept,
+                traced(nxt_state),
+            )
+        return t + 1, nxt_state, h, actions, done, keys, ep, ret, length, kept
 
     def body(c):
         # A fixed-length chunk: XLA runs it without reading anything back.
@@ -301,9 +326,11 @@ def collect_runs(
         ep,
         jnp.zeros((R, E)),
         jnp.zeros((R, E), jnp.int32),
+        kept,
     )
     if check_every == T:
-        *_, ep, ret, length = body(carry)
+        *_, ep, ret, length, kept = body(carry)
     else:
-        *_, ep, ret, length = jax.lax.while_loop(cond, body, carry)
-    return ep, EpisodeStats(ret=ret, length=length)
+        *_, ep, ret, length, kept = jax.lax.while_loop(cond, body, carry)
+    stats = EpisodeStats(ret=ret, length=length)
+    return (ep, stats) if trace is None else (ep, stats, kept)

@@ -13,7 +13,7 @@ terms average over steps and hidden units.
 import jax
 import jax.numpy as jnp
 
-from mbvd_jax import losses as _losses
+from mbvd_jax.core import losses as _losses
 
 
 def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:

@@ -1,0 +1,273 @@
+"""The host loop: runs the compiled program chunk by chunk, evaluating, logging and
+checkpointing between chunks (:func:`train`, also the Python API).
+
+``python -m mbvd_jax.train`` is its command line (mbvd_jax/train.py); the
+program itself is :func:`mbvd_jax.core.program.make_train`'s.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+import yaml
+
+from mbvd_jax import build
+from mbvd_jax import checkpoint as ckpt
+from mbvd_jax import config as C
+from mbvd_jax.cli import UsageError
+from mbvd_jax.core.program import make_train
+from mbvd_jax.logging import MetricsWriter, Progress, summarize_chunk, trim_metrics
+from mbvd_jax.sharding import ShardingError, choose_device_count, shard_runs
+
+
+def check_devices(cfg: C.Config) -> None:
+    """Refuse a ``run.devices`` that the visible devices or the run count cannot take."""
+    num_runs = C.run_count(cfg)
+    try:
+        choose_device_count(num_runs, cfg.run.devices, len(jax.devices()))
+    except ShardingError as err:
+        raise UsageError(str(err)) from None
+
+
+def setup_compile_cache(where: str) -> None:
+    """JAX's persistent compilation cache, so a second run of a config skips compiling.
+
+    ``where``: ``run.compile_cache``, a directory, "auto" (a user cache) or "none".
+    """
+    if where == "none":
+        return
+    if where == "auto":
+        base = os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache"))
+        where = os.path.join(base, "mbvd_jax", "jax_cache")
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def write_config(cfg: C.Config, run_dir: Path) -> None:
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(C.to_dict(cfg), sort_keys=False))
+
+
+@dataclass
+class TrainResult:
+    """What a finished (or stopped) training call leaves behind."""
+
+    state: object
+    run_dir: Path
+    env_steps: int
+    test_returns: np.ndarray | None  # [R, eval_episodes] of the last evaluation
+
+
+def _restore_for_resume(manager, template, step: int | None):
+    """``(step, state, extra)`` of the checkpoint a resume continues from; None if none is saved.
+
+    ``step`` None: the newest that restores. Steps newer than the one restored are
+    moved aside (after the restore succeeded, so a refused resume changes nothing):
+    left in place they would stop the run saving (see CheckpointManager.set_aside).
+    Prints one note when it skipped or moved any. Raises UsageError in one line.
+    """
+    saved = manager.all_steps()
+    if step is None and not saved:
+        return None
+    try:
+        if step is None:
+            got = manager.restore_readable(template)
+        else:
+            got = ckpt.Restored(*manager.restore(template, step=step), unreadable=())
+        newer = [s for s in sorted(saved, reverse=True) if s > got.step]
+        # Named by what is known of them: only the fallback tried (and failed) to read them.
+        moved = manager.set_aside(newer, "unreadable" if step is None else "skipped")
+    except ckpt.CheckpointError as err:
+        raise UsageError(f"--resume: {err}") from None
+    if got.unreadable:
+        print(
+            ckpt.fallback_note(manager.directory, got.unreadable, got.step, moved), file=sys.stderr
+        )
+    elif moved:
+        print(
+            f"note: --step {step}: the newer checkpoint{'s' if len(newer) > 1 else ''} "
+            f"{', '.join(map(str, newer))} in {manager.directory} "
+            f"{'are' if len(newer) > 1 else 'is'} kept there as "
+            f"{', '.join(m.name for m in moved)}",
+            file=sys.stderr,
+        )
+    return got.step, got.state, got.extra
+
+
+def train(
+    cfg: C.Config,
+    run_dir: Path,
+    *,
+    resume: bool = False,
+    step: int | None = None,
+    env=None,
+    max_chunks: int | None = None,
+) -> TrainResult:
+    """Run training to ``cfg.train.total_steps`` env steps per run (Python API).
+
+    ``step``: with ``resume``, the checkpoint to continue from (default: the newest
+    that can be read).
+    """
+    if step is not None and not resume:
+        raise UsageError("--step needs --resume")
+    env = env if env is not None else build.make_env(cfg)
+    run_dir = Path(run_dir)
+    if not resume:
+        # First, so that even a run that fails to compile is one --overwrite may replace.
+        write_config(cfg, run_dir)
+
+    trainer = make_train(cfg, env)
+    runs = trainer.runs
+    labels = build.run_labels(runs)
+    manager = ckpt.CheckpointManager(run_dir, cfg)
+    ts = trainer.init()
+    last_test = None
+    # The evaluation keys are a stream of their own, carried across a resume
+    # so a resumed run evaluates on exactly the episodes of an unbroken one.
+    eval_key = jax.random.key(cfg.train.seed + 10_007)
+    if resume:
+        try:
+            found = _restore_for_resume(manager, ts, step)
+        except UsageError:
+            manager.close()
+            raise
+        if found is not None:
+            restored, ts, extra = found
+            last_test = extra.get("test_returns")
+            if extra.get("eval_key") is not None:
+                eval_key = ckpt.key_from_json(extra["eval_key"], eval_key)
+            print(f"resuming from the checkpoint at env step {restored}", file=sys.stderr)
+        # Rows logged after the restored checkpoint (which may be older than the
+        # newest, see above) are logged again by this run: cut at its episode count.
+        trim_metrics(run_dir / "metrics.csv", int(np.max(np.asarray(ts.episodes))))
+        # Rewritten only after the restore, so a refused resume leaves the saved config.
+        write_config(cfg, run_dir)
+    # After the restore, so that a refused resume says only why, in one line.
+    if jax.default_backend() == "cpu":
+        print("note: no GPU found, training on the CPU", file=sys.stderr)
+    ts = shard_runs(ts, cfg.run.devices)
+    # Restored arrays are committed to their device and fresh ones are not; jit
+    # compiles a program for each, so commit both alike (one compile, one cache entry).
+    ts = jax.tree.map(lambda x: x if x.committed else jax.device_put(x, x.sharding), ts)
+
+    writer = MetricsWriter(run_dir, list(runs[0].point), cfg.run.tensorboard, resume=resume)
+    steps = int(np.min(np.asarray(ts.env_steps)))
+    progress = Progress(cfg.train.total_steps, steps, cfg.run.progress)
+    next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
+    # Both schedules are functions of the step alone, so a resumed run keeps them.
+    next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
+    t_start, steps_start = time.perf_counter(), steps
+    chunks = 0
+    try:
+        while steps < cfg.train.total_steps and (max_chunks is None or chunks < max_chunks):
+            t0 = time.perf_counter()
+            ts, metrics = trainer.chunk(ts)
+            metrics = jax.device_get(metrics)
+            chunks += 1
+            prev = steps
+            steps = int(np.min(np.asarray(metrics["env_steps"])[:, -1]))
+            elapsed = time.perf_counter() - t0
+            sps = (steps - prev) * len(runs) / max(elapsed, 1e-9)
+            _stop_if_nonfinite(metrics, ts, runs, manager)
+            rows = summarize_chunk({k: v for k, v in metrics.items() if k != "nonfinite"})
+            test = None
+            if steps >= next_eval or steps >= cfg.train.total_steps:
+                eval_key, k = jax.random.split(eval_key)
+                evaluation = jax.device_get(trainer.evaluate_stats(ts, k))
+                last_test = np.asarray(evaluation["returns"])
+                test = last_test
+                next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
+            wall = time.perf_counter() - t_start
+            for r, row in enumerate(rows):
+                row.update(run=r, seed=runs[r].seed, sps=sps, wall_time=wall, **runs[r].point)
+                if test is not None:
+                    row.update(
+                        test_return=float(test[r].mean()),
+                        test_return_std=float(test[r].std()),
+                        test_length=float(np.mean(evaluation["lengths"][r])),
+                        test_action_sq=float(np.mean(evaluation["action_sq"][r])),
+                    )
+            writer.write(rows, labels)
+            median = (
+                float(np.median(test.mean(axis=1)))
+                if test is not None
+                else (float(np.median(last_test.mean(axis=1))) if last_test is not None else None)
+            )
+            progress.update(min(steps, cfg.train.total_steps), sps, median)
+            if steps >= next_save:
+                manager.save(
+                    steps, ts, {"test_returns": last_test, "eval_key": ckpt.key_to_json(eval_key)}
+                )
+                next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
+        if steps > 0 and manager.latest_step() != steps:
+            manager.save(
+                steps, ts, {"test_returns": last_test, "eval_key": ckpt.key_to_json(eval_key)}
+            )
+    finally:
+        manager.wait()
+        manager.close()
+        progress.close()
+        writer.close()
+    total = time.perf_counter() - t_start
+    if cfg.run.progress and total > 0:
+        print(
+            f"done: {steps:,} env steps per run, {len(runs)} runs, "
+            f"{(steps - steps_start) * len(runs) / total:,.0f} env steps/s overall; "
+            f"run directory {run_dir}",
+            file=sys.stderr,
+        )
+    return TrainResult(state=ts, run_dir=run_dir, env_steps=steps, test_returns=last_test)
+
+
+class NonFiniteLoss(UsageError):
+    """Training diverged; reported in one line, the last good checkpoint stays."""
+
+
+def _stop_if_nonfinite(metrics, ts, runs, manager) -> None:
+    """Raise NonFiniteLoss naming the first diverged run, before its state is saved."""
+    loss_bad = np.asarray(metrics["nonfinite"])  # [R, iterations]
+    bad = sorted(set(np.flatnonzero(loss_bad.any(axis=1))) | set(ckpt.nonfinite_runs(ts)))
+    if not bad:
+        return
+    r = int(bad[0])
+    env_steps = np.asarray(metrics["env_steps"])[r]
+    at = int(env_steps[np.argmax(loss_bad[r])] if loss_bad[r].any() else env_steps[-1])
+    manager.wait()
+    kept = manager.latest_step()
+    kept = f"step {kept}" if kept is not None else "none yet"
+    which = ", ".join([*(f"{k}={v}" for k, v in runs[r].point.items()), f"seed {runs[r].seed}"])
+    raise NonFiniteLoss(
+        f"non-finite loss at env step {at} in run {r} ({which}); training "
+        f"stopped, last good checkpoint: {kept}"
+    )
+
+
+def out_of_memory(err: Exception, cfg: C.Config, run_dir: Path) -> UsageError | None:
+    """A one-line UsageError for XLA running out of device memory, else None."""
+    if not isinstance(err, jax.errors.JaxRuntimeError) or "RESOURCE_EXHAUSTED" not in str(err):
+        return None
+    try:
+        with ckpt.CheckpointManager(run_dir, cfg, read_only=True) as manager:
+            step = manager.latest_step()
+    except ckpt.CheckpointError:  # no checkpoints directory yet
+        step = None
+    kept = (
+        f"{run_dir} keeps step {step} (--resume continues it)"
+        if step is not None
+        else f"nothing was saved in {run_dir} (--overwrite replaces it)"
+    )
+    # A larger share of the card is not offered as a cure: XLA's scratch request grew
+    # with it in the one run measured (docs/benchmarks.md); the share in effect is named.
+    fraction = os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.75")
+    return UsageError(
+        f"out of device memory ({str(err).splitlines()[0][:120]}, with "
+        f"XLA_PYTHON_CLIENT_MEM_FRACTION={fraction}); fewer train.seeds, "
+        f"train.envs_per_seed or train.buffer_size, train.remat=true, or a "
+        f"train.update_group below the runs, fit more; {kept}"
+    )
