@@ -36,8 +36,7 @@ from mbvd_jax.cli import (
 )
 from mbvd_jax.core.algos import get_algo
 from mbvd_jax.core.collect import collect
-from mbvd_jax.core.learner import agent_forward, time_major, valid_states
-from mbvd_jax.core.networks import AgentRNN
+from mbvd_jax.core.learner import agent_forward, slot_avail, slot_q_fn, time_major, valid_states
 from mbvd_jax.core.normalize import normalize
 
 # Figure size in inches and resolution: the PNG is FIGSIZE * DPI pixels
@@ -104,15 +103,8 @@ def episode_latents(trainer, ts, env, key) -> EpisodeLatents:
     wm, wm_params = learner.world_model, ts.params["world_model"]
     mean, _ = wm.apply(wm_params, h_post, method=WorldModel.encode)
     real = mean.reshape((*mean.shape[:-2], wm.joint_latent_dim))
-    slots = learner.slots
-    if learner.has_action_masks:
-        avail = slots.slot_avail(episode.avail)
-    else:
-        avail = slots.slot_avail(jnp.ones((*hs.shape[:-1], learner.num_actions), jnp.bool_))
-
-    def q_fn(h):
-        return slots.slot_q(learner.agent.apply(agent_params, h, method=AgentRNN.q_values))
-
+    avail = slot_avail(learner, episode.avail, hs.shape[:-2])
+    q_fn = slot_q_fn(learner, agent_params)
     seq = imagine(wm_params, wm, q_fn, real, hs, avail, learner.horizon)  # [k+1, T+1, 1, Z]
     return EpisodeLatents(
         real=real[:, 0],

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_imagination import A, B, M, S, T, Z, make_batch, make_wm, q_fn, rand
+from test_imagination import A, B, M, S, T, Z, call_forward, make_batch, make_wm, rand
 
 from mbvd_jax.config import MBVDConfig
 from mbvd_jax.core.horizon import (
@@ -22,7 +22,8 @@ from mbvd_jax.core.horizon import (
     masked_aggregate,
     threshold,
 )
-from mbvd_jax.core.imagination import WorldModel, world_model_forward
+from mbvd_jax.core.imagination import WorldModel
+from mbvd_jax.core.model_terms import RolloutSpec
 
 K = 4  # max_horizon of these tests
 MBVD = MBVDConfig(horizon_mode="adaptive", max_horizon=K, horizon_target=2.0, ensemble_size=3)
@@ -30,16 +31,8 @@ MBVD = MBVDConfig(horizon_mode="adaptive", max_horizon=K, horizon_target=2.0, en
 
 @functools.partial(jax.jit, static_argnums=(0, 3, 4))
 def _forward(wm, params, batch, horizon, adaptive, target=2.0):
-    return world_model_forward(
-        wm,
-        params,
-        q_fn,
-        **batch,
-        mode="imagine",
-        horizon=horizon,
-        adaptive=adaptive,
-        horizon_target=target,
-    )
+    spec = RolloutSpec("imagine", horizon, adaptive=adaptive)
+    return call_forward(wm, params, batch, spec, horizon_target=target)
 
 
 def fixed_forward(wm, params, batch, horizon):
@@ -240,16 +233,8 @@ def test_estimator_loss_trains_its_head_alone(estimate, head):
     w = rand(2 * S)
 
     def terms(params):
-        s_roll, aux, _ = world_model_forward(
-            wm,
-            params,
-            q_fn,
-            **batch,
-            mode="imagine",
-            horizon=K,
-            adaptive=AdaptiveHorizon(estimate),
-            horizon_target=2.0,
-        )
+        spec = RolloutSpec("imagine", K, adaptive=AdaptiveHorizon(estimate))
+        s_roll, aux, _ = call_forward(wm, params, batch, spec, horizon_target=2.0)
         td = jnp.sum(jnp.tanh(jnp.concatenate([batch["states"], s_roll], -1) @ w))
         return aux["horizon"], td
 

@@ -8,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbvd_jax.core.imagination import WorldModel, future_window, world_model_forward
+from mbvd_jax.core.imagination import WorldModel, future_window
 from mbvd_jax.core.imagination import imagine as imagine_eager
+from mbvd_jax.core.model_terms import RolloutSpec, WorldModelInputs, world_model_forward
 
 N, A, H, ZA, S, M = 3, 5, 16, 4, 7, 32  # agents, actions, hidden, latent per agent, state, width
 Z = N * ZA
@@ -65,19 +66,16 @@ def make_batch():
     return dict(_batch())
 
 
+def call_forward(wm, params, batch, spec, **kw):
+    """world_model_forward of a test batch: a dict of the inputs and the key."""
+    inputs = WorldModelInputs(**{k: v for k, v in batch.items() if k != "key"})
+    return world_model_forward(wm, params, q_fn, inputs, batch["key"], spec, **kw)
+
+
 @functools.partial(jax.jit, static_argnums=(0, 3, 4, 5, 6, 7))
 def _forward(wm, params, batch, mode, horizon, action_loss, prior_input, td_through_prior):
-    return world_model_forward(
-        wm,
-        params,
-        q_fn,
-        **batch,
-        mode=mode,
-        horizon=horizon,
-        action_loss=action_loss,
-        prior_input=prior_input,
-        td_through_prior=td_through_prior,
-    )
+    spec = RolloutSpec(mode, horizon, action_loss, prior_input, td_through_prior)
+    return call_forward(wm, params, batch, spec)
 
 
 def forward(

@@ -22,6 +22,7 @@ from mbvd_jax.core.losses import (
     td_loss,
     td_targets,
 )
+from mbvd_jax.core.model_terms import RolloutSpec, WorldModelInputs, world_model_forward
 from mbvd_jax.core.networks import AgentRNN, agent_inputs, unroll_agent, unroll_agent_pair
 from mbvd_jax.core.normalize import normalize
 from mbvd_jax.core.replay import buffer_can_sample, buffer_sample
@@ -163,36 +164,23 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
         learner, params["agent"], target_params["agent"], obs_states, actions
     )
     slots = learner.slots
-    if learner.has_action_masks:
-        avail = slots.slot_avail(batch.avail.astype(jnp.float32))
-    else:
-        ones = jnp.ones((*qs.shape[:-2], learner.num_agents, qs.shape[-1]), jnp.float32)
-        avail = slots.slot_avail(ones)
+    avail = slot_avail(learner, batch.avail, qs.shape[:-2])
     chosen = slots.utilities(gather_q(qs[:-1], actions))
     next_actions = double_q_next_actions(jax.lax.stop_gradient(qs[1:]), avail[1:])
     target_chosen = slots.utilities(gather_q(target_qs[1:], next_actions))
 
     metrics = {}
     aux_total = 0.0
-    mixer_state = states
+    s_roll = None
     if learner.algo.aggregate is not None:
         s_roll, aux, wm_metrics = world_model_terms(
             learner, params, hs, qs, target_hs, actions, avail, states, batch.filled, key, hp
         )
-        mixer_state = jnp.concatenate([states, s_roll], axis=-1)
         if learner.algo.world_model:
-            weights = {
-                "rc": hp.w_rc,
-                "rc_prior": hp.w_rc_prior,
-                "kl_prior_std": hp.w_kl * hp.w_kl_std,
-                "kl_balance": hp.w_kl,
-                "fa": hp.w_fa,
-                "horizon": hp.w_horizon,  # adaptive horizon only
-            }
-            for name, value in aux.items():
-                aux_total = aux_total + weights[name] * value
-                metrics[f"loss_{name}"] = value
+            aux_total = world_model_loss(aux, hp)
+            metrics.update({f"loss_{name}": value for name, value in aux.items()})
             metrics.update(wm_metrics)
+    mixer_state = mixer_states(states, s_roll)
 
     q_tot = learner.mixer.apply(params["mixer"], chosen, mixer_state[:-1])
     next_q_tot = learner.mixer.apply(
@@ -210,6 +198,37 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     return td + aux_total, metrics
 
 
+def slot_q_fn(learner: Learner, agent_params):
+    """The online agent's Q head in slot form, ``h [..., n, H] -> [..., m, A]``: what
+    imagination acts greedily on."""
+
+    def q_fn(h):
+        q = learner.agent.apply(agent_params, h, method=AgentRNN.q_values)
+        return learner.slots.slot_q(q)
+
+    return q_fn
+
+
+def slot_avail(learner: Learner, avail, lead: tuple[int, ...]) -> jnp.ndarray:
+    """Available actions of each slot ``[*lead, m, A]`` (float 0/1): the env's masks
+    ``avail [*lead, n, A]`` where it has them, else every action."""
+    if not learner.has_action_masks:
+        avail = jnp.ones((*lead, learner.num_agents, learner.num_actions), jnp.float32)
+    return learner.slots.slot_avail(jnp.asarray(avail, jnp.float32))
+
+
+def rollout_spec(learner: Learner) -> RolloutSpec:
+    """The world model's static options of this learner."""
+    return RolloutSpec(
+        mode=learner.algo.aggregate,
+        horizon=learner.horizon,
+        action_loss=learner.prior_action_loss,
+        prior_input=learner.prior_input,
+        td_through_prior=learner.td_through_prior,
+        adaptive=learner.adaptive,
+    )
+
+
 def world_model_terms(
     learner: Learner,
     params,
@@ -224,35 +243,47 @@ def world_model_terms(
     hp: HyperParams,
 ):
     """Aggregated rollout state [T+1, B, S] and the world-model losses."""
-    from mbvd_jax.core.imagination import world_model_forward
-
-    agent, agent_params = learner.agent, params["agent"]
-
-    def q_fn(h):
-        return learner.slots.slot_q(agent.apply(agent_params, h, method=AgentRNN.q_values))
-
     h_post = target_hs if learner.posterior_input == "target" else jax.lax.stop_gradient(hs)
-    return world_model_forward(
-        learner.world_model,
-        params["world_model"],
-        q_fn,
+    inputs = WorldModelInputs(
         h_post=h_post,
         h_online=hs,
         actions=actions,
         avail=avail,
         states=states,
         valid=valid_states(filled),
-        key=key,
-        mode=learner.algo.aggregate,
-        horizon=learner.horizon,
-        action_loss=learner.prior_action_loss,
-        prior_input=learner.prior_input,
-        td_through_prior=learner.td_through_prior,
         q_online=qs,
+    )
+    return world_model_forward(
+        learner.world_model,
+        params["world_model"],
+        slot_q_fn(learner, params["agent"]),
+        inputs,
+        key,
+        rollout_spec(learner),
         alpha=hp.kl_alpha,
-        adaptive=learner.adaptive,
         horizon_target=hp.horizon_target,
     )
+
+
+def world_model_loss(aux: dict, hp: HyperParams):
+    """The weighted sum of the world model's loss terms (docs/mbvd.md, the total loss):
+    L_rc + L_rc_prior + w_kl (w_kl_std KL(prior || N(0, I)) + balanced KL) + L_FA, each
+    with its weight, and the adaptive horizon's estimator loss where it has one."""
+    weights = {
+        "rc": hp.w_rc,
+        "rc_prior": hp.w_rc_prior,
+        "kl_prior_std": hp.w_kl * hp.w_kl_std,
+        "kl_balance": hp.w_kl,
+        "fa": hp.w_fa,
+        "horizon": hp.w_horizon,  # adaptive horizon only
+    }
+    return sum(weights[name] * value for name, value in aux.items())
+
+
+def mixer_states(states, s_roll):
+    """The mixer's state: the global state, with the rollout aggregate concatenated
+    where the algorithm has one (MBVD: concat(s_t, s_roll_t)) [T+1, B, S or 2S]."""
+    return states if s_roll is None else jnp.concatenate([states, s_roll], axis=-1)
 
 
 def sample_step(ts: TrainState, learner: Learner):
