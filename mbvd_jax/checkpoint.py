@@ -242,6 +242,22 @@ def _silence_late_reads(step_dir: Path | None = None) -> None:
         log.addFilter(keep)
 
 
+def _drop_save_wait_warning(record: logging.LogRecord) -> bool:
+    """False for Orbax's warning that a save waited for the one before it.
+
+    Saves are asynchronous and the host loop waits for the previous one only
+    when it saves again; that wait is part of the run's measured throughput
+    (``sps``), and the warning, whose length depends on the machine's load, would
+    otherwise be the one stray line in a command's stderr.
+    """
+    return not str(record.msg).startswith("Waiting for previous save to complete")
+
+
+_drop_save_wait_warning._mbvd = True
+if not any(getattr(f, "_mbvd", False) for f in logging.getLogger("absl").filters):
+    logging.getLogger("absl").addFilter(_drop_save_wait_warning)
+
+
 class CheckpointManager:
     """Checkpoints in ``RUN_DIR/checkpoints/<env step>``, keeping the latest N."""
 

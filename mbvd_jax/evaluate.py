@@ -108,7 +108,8 @@ def evaluate_run(
         cfg = C.replace_dotted(cfg, "run.eval_episodes", episodes)
     env, trainer = build.build(cfg, env)
     step, ts = build.restore(run_dir, cfg, trainer, step)
-    returns = np.asarray(trainer.evaluate(ts, jax.random.key(eval_seed)), np.float64)
+    stats = jax.device_get(trainer.evaluate_stats(ts, jax.random.key(eval_seed)))
+    returns = np.asarray(stats["returns"], np.float64)
     means = returns.mean(axis=1)
     summary = {
         "step": int(step),
@@ -119,20 +120,26 @@ def evaluate_run(
         "std": returns.std(axis=1).tolist(),
         "median": float(np.median(means)),
     }
+    if "won" in stats:  # envs that report wins (SMAX): each run's share of won episodes
+        summary["win_rate"] = np.asarray(stats["won"], np.float64).mean(axis=1).tolist()
     return Evaluation(summary=summary, state=ts, trainer=trainer, env=env)
 
 
 def format_table(result: dict, run_dir: Path) -> str:
     labels = result["labels"]
     width = max(len("run"), *(len(label) for label in labels))
+    wins = result.get("win_rate")
     lines = [
         f"checkpoint at env step {result['step']} of {run_dir}: "
         f"{result['episodes']} greedy episodes per run",
-        f"{'#':>3}  {'run':<{width}}  {'mean':>10}  {'std':>10}",
+        f"{'#':>3}  {'run':<{width}}  {'mean':>10}  {'std':>10}" + ("  win rate" if wins else ""),
     ]
     for i, (label, mean, std) in enumerate(zip(labels, result["mean"], result["std"], strict=True)):
-        lines.append(f"{i:>3}  {label:<{width}}  {mean:>10.3f}  {std:>10.3f}")
+        won = f"  {wins[i]:>8.3f}" if wins else ""
+        lines.append(f"{i:>3}  {label:<{width}}  {mean:>10.3f}  {std:>10.3f}{won}")
     lines.append(f"median over runs of the mean return: {result['median']:.3f}")
+    if wins:
+        lines.append(f"median over runs of the win rate: {float(np.median(wins)):.3f}")
     return "\n".join(lines)
 
 

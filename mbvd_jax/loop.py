@@ -7,6 +7,7 @@ program itself is :func:`mbvd_jax.core.program.make_train`'s.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -21,6 +22,7 @@ from mbvd_jax import build
 from mbvd_jax import checkpoint as ckpt
 from mbvd_jax import config as C
 from mbvd_jax.cli import UsageError
+from mbvd_jax.core.collect import reports_wins
 from mbvd_jax.core.program import make_train
 from mbvd_jax.logging import MetricsWriter, Progress, summarize_chunk, trim_metrics
 from mbvd_jax.sharding import ShardingError, choose_device_count, shard_runs
@@ -156,6 +158,7 @@ def train(
     # compiles a program for each, so commit both alike (one compile, one cache entry).
     ts = jax.tree.map(lambda x: x if x.committed else jax.device_put(x, x.sharding), ts)
 
+    wins = reports_wins(env)
     writer = MetricsWriter(run_dir, list(runs[0].point), cfg.run.tensorboard, resume=resume)
     steps = int(np.min(np.asarray(ts.env_steps)))
     progress = Progress(cfg.train.total_steps, steps, cfg.run.progress)
@@ -186,13 +189,10 @@ def train(
             wall = time.perf_counter() - t_start
             for r, row in enumerate(rows):
                 row.update(run=r, seed=runs[r].seed, sps=sps, wall_time=wall, **runs[r].point)
+                if wins:  # a column from the first row on, so metrics.csv's header has it
+                    row.setdefault("test_win_rate", math.nan)
                 if test is not None:
-                    row.update(
-                        test_return=float(test[r].mean()),
-                        test_return_std=float(test[r].std()),
-                        test_length=float(np.mean(evaluation["lengths"][r])),
-                        test_action_sq=float(np.mean(evaluation["action_sq"][r])),
-                    )
+                    row.update(test_summary(evaluation, r))
             writer.write(rows, labels)
             median = (
                 float(np.median(test.mean(axis=1)))
@@ -223,6 +223,21 @@ def train(
             file=sys.stderr,
         )
     return TrainResult(state=ts, run_dir=run_dir, env_steps=steps, test_returns=last_test)
+
+
+def test_summary(evaluation: dict, r: int) -> dict[str, float]:
+    """Run ``r``'s row entries of an evaluation (``Trainer.evaluate_stats``'s arrays)."""
+    returns = np.asarray(evaluation["returns"][r])
+    row = {
+        "test_return": float(returns.mean()),
+        "test_return_std": float(returns.std()),
+        "test_length": float(np.mean(evaluation["lengths"][r])),
+    }
+    if "action_sq" in evaluation:
+        row["test_action_sq"] = float(np.mean(evaluation["action_sq"][r]))
+    if "won" in evaluation:
+        row["test_win_rate"] = float(np.mean(evaluation["won"][r]))
+    return row
 
 
 class NonFiniteLoss(UsageError):

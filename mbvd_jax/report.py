@@ -29,7 +29,9 @@ appended. Definitions, per seed, before any aggregate over seeds:
   end early each lands on its own chunk boundary past the mark; on this grid
   point e then holds every seed's e-th evaluation.
 - final return: the mean of the seed's last :data:`FINAL_EVALS` evaluations
-  (all of them where it has fewer).
+  up to the task's last grid step, the last step every seed of the task
+  reached (all of them where it has fewer): runs of unequal length are
+  compared at the same env steps.
 - AUC: the normalised area under the curve, the seed's mean test return over
   the task's grid (every algorithm's seeds together): the mean over its
   evaluations up to the last step that every seed of the task reached, so
@@ -103,9 +105,15 @@ def align(steps: np.ndarray, returns: np.ndarray, grid: np.ndarray) -> np.ndarra
     return np.where(index >= 0, returns[np.maximum(index, 0)], np.nan)
 
 
-def final_return(returns: np.ndarray, last: int = FINAL_EVALS) -> float:
-    """The mean of the last ``last`` of a seed's evaluation returns [E] (all, if fewer)."""
-    return float(np.mean(np.asarray(returns, np.float64)[-last:]))
+def final_return(
+    returns: np.ndarray, last: int = FINAL_EVALS, steps=None, until: float | None = None
+) -> float:
+    """The mean of the last ``last`` of a seed's evaluation returns [E] (all, if fewer);
+    with ``steps`` [E] and ``until``, of those evaluated at or before env step ``until``."""
+    returns = np.asarray(returns, np.float64)
+    if until is not None:
+        returns = returns[np.asarray(steps, np.float64) <= until]
+    return float(np.mean(returns[-last:]))
 
 
 def normalised_auc(steps: np.ndarray, returns: np.ndarray, grid: np.ndarray) -> float:
@@ -283,7 +291,12 @@ def summarize_task(
     task_grid = evaluation_grid([s for g in groups for s in g.steps])
     algos = []
     for g in groups:
-        final = np.array([final_return(r) for r in g.returns])
+        final = np.array(
+            [
+                final_return(r, steps=st, until=task_grid[-1])
+                for st, r in zip(g.steps, g.returns, strict=True)
+            ]
+        )
         auc = np.array(
             [normalised_auc(s, r, task_grid) for s, r in zip(g.steps, g.returns, strict=True)]
         )
@@ -337,8 +350,10 @@ def render_summary(tasks: Sequence[TaskSummary], reps: int, sources: str) -> str
         "",
         f"Runs: {sources}.",
         "",
-        f"- **final**: the mean of a seed's last {FINAL_EVALS} greedy test returns "
-        f"(all of them where it has fewer); median [25%, 75%] over seeds.",
+        f"- **final**: the mean of a seed's last {FINAL_EVALS} greedy test returns up to "
+        "the last step every seed of the task reached (all of them where it has fewer), so "
+        "that runs of unequal length are compared at the same env steps; median [25%, 75%] "
+        "over seeds.",
         "- **AUC**: normalised area under the curve, a seed's mean test return over its "
         "evaluations up to the last step every seed of the task reached (a seed's value at "
         "a step is its last evaluation at or before it); median [25%, 75%] over seeds.",
@@ -360,7 +375,8 @@ def render_summary(tasks: Sequence[TaskSummary], reps: int, sources: str) -> str
         if t.random_note:
             lines += [t.random_note + ".", ""]
         lines += [
-            f"AUC over {t.auc_points} evaluations, up to env step {t.auc_until:,}.",
+            f"Final returns and AUC (over {t.auc_points} evaluations) up to env step "
+            f"{t.auc_until:,}.",
             "",
             "| algorithm | seeds | last evaluation (env steps) | final | AUC "
             "| IQM final [95% CI] |",
@@ -477,8 +493,31 @@ def find_run_dirs(paths: Sequence[Path]) -> list[Path]:
     return list(found)
 
 
-def read_seeds(run_dir: Path, labels: str = "folder") -> list[Seeds]:
-    """The seeds of one run directory, one :class:`Seeds` per sweep point."""
+def _config_value(cfg: dict, dotted: str):
+    node = cfg
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def _same(a, b) -> bool:
+    try:
+        return float(a) == float(b)
+    except (TypeError, ValueError):
+        return str(a) == str(b)
+
+
+def read_seeds(run_dir: Path, labels: str = "folder", where: dict | None = None) -> list[Seeds]:
+    """The seeds of one run directory, one :class:`Seeds` per sweep point.
+
+    ``where`` {dotted field: value}: only the points whose field has that value (a
+    sweep's value, else the run's config value; a field missing from the config
+    keeps its default's, which the report does not know: such runs are left out),
+    labelled without those fields.
+    """
+    where = where or {}
     # The raw YAML, not a validated Config: results outlive the config's
     # schema, and the report needs only three fields of it.
     cfg = C.load_yaml(run_dir / "config.yaml")
@@ -491,8 +530,13 @@ def read_seeds(run_dir: Path, labels: str = "folder") -> list[Seeds]:
     base = run_dir.name if labels == "folder" else algo
     out = []
     for point, runs in read_test_returns(run_dir / "metrics.csv", sweep_keys).items():
+        values = dict(zip(sweep_keys, point, strict=True))
+        if not all(
+            _same(values[k] if k in values else _config_value(cfg, k), v) for k, v in where.items()
+        ):
+            continue
         # No commas: marl-eval refuses algorithm names that have one.
-        extra = ";".join(f"{k.split('.')[-1]}={v}" for k, v in zip(sweep_keys, point, strict=True))
+        extra = ";".join(f"{k.split('.')[-1]}={v}" for k, v in values.items() if k not in where)
         out.append(
             Seeds(
                 task=task,
@@ -599,6 +643,14 @@ def build_parser() -> OneLineParser:
         f"{RANDOM_FILE} in a folder named or up to two above it, if there is one)",
     )
     p.add_argument(
+        "--where",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="only the runs (and sweep points) whose config field has this value, labelled "
+        "without it (repeatable), e.g. --where train.td_lambda=0.8",
+    )
+    p.add_argument(
         "--labels",
         choices=["folder", "algo"],
         default="folder",
@@ -619,7 +671,10 @@ def main(argv=None) -> int:
     )
     dirs = [Path(d) for d in args.dirs]
     run_dirs = find_run_dirs(dirs)
-    tasks = group_seeds([s for run in run_dirs for s in read_seeds(run, args.labels)])
+    where = dict(C.parse_assignment(text) for text in args.where)
+    tasks = group_seeds([s for run in run_dirs for s in read_seeds(run, args.labels, where)])
+    if not tasks:
+        raise UsageError(f"no runs match --where {' '.join(args.where)}")
     labels = {g.label for groups in tasks.values() for g in groups}
     for flag, name in (("--candidate", args.candidate), ("--baseline", args.baseline)):
         if name is not None and name not in labels:

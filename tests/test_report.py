@@ -125,8 +125,9 @@ def test_final_and_auc_from_a_metrics_csv(tmp_path):
     np.testing.assert_array_equal(seeds.returns[0], [10, 20, 30, 40])
     summary = report.summarize_task([seeds], "qmix", "vdn", reps=200)
     (algo,) = summary.algos
-    # Final: the mean of the last 3 evaluations, (20 + 30 + 40) / 3 and (1 + 2 + 3) / 3.
-    np.testing.assert_allclose(algo.final, [30, 2])
+    # Final: the mean of the last 3 evaluations up to the last step both seeds reached
+    # (3001): (10 + 20 + 30) / 3, seed 0's 40 at 4000 left out, and (1 + 2 + 3) / 3.
+    np.testing.assert_allclose(algo.final, [20, 2])
     # AUC over the task grid [1001, 2001, 3001]: seed 0 has 10, 20, 30 there (its
     # evaluation at 4000 is past the last common step), seed 1 has 1, 2, 3.
     np.testing.assert_allclose(algo.auc, [20, 2])
@@ -137,6 +138,36 @@ def test_final_and_auc_from_a_metrics_csv(tmp_path):
     assert absent.note == "no comparison: the candidate mbvd has no runs on this task"
     # One evaluation only: the final return is that evaluation.
     assert report.final_return(np.array([5.0])) == 5.0
+    # Without a step bound, the last 3 of them all.
+    assert report.final_return(np.array([10.0, 20, 30, 40])) == 30.0
+
+
+def test_where_keeps_the_points_and_runs_of_a_field_value(tmp_path):
+    """--where train.td_lambda=0.8: a sweep's point of that value, a run whose config
+    has it, not a run whose config lacks the field; labels drop the field."""
+    sweep = tmp_path / "qmix_lambda"
+    sweep.mkdir()
+    cfg = {"algo": "qmix", "env": {"name": "t"}, "sweep": {"train.td_lambda": [0.0, 0.8]}}
+    (sweep / "config.yaml").write_text(yaml.safe_dump(cfg))
+    (sweep / "metrics.csv").write_text(
+        "run,seed,train.td_lambda,env_steps,test_return\n0,0,0,100,1\n1,0,0.8,100,2\n"
+    )
+    plain = write_run(tmp_path / "vdn", {"0": [(100, 3)]}, algo="vdn", task="t")
+    old = write_run(tmp_path / "mbvd", {"0": [(100, 4)]}, algo="mbvd", task="t")
+    cfg = yaml.safe_load((plain / "config.yaml").read_text())
+    cfg["train"]["td_lambda"] = 0.8
+    (plain / "config.yaml").write_text(yaml.safe_dump(cfg))
+    where = {"train.td_lambda": 0.8}
+    (point,) = report.read_seeds(sweep, "algo", where)
+    assert point.label == "qmix" and [r.tolist() for r in point.returns] == [[2.0]]
+    assert [s.label for s in report.read_seeds(plain, "algo", where)] == ["vdn"]
+    assert report.read_seeds(old, "algo", where) == []
+    assert [s.label for s in report.read_seeds(sweep, "algo", {"train.td_lambda": 0})] == ["qmix"]
+    # The command: nothing matching is one line.
+    code = run_main(
+        report.main, [str(tmp_path), "--out", str(tmp_path / "o"), "--where", "train.lr=7"]
+    )
+    assert code == 2
 
 
 def test_labels_folders_sweep_points_and_algos(tmp_path):
@@ -245,12 +276,13 @@ def test_command_writes_figure_summary_and_json(tmp_path, capsys):
         assert img.format == "PNG"
         assert img.size == (round(plot.FIG_SIZE[0] * plot.DPI), round(plot.FIG_SIZE[1] * plot.DPI))
     text = (out / "summary.md").read_text()
-    # Finals 130..133 (median 131.5, quartiles 130.75 and 132.25), IQM of the middle
-    # two, 131.5; AUCs 125..128; the VDN run's AUC is over the task grid's 2 points.
-    assert "| mbvd | 4 | 4,000-4,003 | 131.50 [130.75, 132.25] |" in text
-    assert "| qmix | 4 | 4,000-4,003 | 31.50 [30.75, 32.25] |" in text
+    # The VDN run ends at 2000: finals and AUCs are over the task grid's 2 points, up to
+    # 2003. MBVD's finals (110 + s + 120 + s) / 2 = 115..118 (median 116.5, quartiles
+    # 115.75 and 117.25), QMIX's 15..18; VDN's (5 + 6) / 2.
+    assert "| mbvd | 4 | 4,000-4,003 | 116.50 [115.75, 117.25] |" in text
+    assert "| qmix | 4 | 4,000-4,003 | 16.50 [15.75, 17.25] |" in text
     assert "| my_vdn | 1 | 2,000 | 5.50 [5.50, 5.50] | 5.50 [5.50, 5.50] |" in text
-    assert "AUC over 2 evaluations, up to env step 2,003." in text
+    assert "Final returns and AUC (over 2 evaluations) up to env step 2,003." in text
     assert "| mbvd > qmix | 1.00 [1.00, 1.00] |" in text
     assert "| mbvd > my_vdn | 1.00 [1.00, 1.00] |" in text
     assert text.index("mbvd > qmix") < text.index("mbvd > my_vdn")  # the baseline first
@@ -269,7 +301,7 @@ def test_summary_numbers_for_auc_over_the_whole_grid(tmp_path):
     argv = [str(results), "--out", str(out), "--reps", "200", "--json", str(json_out)]
     assert run_main(report.main, argv) == 0
     text = (out / "summary.md").read_text()
-    assert "AUC over 4 evaluations, up to env step 4,003." in text
+    assert "Final returns and AUC (over 4 evaluations) up to env step 4,003." in text
     assert "| 131.50 [130.75, 132.25] | 126.50 [125.75, 127.25] | 131.50 [" in text
     assert json_out.is_file() and not (out / "marl_eval.json").exists()
 

@@ -103,3 +103,82 @@ class CoordinationGame:
         terminated = (self.terminate_at > 0) & (step >= self.terminate_at)
         truncated = (step >= self.episode_limit) & ~terminated
         return self._state(state.key, step, reward, terminated, truncated)
+
+
+@struct.dataclass
+class DuelState:
+    obs_state: jnp.ndarray
+    avail_actions: jnp.ndarray
+    reward: jnp.ndarray
+    terminated: jnp.ndarray
+    truncated: jnp.ndarray
+    won: jnp.ndarray
+    hits: jnp.ndarray
+    step: jnp.ndarray
+    key: jnp.ndarray
+
+
+class MaskedDuel:
+    """Masks and wins, as SMAX has them, in a toy: two agents see a target symbol and
+    a random mask of available actions (the target always among them); a step where
+    both pick the target pays 1, and ``win_hits`` such steps win the episode (it
+    terminates, ``won``). An episode that reaches ``episode_limit`` first is lost
+    (truncated). The observed state is the target one-hot then the two masks."""
+
+    has_action_masks = True
+    state_is_selectable = True
+    reports_wins = True
+
+    def __init__(self, num_actions: int = 4, episode_limit: int = 6, win_hits: int = 3):
+        self.num_agents = 2
+        self.action_shape = (2,)
+        self.agent_actuators = np.arange(2, dtype=np.int32).reshape(2, 1)
+        self.num_actions = K = num_actions
+        self.episode_limit = episode_limit
+        self.win_hits = win_hits
+        self.state_size = 3 * K
+        self.obs_size = 2 * K  # the target and the agent's own mask
+        index = [np.r_[np.arange(K), K + a * K + np.arange(K)] for a in range(2)]
+        self.obs_index = np.stack(index).astype(np.int32)
+
+    def obs_from_state(self, s):
+        return s[..., self.obs_index]
+
+    def global_from_state(self, s):
+        return s
+
+    def _draw(self, key):
+        k_target, k_mask = jax.random.split(key)
+        target = jax.random.randint(k_target, (), 0, self.num_actions)
+        avail = jax.random.bernoulli(k_mask, 0.5, (2, self.num_actions))
+        avail = avail.at[:, target].set(True)
+        onehot = jax.nn.one_hot(target, self.num_actions)
+        return jnp.concatenate([onehot, avail.reshape(-1).astype(jnp.float32)]), avail
+
+    def reset(self, key, forward=True):
+        key, k = jax.random.split(key)
+        s, avail = self._draw(k)
+        false = jnp.bool_(False)
+        return DuelState(
+            s, avail, jnp.float32(0), false, false, false, jnp.int32(0), jnp.int32(0), key
+        )
+
+    def step(self, state, actions):
+        target = jnp.argmax(state.obs_state[: self.num_actions])
+        hit = jnp.all(actions == target)
+        hits = state.hits + hit.astype(jnp.int32)
+        step = state.step + 1
+        won = hits >= self.win_hits
+        key, k = jax.random.split(state.key)
+        s, avail = self._draw(k)
+        return DuelState(
+            obs_state=s,
+            avail_actions=avail,
+            reward=hit.astype(jnp.float32),
+            terminated=won,
+            truncated=(step >= self.episode_limit) & ~won,
+            won=won,
+            hits=hits,
+            step=step,
+            key=key,
+        )

@@ -52,10 +52,19 @@ class Episode:
 
 @struct.dataclass
 class EpisodeStats:
-    """Per-env summaries of a collection call: ``ret [..., E]``, ``length [..., E]``."""
+    """Per-env summaries of a collection call: ``ret [..., E]``, ``length [..., E]``, and
+    ``won [..., E]`` bool (the episode ended in a win) for envs that report wins
+    (``reports_wins``, SMAX), else None."""
 
     ret: jnp.ndarray
     length: jnp.ndarray
+    won: jnp.ndarray | None = None
+
+
+def reports_wins(env) -> bool:
+    """Whether the env's states say when an episode is won (``state.won``): an optional
+    member of the env contract (envs.MultiAgentEnv)."""
+    return bool(getattr(env, "reports_wins", False))
 
 
 def action_magnitude(ep: Episode, valid, num_actions: int) -> jnp.ndarray:
@@ -237,6 +246,8 @@ def collect_runs(
     def flat(tree):  # [R, E, ...] -> [R * E, ...]
         return jax.tree.map(lambda x: x.reshape((R * E, *x.shape[2:])), tree)
 
+    wins = reports_wins(env)
+
     def split_runs(tree):  # [R * E, ...] -> [R, E, ...]
         return jax.tree.map(lambda x: x.reshape((R, E, *x.shape[1:])), tree)
 
@@ -244,6 +255,7 @@ def collect_runs(
         # The fields read here, not the whole state: MJX's Warp data holds arrays
         # shared by all worlds, without a leading env axis.
         fields = ("obs_state", "avail_actions", "reward", "terminated", "truncated")
+        fields += ("won",) if wins else ()
         return split_runs({f: getattr(s, f) for f in fields})
 
     def policy(params, norm, h, obs_state, last_a, avail, eps, key):  # one run's E envs
@@ -276,7 +288,7 @@ def collect_runs(
         return (t < T) & ~jnp.all(done)
 
     def step(c):
-        t, env_state, h, last_a, done, keys, ep, ret, length, kept = c
+        t, env_state, h, last_a, done, keys, ep, ret, length, won, kept = c
         keys, k_act = split_each(keys)
         now = per_run(env_state)
         h, actions, env_actions = jax.vmap(policy)(
@@ -301,6 +313,8 @@ def collect_runs(
             ep = ep.replace(avail=ep.avail.at[:, :, t + 1].set(nxt["avail_actions"] > 0))
         ret = ret + jnp.where(live, nxt["reward"], 0.0)
         length = length + live.astype(jnp.int32)
+        if won is not None:
+            won = won | (live & nxt["won"])
         done = done | nxt["terminated"] | nxt["truncated"]
         if kept is not None:
             kept = jax.tree.map(
@@ -310,7 +324,7 @@ def collect_runs(
                 kept,
                 traced(nxt_state),
             )
-        return t + 1, nxt_state, h, actions, done, keys, ep, ret, length, kept
+        return t + 1, nxt_state, h, actions, done, keys, ep, ret, length, won, kept
 
     def body(c):
         # A fixed-length chunk: XLA runs it without reading anything back.
@@ -326,11 +340,12 @@ def collect_runs(
         ep,
         jnp.zeros((R, E)),
         jnp.zeros((R, E), jnp.int32),
+        jnp.zeros((R, E), jnp.bool_) if wins else None,
         kept,
     )
     if check_every == T:
-        *_, ep, ret, length, kept = body(carry)
+        *_, ep, ret, length, won, kept = body(carry)
     else:
-        *_, ep, ret, length, kept = jax.lax.while_loop(cond, body, carry)
-    stats = EpisodeStats(ret=ret, length=length)
+        *_, ep, ret, length, won, kept = jax.lax.while_loop(cond, body, carry)
+    stats = EpisodeStats(ret=ret, length=length, won=won)
     return (ep, stats) if trace is None else (ep, stats, kept)

@@ -137,8 +137,9 @@ class Trainer:
       init: ``init() -> TrainState`` with a leading run axis [R].
       chunk: ``chunk(ts) -> (ts, metrics)``; metrics leaves are [R, iterations].
       evaluate: ``evaluate(ts, key) -> returns [R, eval_episodes]`` (greedy).
-      evaluate_stats: the same episodes' ``{"returns", "lengths", "action_sq"}``,
-        each [R, eval_episodes] (``action_sq``: ``collect.action_magnitude``).
+      evaluate_stats: the same episodes' ``{"returns", "lengths", "action_sq", "won"}``,
+        each [R, eval_episodes] (``action_sq``: ``collect.action_magnitude``, for envs
+        without action masks; ``won``: for envs that report wins).
       runs: the R runs, in axis order.
       iterations_per_chunk: iterations (each E episodes) per chunk call.
       update_group: runs whose gradient steps run side by side (resolved
@@ -234,6 +235,7 @@ def make_train(cfg: Config, env) -> Trainer:
         metrics.update(
             train_return=stats.ret.mean(),
             episode_length=stats.length.mean().astype(jnp.float32),
+            **({} if stats.won is None else {"train_win_rate": stats.won.mean()}),
             epsilon=eps,
             env_steps=ts.env_steps,
             episodes=ts.episodes,
@@ -263,7 +265,7 @@ def make_train(cfg: Config, env) -> Trainer:
         return ts, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [R, iters]
 
     def eval_runs(ts, keys):
-        """Every run's greedy returns, lengths and action magnitudes [R, eval_episodes]."""
+        """Every run's greedy returns, lengths, action magnitudes, wins [R, eval_episodes]."""
         episodes, stats = collect_runs(
             env,
             learner.agent,
@@ -274,8 +276,13 @@ def make_train(cfg: Config, env) -> Trainer:
             cfg.run.eval_episodes,
             state_dtype,
         )
-        magnitude = action_magnitude(episodes, learner.slots.valid, env.num_actions)
-        return {"returns": stats.ret, "lengths": stats.length, "action_sq": magnitude}
+        out = {"returns": stats.ret, "lengths": stats.length}
+        if not env.has_action_masks:
+            # The bins' torque magnitude (MuJoCo's tasks); actions of masked envs are choices.
+            out["action_sq"] = action_magnitude(episodes, learner.slots.valid, env.num_actions)
+        if stats.won is not None:
+            out["won"] = stats.won
+        return out
 
     # One run's parameter init, compiled once and called for each run: the flax
     # inits' many small random draws compile in about half the time unbatched

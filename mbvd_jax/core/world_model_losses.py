@@ -5,7 +5,7 @@ All Gaussians are diagonal and given by ``(mean, logvar)`` arrays of the same sh
 Reduction convention: the KL functions return the KL *per dimension* when
 ``reduce=False`` and the true KL of the joint diagonal Gaussian (summed over the
 last axis) when ``reduce=True`` (the default). The learner's loss terms are masked
-means over *elements* (spec section 3), so ``imagination.world_model_forward`` uses
+means over *elements* (spec section 3), so ``model_terms.world_model_forward`` uses
 ``reduce=False`` and averages over steps and latent dimensions, exactly as the MSE
 terms average over steps and hidden units.
 """

@@ -39,6 +39,6 @@ def test_the_trainer_checks_the_env_once_it_is_built():
     from mbvd_jax.core.program import make_train
 
     broken = CoordinationGame()
-    del broken.state_clip  # an env of one's own that forgot a member
-    with pytest.raises(TypeError, match="it has no state_clip"):
+    del broken.episode_limit  # an env of one's own that forgot a member
+    with pytest.raises(TypeError, match="it has no episode_limit"):
         make_train(C.from_dict({"algo": "vdn"}), broken)
