@@ -46,25 +46,29 @@ def _number(text: str) -> float:
         return math.nan
 
 
+# What a curve can show: the evaluations' columns of metrics.csv, and their axis labels.
+METRICS = {"test_return": "test return", "test_win_rate": "test win rate"}
+
+
 def read_test_returns(
-    metrics: Path, sweep_keys: list[str]
+    metrics: Path, sweep_keys: list[str], column: str = "test_return"
 ) -> dict[tuple[str, ...], dict[str, np.ndarray]]:
     """The evaluations of a ``metrics.csv``, per sweep point and per run (seed).
 
     Returns ``{sweep values as logged: {run id: [E, 2]}}``, each row (env steps,
-    greedy test return) of one evaluation, in the order logged; rows without a
-    ``test_return`` (log points between evaluations) are left out. UsageError
-    when a needed column is missing or no row has a test return.
+    greedy test return, or the evaluation's ``column``) of one evaluation, in the
+    order logged; rows without one (log points between evaluations) are left out.
+    UsageError when a needed column is missing or no row has a value.
     """
     with metrics.open(newline="") as f:
         reader = csv.DictReader(f)
-        needed = {"run", "env_steps", "test_return", *sweep_keys}
+        needed = {"run", "env_steps", column, *sweep_keys}
         missing = needed - set(reader.fieldnames or [])
         if missing:
             raise UsageError(f"{metrics} lacks the column(s) {', '.join(sorted(missing))}")
         points: dict[tuple[str, ...], dict[str, list[tuple[float, float]]]] = {}
         for row in reader:
-            ret = _number(row["test_return"])
+            ret = _number(row[column])
             if math.isnan(ret):
                 continue
             point = tuple(row[k] for k in sweep_keys)
@@ -72,7 +76,7 @@ def read_test_returns(
                 (_number(row["env_steps"]), ret)
             )
     if not points:
-        raise UsageError(f"{metrics} has no test returns yet (no evaluation was logged)")
+        raise UsageError(f"{metrics} has no {METRICS[column]}s yet (no evaluation was logged)")
     return {
         point: {run: np.array(series, dtype=np.float64) for run, series in runs.items()}
         for point, runs in points.items()
@@ -85,8 +89,8 @@ def quartiles(returns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return low, median, high
 
 
-def read_curves(run_dir: Path) -> list[Curve]:
-    """The curves of one run directory (one per sweep point)."""
+def read_curves(run_dir: Path, metric: str = "test_return") -> list[Curve]:
+    """The curves of one run directory (one per sweep point) of an evaluation ``metric``."""
     run_dir = Path(run_dir)
     check_run_dir(run_dir)
     metrics = run_dir / "metrics.csv"
@@ -94,7 +98,7 @@ def read_curves(run_dir: Path) -> list[Curve]:
         raise UsageError(f"{run_dir} has no metrics.csv")
     cfg = C.from_dict(C.load_yaml(run_dir / "config.yaml"))
     sweep_keys = list(cfg.sweep)
-    points = read_test_returns(metrics, sweep_keys)
+    points = read_test_returns(metrics, sweep_keys, metric)
     base = f"{cfg.algo.upper()} {cfg.env.name}"
     curves = []
     for point, runs in points.items():
@@ -122,6 +126,7 @@ def plot_curves(
     out: Path,
     title: str | None = None,
     references: Sequence[tuple[str, float]] = (),
+    metric: str = "test_return",
 ) -> Path:
     """Draw the curves on one axes into ``out``; ``references`` are (label, return)
     pairs drawn as horizontal dashed lines (e.g. the random policy's return)."""
@@ -141,7 +146,7 @@ def plot_curves(
     for (label, value), style in zip(references, itertools.cycle(("--", ":", "-.")), strict=False):
         ax.axhline(value, color="0.3", linestyle=style, linewidth=1, label=label)
     ax.set_xlabel("env steps")
-    ax.set_ylabel("test return (median, 25-75%)")
+    ax.set_ylabel(f"{METRICS[metric]} (median, 25-75%)")
     if title:
         ax.set_title(title)
     ax.grid(alpha=0.3)
@@ -164,6 +169,12 @@ def build_parser() -> OneLineParser:
     p.add_argument("runs", nargs="+", metavar="RUN", help="run directories")
     p.add_argument("--out", required=True, help="output image (PNG, or any matplotlib format)")
     p.add_argument("--title", help="figure title")
+    p.add_argument(
+        "--metric",
+        choices=list(METRICS),
+        default="test_return",
+        help="what the curves show (test_win_rate: envs that report wins, SMAX)",
+    )
     return p
 
 
@@ -183,8 +194,8 @@ def check_out(out: Path) -> None:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     check_out(Path(args.out))
-    curves = [c for run in args.runs for c in read_curves(Path(run))]
-    out = plot_curves(curves, Path(args.out), args.title)
+    curves = [c for run in args.runs for c in read_curves(Path(run), args.metric)]
+    out = plot_curves(curves, Path(args.out), args.title, metric=args.metric)
     print(f"wrote {out} ({len(curves)} curves)", file=sys.stderr)
     return 0
 

@@ -68,7 +68,7 @@ from mbvd_jax.cli import (
     prepare_output_folder,
     run_main,
 )
-from mbvd_jax.plot import Curve, plot_curves, quartiles, read_test_returns
+from mbvd_jax.plot import METRICS, Curve, plot_curves, quartiles, read_test_returns
 
 # The evaluations averaged into a seed's final return: one evaluation is a few
 # episodes of one policy, noisy; the last few smooth that out.
@@ -343,13 +343,17 @@ def _steps(reached: tuple[int, int]) -> str:
     return f"{low:,}" if low == high else f"{low:,}-{high:,}"
 
 
-def render_summary(tasks: Sequence[TaskSummary], reps: int, sources: str) -> str:
-    """summary.md: the definitions, then per task its tables."""
+def render_summary(
+    tasks: Sequence[TaskSummary], reps: int, sources: str, metric: str = "test return"
+) -> str:
+    """summary.md: the definitions, then per task its tables (of ``metric``, the
+    evaluations' value they are computed on)."""
     lines = [
         "# Results",
         "",
         f"Runs: {sources}.",
         "",
+        *([] if metric == "test return" else [f"Every figure below is of the {metric}.", ""]),
         f"- **final**: the mean of a seed's last {FINAL_EVALS} greedy test returns up to "
         "the last step every seed of the task reached (all of them where it has fewer), so "
         "that runs of unequal length are compared at the same env steps; median [25%, 75%] "
@@ -509,13 +513,16 @@ def _same(a, b) -> bool:
         return str(a) == str(b)
 
 
-def read_seeds(run_dir: Path, labels: str = "folder", where: dict | None = None) -> list[Seeds]:
+def read_seeds(
+    run_dir: Path, labels: str = "folder", where: dict | None = None, metric: str = "test_return"
+) -> list[Seeds]:
     """The seeds of one run directory, one :class:`Seeds` per sweep point.
 
     ``where`` {dotted field: value}: only the points whose field has that value (a
     sweep's value, else the run's config value; a field missing from the config
     keeps its default's, which the report does not know: such runs are left out),
-    labelled without those fields.
+    labelled without those fields. ``metric``: the evaluations' column read as the
+    seeds' ``returns`` (``test_win_rate`` for envs that report wins).
     """
     where = where or {}
     # The raw YAML, not a validated Config: results outlive the config's
@@ -529,7 +536,7 @@ def read_seeds(run_dir: Path, labels: str = "folder", where: dict | None = None)
     sweep_keys = list(sweep) if isinstance(sweep, dict) else []
     base = run_dir.name if labels == "folder" else algo
     out = []
-    for point, runs in read_test_returns(run_dir / "metrics.csv", sweep_keys).items():
+    for point, runs in read_test_returns(run_dir / "metrics.csv", sweep_keys, metric).items():
         values = dict(zip(sweep_keys, point, strict=True))
         if not all(
             _same(values[k] if k in values else _config_value(cfg, k), v) for k, v in where.items()
@@ -643,6 +650,13 @@ def build_parser() -> OneLineParser:
         f"{RANDOM_FILE} in a folder named or up to two above it, if there is one)",
     )
     p.add_argument(
+        "--metric",
+        choices=list(METRICS),
+        default="test_return",
+        help="the evaluations' value the figures and statistics are of (test_win_rate: "
+        "envs that report wins, SMAX; no random-policy line then)",
+    )
+    p.add_argument(
         "--where",
         action="append",
         default=[],
@@ -672,7 +686,9 @@ def main(argv=None) -> int:
     dirs = [Path(d) for d in args.dirs]
     run_dirs = find_run_dirs(dirs)
     where = dict(C.parse_assignment(text) for text in args.where)
-    tasks = group_seeds([s for run in run_dirs for s in read_seeds(run, args.labels, where)])
+    tasks = group_seeds(
+        [s for run in run_dirs for s in read_seeds(run, args.labels, where, args.metric)]
+    )
     if not tasks:
         raise UsageError(f"no runs match --where {' '.join(args.where)}")
     labels = {g.label for groups in tasks.values() for g in groups}
@@ -685,6 +701,8 @@ def main(argv=None) -> int:
     if args.random and not random_path.is_file():
         raise UsageError(f"--random {random_path} not found")
     random = read_random(random_path) if random_path else {}
+    if args.metric != "test_return":  # the references are returns
+        random_path, random = None, {}
 
     summaries = [
         summarize_task(groups, candidate, baseline, args.reps, random=random.get(task))
@@ -697,11 +715,12 @@ def main(argv=None) -> int:
         zero = zero_reference(ref)
         if zero is not None:
             refs.append((f"zero action ({_random_text(zero)})", float(zero["mean"])))
-        plot_curves(task_curves(groups), out / f"{safe_name(summary.task)}.png", summary.task, refs)
+        figure = out / f"{safe_name(summary.task)}.png"
+        plot_curves(task_curves(groups), figure, summary.task, refs, metric=args.metric)
     sources = f"{len(run_dirs)} run directories" + (
         f", random policy from {random_path}" if random_path else ""
     )
-    summary_path.write_text(render_summary(summaries, args.reps, sources))
+    summary_path.write_text(render_summary(summaries, args.reps, sources, METRICS[args.metric]))
     all_groups = [g for groups in tasks.values() for g in groups]
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(marl_eval_data(all_groups), indent=2) + "\n")

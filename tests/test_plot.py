@@ -136,3 +136,28 @@ def test_bad_input_is_one_line_exit_2(case, needle, tmp_path, capsys):
     assert not (tmp_path / "x.png").is_file() and not (tmp_path / "x.txt").exists()
     assert not (tmp_path / "new").exists()
     assert (tmp_path / "afile").read_text() == "precious\n"
+
+
+def test_win_rate_curves_and_report(tmp_path, capsys):
+    """--metric test_win_rate reads that column: seed s wins (e + s) / 10 at evaluation e."""
+    from mbvd_jax import report
+
+    run = tmp_path / "results" / "smax_3m" / "qmix"
+    run.mkdir(parents=True)
+    cfg = C.from_dict({"algo": "qmix", "env": {"name": "smax_3m"}})
+    (run / "config.yaml").write_text(yaml.safe_dump(C.to_dict(cfg)))
+    lines = ["run,seed,env_steps,test_return,test_win_rate"]
+    lines += [f"{s},{s},{1000 * e + s},{e},{(e + s) / 10}" for e in (1, 2) for s in range(3)]
+    (run / "metrics.csv").write_text("\n".join(lines) + "\n")
+    (curve,) = plot.read_curves(run, "test_win_rate")
+    np.testing.assert_allclose(curve.median, [0.2, 0.3])
+    out = tmp_path / "wins.png"
+    assert run_main(plot.main, [str(run), "--out", str(out), "--metric", "test_win_rate"]) == 0
+    assert out.is_file()
+    argv = [str(tmp_path / "results"), "--out", str(tmp_path / "r"), "--reps", "50"]
+    assert run_main(report.main, [*argv, "--metric", "test_win_rate"]) == 0
+    text = (tmp_path / "r" / "summary.md").read_text()
+    assert "Every figure below is of the test win rate." in text
+    # Finals: the mean of the 2 evaluations, (1 + s + 2 + s) / 20 = 0.15, 0.25, 0.35.
+    assert "| qmix | 3 | 2,000-2,002 | 0.25 [0.20, 0.30] |" in text
+    capsys.readouterr()
