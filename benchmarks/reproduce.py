@@ -145,13 +145,14 @@ def copy_evidence(run_dir: Path, dest: Path) -> None:
             shutil.copyfile(src, dest / name)
 
 
-def last_steps(metrics: Path) -> int:
-    """The largest ``env_steps`` logged so far (0 before the first row)."""
+def last_steps(metrics: Path) -> tuple[int, int]:
+    """``(steps, runs)``: the largest ``env_steps`` logged so far and the runs (seeds x
+    sweep points) that logged it ((0, 0) before the first row)."""
     if not metrics.is_file():
-        return 0
+        return 0, 0
     with metrics.open() as f:
-        steps = [int(float(row["env_steps"])) for row in csv.DictReader(f) if row["env_steps"]]
-    return max(steps, default=0)
+        rows = [r for r in csv.DictReader(f) if r["env_steps"]]
+    return max((int(float(r["env_steps"])) for r in rows), default=0), len({r["run"] for r in rows})
 
 
 def main(argv=None) -> int:
@@ -205,12 +206,14 @@ def main(argv=None) -> int:
             if proc.poll() is not None:
                 wall = time.time() - t0
                 copy_evidence(run_dir, results / f"{algo}{variant}")
-                steps = last_steps(run_dir / "metrics.csv")
+                steps, runs = last_steps(run_dir / "metrics.csv")
                 record["runs"][algo] = {
                     "returncode": proc.returncode,
                     "wall_s": round(wall, 1),
                     "env_steps_per_seed": steps,
-                    "sustained_env_steps_per_s": round(steps * args.seeds / wall, 1),
+                    "runs": runs,
+                    # Every run's steps: a sweep's points are runs beside the seeds.
+                    "sustained_env_steps_per_s": round(steps * runs / wall, 1),
                     "stopped_by_deadline": bool(over and proc.returncode != 0),
                 }
                 logs[algo].close()

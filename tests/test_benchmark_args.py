@@ -63,3 +63,18 @@ def test_quickest_profile_skips_rows_without_a_suite_time(tmp_path):
         proc = run_script("quickest_profile.py", *argv, cwd=tmp_path)
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], proc.stderr
+
+
+def test_reproduce_counts_every_run_of_a_sweep(tmp_path):
+    """reproduce.json's sustained env steps/s counts each run, seeds x sweep points."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("reproduce", BENCHMARKS / "reproduce.py")
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+    metrics = tmp_path / "metrics.csv"
+    assert reproduce.last_steps(metrics) == (0, 0)
+    rows = ["run,seed,train.td_lambda,env_steps"]
+    rows += [f"{r},{r % 2},{0.8 * (r // 2)},{s}" for s in (32000, 64000) for r in range(4)]
+    metrics.write_text("\n".join(rows) + "\n")
+    assert reproduce.last_steps(metrics) == (64000, 4)

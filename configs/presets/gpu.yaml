@@ -1,9 +1,14 @@
-# The paper protocol on a GPU with 32 envs per seed: an iteration collects 32
-# episodes per seed, then makes 32 updates (still one update per collected
-# episode). Collection is bound by the latency of a step, which barely grows
+# The protocol on a GPU, as the reproduction validated it (docs/results.md):
+# 32 envs per seed, so an iteration collects 32 episodes per seed, then makes 32
+# updates (still one update per collected episode), and TD(lambda) targets with
+# lambda 0.8. Collection is bound by the latency of a step, which barely grows
 # with the batch, so more envs per seed is the lever for throughput: MBVD on
 # halfcheetah_6x1 with 8 seeds x 32 envs did 28,179 env steps/s with learning
-# on one H200 (fast_scan physics; docs/benchmarks.md).
+# on one H200 (fast_scan physics; docs/benchmarks.md). lambda 0.8 departs from
+# the paper's one-step target: on halfcheetah_6x1 (5 seeds, H200, 0.45-0.83M
+# env steps) QMIX, MBVD and VDN learned with it and none did without it.
 #   python -m mbvd_jax.train --env halfcheetah_6x1 --seeds 8 --config configs/presets/gpu.yaml
+# The paper's target on a GPU: add --set train.td_lambda=0.
 train:
   envs_per_seed: 32
+  td_lambda: 0.8
