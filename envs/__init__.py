@@ -1,8 +1,10 @@
-"""Multi-agent discrete MuJoCo (MaMuJoCo v1 semantics) on MJX, pure JAX.
+"""Multi-agent discrete MuJoCo (MaMuJoCo v1 semantics) on MJX, and JaxMARL's SMAX; pure JAX.
 
     env = envs.make("halfcheetah_6x1", episode_limit=1000, num_bins=31, obs_k=1)
     state = env.reset(jax.random.key(0))
     state = env.step(state, actions)  # int32 env.action_shape, bins in [0, K)
+
+    env = envs.make("smax_3m", episode_limit=100)  # the smax extra (jaxmarl)
 
 See docs/envs.md.
 """
@@ -32,7 +34,14 @@ _import_mjx_quietly()
 from envs.env import EnvState, MultiAgentMujocoEnv  # noqa: E402
 from envs.physics import PROFILES, PhysicsProfile  # noqa: E402
 from envs.protocol import MultiAgentEnv, check_env  # noqa: E402
-from envs.scenarios import list_scenarios, resolve, validate  # noqa: E402
+from envs.scenarios import (  # noqa: E402
+    SmaxScenario,
+    list_scenarios,
+    resolve,
+    scenario_overrides,
+    validate,
+)
+from envs.smax import SmaxEnv, SmaxState  # noqa: E402  (jaxmarl only once one is built)
 from envs.wrappers import AutoReset  # noqa: E402
 
 __all__ = [
@@ -42,16 +51,27 @@ __all__ = [
     "MultiAgentEnv",
     "MultiAgentMujocoEnv",
     "PhysicsProfile",
+    "SmaxEnv",
+    "SmaxState",
     "check_env",
     "list_scenarios",
     "make",
+    "scenario_overrides",
 ]
 
 
-def make(name: str, **overrides) -> MultiAgentMujocoEnv:
-    """Build a scenario. Overrides: episode_limit, num_bins, obs_k, physics, prune_contacts.
+def make(name: str, **overrides) -> MultiAgentMujocoEnv | SmaxEnv:
+    """Build a scenario.
 
-    Raises ValueError for an unknown scenario or an invalid override.
+    Overrides (``scenario_overrides(name)``): MuJoCo scenarios take episode_limit,
+    num_bins, obs_k, physics, prune_contacts; SMAX scenarios (``smax_<map>``,
+    the smax extra) take episode_limit.
+
+    Raises ValueError for an unknown scenario, an invalid override, or a SMAX
+    scenario without JaxMARL installed.
     """
     scenario = resolve(name)
-    return MultiAgentMujocoEnv(scenario, validate(scenario, overrides))
+    options = validate(scenario, overrides)
+    if isinstance(scenario, SmaxScenario):
+        return SmaxEnv(scenario, options)
+    return MultiAgentMujocoEnv(scenario, options)

@@ -1,8 +1,11 @@
 """The scenario registry and `make`.
 
-A scenario is a robot plus a partition of its joints among agents (labels of
-the robot's graph). Within an agent, joints keep MaMuJoCo's order: it is the
-order of that agent's action slots.
+A MuJoCo scenario is a robot plus a partition of its joints among agents
+(labels of the robot's graph). Within an agent, joints keep MaMuJoCo's order:
+it is the order of that agent's action slots.
+
+A SMAX scenario is a map of JaxMARL's SMAX (envs/smax.py, the ``smax`` extra):
+the agents are the allied units, the enemies play SMAX's built-in heuristic.
 """
 
 import importlib.util
@@ -103,6 +106,54 @@ ALIASES = {"humanoid_9_8": "humanoid_9|8"}
 
 
 @dataclass(frozen=True)
+class SmaxScenario:
+    """A SMAX map: ``map_name`` is JaxMARL's (``map_name_to_scenario``).
+
+    allies / enemies: the teams' units, as SMAC names them (m marine, s stalker,
+    z zealot, h hydralisk); the SMACv2-like maps draw unit types and start
+    positions per episode.
+    """
+
+    name: str
+    map_name: str
+    num_allies: int
+    num_enemies: int
+    allies: str
+    enemies: str
+
+
+def _smax(map_name: str, num_allies: int, num_enemies: int, allies: str, enemies: str):
+    return SmaxScenario(f"smax_{map_name}", map_name, num_allies, num_enemies, allies, enemies)
+
+
+_RANDOM_UNITS = "random types, SMACv2-like start positions"
+
+# Every map of jaxmarl 0.2's MAP_NAME_TO_SCENARIO (tests/envs/test_smax.py checks it).
+SMAX_SCENARIOS: dict[str, SmaxScenario] = {
+    s.name: s
+    for s in (
+        _smax("3m", 3, 3, "3 marines", "3 marines"),
+        _smax("8m", 8, 8, "8 marines", "8 marines"),
+        _smax("25m", 25, 25, "25 marines", "25 marines"),
+        _smax("5m_vs_6m", 5, 6, "5 marines", "6 marines"),
+        _smax("10m_vs_11m", 10, 11, "10 marines", "11 marines"),
+        _smax("27m_vs_30m", 27, 30, "27 marines", "30 marines"),
+        _smax("2s3z", 5, 5, "2 stalkers, 3 zealots", "2 stalkers, 3 zealots"),
+        _smax("3s5z", 8, 8, "3 stalkers, 5 zealots", "3 stalkers, 5 zealots"),
+        _smax("3s5z_vs_3s6z", 8, 9, "3 stalkers, 5 zealots", "3 stalkers, 6 zealots"),
+        _smax("3s_vs_5z", 3, 5, "3 stalkers", "5 zealots"),
+        _smax("6h_vs_8z", 6, 8, "6 hydralisks", "8 zealots"),
+        _smax("smacv2_5_units", 5, 5, f"5 units, {_RANDOM_UNITS}", "5 units"),
+        _smax("smacv2_10_units", 10, 10, f"10 units, {_RANDOM_UNITS}", "10 units"),
+        _smax("smacv2_20_units", 20, 20, f"20 units, {_RANDOM_UNITS}", "20 units"),
+    )
+}
+
+# Scenario families, for list_scenarios.
+FAMILIES = {"mujoco": SCENARIOS, "smax": SMAX_SCENARIOS}
+
+
+@dataclass(frozen=True)
 class Overrides:
     """What `make` accepts besides the scenario name.
 
@@ -120,17 +171,48 @@ class Overrides:
     prune_contacts: bool = False
 
 
-def list_scenarios() -> list[str]:
-    """Registered scenario names (aliases not included)."""
-    return list(SCENARIOS)
+@dataclass(frozen=True)
+class SmaxOverrides:
+    """What `make` accepts besides the name of a SMAX scenario.
+
+    episode_limit: env steps before truncation (>= 1): SMAX's ``max_steps``,
+        whose default (100) JaxMARL's own QMIX / VDN baselines keep.
+    """
+
+    episode_limit: int = 100
 
 
-def resolve(name: str) -> Scenario:
+# The overrides each kind of scenario accepts.
+OVERRIDES = {Scenario: Overrides, SmaxScenario: SmaxOverrides}
+
+SMAX_INSTALL = 'pip install -e ".[smax]"'
+
+
+def list_scenarios(family: str | None = "mujoco") -> list[str]:
+    """Registered scenario names of a family (aliases not included).
+
+    family: "mujoco" (the default), "smax", or None for every family (MuJoCo first).
+    """
+    if family is None:
+        return [name for registry in FAMILIES.values() for name in registry]
+    if family not in FAMILIES:
+        raise ValueError(f"unknown scenario family {family!r}; valid: {', '.join(FAMILIES)}")
+    return list(FAMILIES[family])
+
+
+def resolve(name: str) -> Scenario | SmaxScenario:
     key = ALIASES.get(name, name)
+    if key in SMAX_SCENARIOS:
+        return SMAX_SCENARIOS[key]
     if key not in SCENARIOS:
-        valid = ", ".join([*SCENARIOS, *ALIASES])
+        valid = ", ".join([*SCENARIOS, *ALIASES, *SMAX_SCENARIOS])
         raise ValueError(f"unknown scenario {name!r}; valid names: {valid}")
     return SCENARIOS[key]
+
+
+def scenario_overrides(name: str) -> tuple[str, ...]:
+    """The overrides `make` accepts for scenario ``name`` (ValueError if unknown)."""
+    return tuple(f.name for f in fields(OVERRIDES[type(resolve(name))]))
 
 
 def _check_int(field: str, value, minimum: int) -> None:
@@ -138,8 +220,31 @@ def _check_int(field: str, value, minimum: int) -> None:
         raise ValueError(f"{field} must be an int >= {minimum}, got {value!r}")
 
 
-def validate(scenario: Scenario, overrides: dict) -> Overrides:
-    """Checked overrides; ValueError names the offending field and the valid choices."""
+def _validate_smax(scenario: SmaxScenario, overrides: dict) -> SmaxOverrides:
+    known = [f.name for f in fields(SmaxOverrides)]
+    for key in overrides:
+        if key not in known:
+            raise ValueError(
+                f"unknown override {key!r} for SMAX scenario {scenario.name!r}; "
+                f"valid overrides for SMAX scenarios: {', '.join(known)}"
+            )
+    result = SmaxOverrides(**overrides)
+    _check_int("episode_limit", result.episode_limit, 1)
+    if importlib.util.find_spec("jaxmarl") is None:
+        raise ValueError(
+            f"scenario {scenario.name!r} runs JaxMARL's SMAX, which is not installed: "
+            f"{SMAX_INSTALL} (this package's 'smax' extra)"
+        )
+    return result
+
+
+def validate(scenario: Scenario | SmaxScenario, overrides: dict) -> Overrides | SmaxOverrides:
+    """Checked overrides; ValueError names the offending field and the valid choices.
+
+    For a SMAX scenario also ValueError when JaxMARL is not installed.
+    """
+    if isinstance(scenario, SmaxScenario):
+        return _validate_smax(scenario, overrides)
     known = [f.name for f in fields(Overrides)]
     for key in overrides:
         if key not in known:
