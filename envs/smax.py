@@ -79,7 +79,8 @@ class SmaxState:
     reward: float32 [], the allies' team reward earned by the last step (SMAX
         gives every ally the same reward).
     terminated: bool [], a team is eliminated (either or both).
-    truncated: bool [], the step count reached episode_limit and no team is eliminated.
+    truncated: bool [], the step count reached episode_limit and no team is eliminated
+        (SMAX's own time limit ends an episode one step later: see `SmaxEnv.step`).
     won: bool [], every enemy is dead and an ally alive (the condition of SMAX's
         win bonus); with ``terminated``, on the step that ends the episode.
     episode_return: float32 [], sum of rewards of the episode so far.
@@ -189,13 +190,14 @@ class SmaxEnv:
         """One env step under int32 ``actions`` [n] (SMAX's: 0-3 move, 4 stop, 5 + j attack j)."""
         key, step_key = jax.random.split(state.key)
         actions = jnp.clip(jnp.asarray(actions, jnp.int32), 0, self.num_actions - 1)
-        obs, env_state, rewards, dones, _ = self.smax.step_env(
+        obs, env_state, rewards, _, _ = self.smax.step_env(
             step_key, state.env_state, {a: actions[i] for i, a in enumerate(self.agents)}
         )
         alive = env_state.state.unit_alive
         allies_out = ~jnp.any(alive[: self.num_agents])
         enemies_out = ~jnp.any(alive[self.num_agents :])
         terminated = allies_out | enemies_out
+        step = env_state.state.step.astype(jnp.int32)
         reward = rewards[self.agents[0]].astype(jnp.float32)
         # A step taken from an ended episode starts counting a new one.
         ended = state.terminated | state.truncated
@@ -206,11 +208,13 @@ class SmaxEnv:
             avail_actions=self._avail(env_state),
             reward=reward,
             terminated=terminated,
-            truncated=dones["__all__"] & ~terminated,
+            # SMAX's own done comes a step later (its time test reads the step count
+            # before the step's increment): episode_limit steps here, max_steps + 1 there.
+            truncated=(step >= self.episode_limit) & ~terminated,
             won=enemies_out & ~allies_out,
             episode_return=jnp.where(ended, 0.0, state.episode_return) + reward,
             episode_length=jnp.where(ended, 0, state.episode_length) + 1,
-            step=env_state.state.step.astype(jnp.int32),
+            step=step,
         )
 
     def __repr__(self) -> str:
