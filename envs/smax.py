@@ -71,8 +71,9 @@ class SmaxState:
 
     env_state: the wrapped HeuristicEnemySMAX's state (SMAX's game state and the
         enemies' heuristic-policy state).
-    key: PRNG key; each step splits it (SMAX's step is stochastic: weapon
-        cooldowns, the heuristic's random choices).
+    key: PRNG key drawn at the reset; step t runs SMAX's step under
+        ``fold_in(key, t)`` (SMAX's step is stochastic: weapon cooldowns, the
+        heuristic's random choices), so the key itself stays as it is.
     obs_state: float32 [S], the observed state: every agent's observation [n, O]
         flattened, then SMAX's world state [W]. What to store per step.
     avail_actions: bool [n, K], SMAX's action masks (stop is always available).
@@ -188,7 +189,10 @@ class SmaxEnv:
 
     def step(self, state: SmaxState, actions: jax.Array) -> SmaxState:
         """One env step under int32 ``actions`` [n] (SMAX's: 0-3 move, 4 stop, 5 + j attack j)."""
-        key, step_key = jax.random.split(state.key)
+        # The step's randomness: the held key folded with the step count (rather than a
+        # split carried from step to step, which makes a small batch's step 1.5x slower
+        # on CPU: benchmarks/smax_env.py).
+        step_key = jax.random.fold_in(state.key, state.step)
         actions = jnp.clip(jnp.asarray(actions, jnp.int32), 0, self.num_actions - 1)
         obs, env_state, rewards, _, _ = self.smax.step_env(
             step_key, state.env_state, {a: actions[i] for i, a in enumerate(self.agents)}
@@ -203,7 +207,7 @@ class SmaxEnv:
         ended = state.terminated | state.truncated
         return SmaxState(
             env_state=env_state,
-            key=key,
+            key=state.key,
             obs_state=self._observed(obs),
             avail_actions=self._avail(env_state),
             reward=reward,

@@ -5,7 +5,8 @@ start from the same keys and take the same random available actions over whole
 episodes (one jitted ``lax.scan`` of each per map, B envs); every step's
 observations, world state, masks, reward and end flags are compared, the
 adapter's arrays against the raw env's per-agent dicts. The raw env is stepped
-with ``step_env`` (no auto-reset), splitting its key as the adapter does.
+with ``step_env`` (no auto-reset) under the adapter's keys: the reset's split,
+then the held key folded with the step count.
 """
 
 import importlib.util
@@ -97,9 +98,8 @@ def raw_rollout(raw, steps: int):
         key, k_reset = jax.random.split(key)
         obs, state = raw.reset(k_reset)
 
-        def body(carry, acts):
-            state, key = carry
-            key, k_step = jax.random.split(key)
+        def body(state, acts):
+            k_step = jax.random.fold_in(key, state.state.step)  # the adapter's step key
             obs, state, rewards, dones, _ = raw.step_env(
                 k_step, state, {a: acts[i] for i, a in enumerate(allies)}
             )
@@ -107,9 +107,9 @@ def raw_rollout(raw, steps: int):
             out["rewards"] = jnp.stack([rewards[a] for a in allies])
             out["done"] = dones["__all__"]
             out["ally_dones"] = jnp.stack([dones[a] for a in allies])
-            return (state, key), out
+            return state, out
 
-        _, out = jax.lax.scan(body, (state, key), actions)
+        _, out = jax.lax.scan(body, state, actions)
         return fields(obs, state), out
 
     return jax.jit(jax.vmap(run))
