@@ -4,10 +4,12 @@
         --json out.json
 
 For each (scenario, batch): one jitted ``lax.scan`` of ``steps`` env steps over a
-vmapped batch, timed as the faster of two calls after the first (compile
-excluded). Both loops take random available actions (drawn from the masks, as
-a learner's epsilon-greedy exploration does) and read each step's observations
-and reward, so that neither program can drop work the other does. "suite" is
+vmapped batch, timed as the fastest of ``--rounds`` calls after the first
+(compile excluded), the suite's and the raw loop's calls alternating so that a
+load that comes and goes on a shared machine weighs on both alike. Both loops
+take random available actions (drawn from the masks, as a learner's
+epsilon-greedy exploration does) and read each step's observations and reward,
+so that neither program can drop work the other does. "suite" is
 ``envs.make(name)`` (``SmaxEnv.step``); "raw" is the same HeuristicEnemySMAX's
 ``step_env`` and ``get_avail_actions`` on JaxMARL's per-agent dicts, the floor
 the adapter is measured against (ratio = suite steps/s over raw steps/s).
@@ -23,7 +25,6 @@ import time
 import jax
 import jax.numpy as jnp
 from _args import check_scenarios, positive_int
-from _timing import timed
 
 import envs
 from mbvd_jax.cli import OneLineParser, run_main
@@ -84,6 +85,21 @@ def raw_loop(env, batch: int, steps: int):
     return jax.jit(run)
 
 
+def alternate(fns: dict, key, rounds: int) -> tuple[dict, dict]:
+    """Per function: the fastest of ``rounds`` calls, alternating, and its first call."""
+    first, best = {}, {}
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(key))
+        first[name] = time.perf_counter() - t0
+    for i in range(rounds):
+        for name in list(fns) if i % 2 == 0 else list(fns)[::-1]:
+            t0 = time.perf_counter()
+            jax.block_until_ready(fns[name](key))
+            best[name] = min(best.get(name, float("inf")), time.perf_counter() - t0)
+    return best, first
+
+
 def write_json(path: str | None, header: dict, rows: list[dict]) -> None:
     if path:
         with open(path, "w") as f:
@@ -98,13 +114,14 @@ def main(argv=None):
         "--small-steps", type=positive_int, default=500, help="scan length for batches <= 256"
     )
     p.add_argument("--large-steps", type=positive_int, default=100, help="scan length above 256")
+    p.add_argument("--rounds", type=positive_int, default=4, help="timed calls of each loop")
     p.add_argument("--json", help="write all rows here")
     args = p.parse_args(argv)
     check_scenarios(p, "--scenarios", args.scenarios)
-    smax = set(envs.list_scenarios("smax"))
+    smax = envs.list_scenarios("smax")
     other = [name for name in args.scenarios if name not in smax]
     if other:
-        p.error(f"--scenarios {other[0]}: not a SMAX scenario; valid: {', '.join(sorted(smax))}")
+        p.error(f"--scenarios {other[0]}: not a SMAX scenario; valid: {', '.join(smax)}")
 
     dev = jax.devices()[0]
     header = {
@@ -120,9 +137,9 @@ def main(argv=None):
         env = envs.make(scenario)
         for batch in args.batches:
             steps = args.small_steps if batch <= 256 else args.large_steps
-            key = jax.random.key(0)
-            t_suite, first = timed(suite_loop(env, batch, steps), key, repeats=2, reduce=min)
-            t_raw, raw_first = timed(raw_loop(env, batch, steps), key, repeats=2, reduce=min)
+            loops = {"suite": suite_loop(env, batch, steps), "raw": raw_loop(env, batch, steps)}
+            best, first = alternate(loops, jax.random.key(0), args.rounds)
+            t_suite, t_raw = best["suite"], best["raw"]
             row = {
                 "scenario": scenario,
                 "batch": batch,
@@ -132,8 +149,8 @@ def main(argv=None):
                 "ratio": t_raw / t_suite,
                 "suite_ms_per_step": 1e3 * t_suite / steps,
                 "raw_ms_per_step": 1e3 * t_raw / steps,
-                "suite_first_call_s": first,
-                "raw_first_call_s": raw_first,
+                "suite_first_call_s": first["suite"],
+                "raw_first_call_s": first["raw"],
             }
             rows.append(row)
             print(json.dumps(row), flush=True)
