@@ -38,6 +38,8 @@ from envs.scenarios import (  # noqa: E402
     SmaxScenario,
     list_scenarios,
     resolve,
+    scenario_defaults,
+    scenario_has_action_masks,
     scenario_overrides,
     validate,
 )
@@ -56,6 +58,8 @@ __all__ = [
     "check_env",
     "list_scenarios",
     "make",
+    "scenario_defaults",
+    "scenario_has_action_masks",
     "scenario_overrides",
 ]
 

@@ -9,7 +9,7 @@ the agents are the allied units, the enemies play SMAX's built-in heuristic.
 """
 
 import importlib.util
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 from envs import graphs
 from envs.physics import PROFILES
@@ -160,7 +160,7 @@ class Overrides:
     episode_limit: env steps before truncation (>= 1).
     num_bins: K, atomic actions per joint (>= 2; odd K has a zero-torque bin).
     obs_k: graph distance an agent observes (>= 0; MaMuJoCo's agent_obsk).
-    physics: physics profile name (None: the robot's default).
+    physics: physics profile name (None or "default": the robot's default).
     prune_contacts: humanoid only; keep only foot/floor contacts (changes the physics).
     """
 
@@ -215,6 +215,22 @@ def scenario_overrides(name: str) -> tuple[str, ...]:
     return tuple(f.name for f in fields(OVERRIDES[type(resolve(name))]))
 
 
+def scenario_defaults(name: str) -> dict:
+    """``{override: default}`` of scenario ``name``: what `make` uses where it is not
+    given (SMAX's 100-step episodes, MuJoCo's 1000). ValueError if unknown."""
+    return {f.name: f.default for f in fields(OVERRIDES[type(resolve(name))])}
+
+
+# Which kinds of scenario have action masks that can hold zeros (their envs'
+# ``has_action_masks``), known from the name alone, before an env is built.
+MASKED = {Scenario: False, SmaxScenario: True}
+
+
+def scenario_has_action_masks(name: str) -> bool:
+    """Whether scenario ``name``'s envs mask actions (ValueError if unknown)."""
+    return MASKED[type(resolve(name))]
+
+
 def _check_int(field: str, value, minimum: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{field} must be an int >= {minimum}, got {value!r}")
@@ -253,8 +269,11 @@ def validate(scenario: Scenario | SmaxScenario, overrides: dict) -> Overrides | 
     _check_int("episode_limit", result.episode_limit, 1)
     _check_int("num_bins", result.num_bins, 2)
     _check_int("obs_k", result.obs_k, 0)
+    if result.physics == "default":
+        result = replace(result, physics=None)
     if result.physics is not None and result.physics not in PROFILES:
-        raise ValueError(f"physics must be one of {', '.join(PROFILES)}, got {result.physics!r}")
+        valid = ", ".join(["default", *PROFILES])
+        raise ValueError(f"physics must be one of {valid}, got {result.physics!r}")
     physics = PROFILES[result.physics or ROBOTS[scenario.robot].default_physics]
     if physics.impl == "warp" and importlib.util.find_spec("warp") is None:
         raise ValueError(

@@ -17,20 +17,36 @@ from mbvd_jax.cli import UsageError, check_run_dir
 
 
 def make_env(cfg: C.Config):
-    """The config's env, or a one-line UsageError naming what is wrong with it."""
+    """The config's env, or a one-line UsageError naming what is wrong with it.
+
+    Only the overrides the scenario takes are passed (SMAX's: the episode limit);
+    a field of ``env`` that it does not take and that is not at its default is an
+    error, not ignored.
+    """
     import envs
     from mbvd_jax.core.program import check_supported
 
-    profiles = ("default", *envs.PROFILES)
-    if cfg.env.physics not in profiles:
-        raise UsageError(
-            f"env.physics: unknown profile {cfg.env.physics!r}; valid: {', '.join(profiles)}"
-        )
     try:
-        env = envs.make(cfg.env.name, **cfg.env.overrides())
-        check_supported(cfg, env)
+        accepted = envs.scenario_overrides(cfg.env.name)
     except ValueError as err:
         raise UsageError(str(err).splitlines()[0]) from None
+    given, defaults = cfg.env.overrides(), C.EnvConfig().overrides()
+    for key, value in given.items():
+        if key not in accepted and value != defaults.get(key):
+            raise UsageError(
+                f"env.{key} does not apply to {cfg.env.name}; its env fields: "
+                + ", ".join(f"env.{k}" for k in accepted)
+            )
+    try:
+        env = envs.make(cfg.env.name, **{k: v for k, v in given.items() if k in accepted})
+        check_supported(cfg, env)
+    except ValueError as err:
+        message = str(err).splitlines()[0]
+        # The env suite names its own options; the user set them as config fields.
+        field = next((k for k in accepted if message.startswith(f"{k} ")), None)
+        if field is not None:  # "physics must be ..." -> "env.physics: must be ..."
+            message = f"env.{field}: {message[len(field) + 1 :]}"
+        raise UsageError(message) from None
     return env
 
 

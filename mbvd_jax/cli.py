@@ -117,6 +117,21 @@ def run_main(main, argv=None) -> int:
         return 130
 
 
+def scenario_config(name: str) -> dict:
+    """``{dotted config field: value}`` that scenario ``name`` sets where the user
+    does not: its own episode limit (SMAX's 100), and the feasible-action head
+    for scenarios with action masks (the paper's FA loss). {} for an unknown name
+    (make_env reports it)."""
+    import envs
+
+    try:
+        limit = envs.scenario_defaults(name)["episode_limit"]
+        masked = envs.scenario_has_action_masks(name)
+    except ValueError:
+        return {}
+    return {"env.episode_limit": limit, **({"mbvd.fa_head": True} if masked else {})}
+
+
 def _first_given(*values):
     return next(v for v in values if v is not None)
 
@@ -153,6 +168,10 @@ def assemble_config(
     for text in sets:
         key, value = C.parse_assignment(text)
         data = C.set_dotted(data, key, value)
+    # The scenario's own defaults (the registry's), below everything the user gave.
+    for key, value in scenario_config(env_name).items():
+        if C.get_dotted(data, key) is None:
+            data = C.set_dotted(data, key, value)
     if sweeps:
         sweep = data.get("sweep") or {}
         if not isinstance(sweep, dict):

@@ -188,6 +188,16 @@ def parse_assignment(text: str) -> tuple[str, Any]:
     return key, value
 
 
+def get_dotted(data: dict, key: str):
+    """The value at dotted ``key`` of a nested dict, None where it is absent."""
+    node = data
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
 def set_dotted(data: dict, key: str, value) -> dict:
     """Copy of ``data`` with the dotted ``key`` set."""
     parts = key.split(".")

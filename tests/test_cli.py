@@ -49,7 +49,7 @@ def run(argv, capsys):
         (["--set", "train.gamma=1.5"], "train.gamma: must be <= 1.0"),
         (["--env", ""], "env.name: expected a name (a non-empty string)"),
         (["--algo", ""], "algo: expected a name (a non-empty string)"),
-        (["--set", "env.physics=quick"], "env.physics: unknown profile 'quick'; valid: default, "),
+        (["--set", "env.physics=quick"], "env.physics: must be one of default, faithful"),
         (["--bogus-flag"], "unrecognized arguments"),
     ],
 )

@@ -35,7 +35,7 @@ def test_unknown_scenario_lists_valid_names():
         ({"obs_k": -1}, "obs_k"),
         ({"episode_limit": 0}, "episode_limit"),
         ({"episode_limit": True}, "episode_limit"),
-        ({"physics": "turbo"}, "physics must be one of faithful, fast"),
+        ({"physics": "turbo"}, "physics must be one of default, faithful, fast"),
         ({"prune_contacts": "yes"}, "prune_contacts"),
         ({"prune_contacts": True}, "prune_contacts is only offered for robots: humanoid"),
         ({"bins": 31}, "unknown override 'bins'; valid overrides: episode_limit"),
