@@ -24,6 +24,8 @@ def test_device_count_choice():
         choose_device_count(8, 8, 4)
 
 
+# Minutes on a 2-core CPU (two training subprocesses); run with -m slow.
+@pytest.mark.slow
 def test_four_devices_match_one(tmp_path):
     env = {
         **os.environ,

@@ -16,8 +16,8 @@ from mamujoco_reference import fast_states, random_states, ref_actions, referenc
 import envs
 
 B = 2
-DEFAULT = ["halfcheetah_6x1", "hopper_3x1", "walker2d_6x1", "ant_4x2", "humanoid_17x1"]
-SLOW = ["halfcheetah_2x3", "walker2d_2x3", "ant_2x4", "ant_8x1", "humanoid_9|8"]
+DEFAULT = ["halfcheetah_6x1", "hopper_3x1", "walker2d_6x1", "humanoid_17x1"]  # the paper's four
+SLOW = ["halfcheetah_2x3", "walker2d_2x3", "ant_2x4", "ant_4x2", "ant_8x1", "humanoid_9|8"]
 ALL = DEFAULT + [pytest.param(name, marks=pytest.mark.slow) for name in SLOW]
 
 
