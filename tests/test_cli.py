@@ -83,16 +83,17 @@ def test_out_of_device_memory_is_one_line(saved, capsys, tmp_path, monkeypatch):
     run_dir = tmp_path / "run"
     code, err = run(["--env", "hopper_3x1", "--run-dir", str(run_dir)], capsys)
     assert code == 2 and len(err) == 1, err
-    assert err[0].startswith("error: out of device memory (RESOURCE_EXHAUSTED: Out of memory")
-    assert "with XLA_PYTHON_CLIENT_MEM_FRACTION=0.9); fewer train.seeds" in err[0]
-    assert (
-        "train.seeds, train.envs_per_seed or train.buffer_size, train.remat=true, or a "
-        "train.update_group below the runs, fit more" in err[0]
-    )
-    if saved:
-        assert err[0].endswith(f"{run_dir} keeps step 48 (--resume continues it)")
+    # The contract: what ran out, the memory share in effect, the fields that cut
+    # memory, and what the run directory keeps.
+    assert err[0].startswith("error: out of device memory") and "RESOURCE_EXHAUSTED" in err[0]
+    assert "XLA_PYTHON_CLIENT_MEM_FRACTION=0.9" in err[0]
+    for lever in ("train.seeds", "train.envs_per_seed", "train.buffer_size", "train.remat"):
+        assert lever in err[0], lever
+    assert "train.update_group" in err[0]
+    if saved:  # the newest finished checkpoint, not the unfinished one
+        assert "step 48" in err[0] and "--resume" in err[0] and "step 64" not in err[0]
     else:
-        assert err[0].endswith(f"nothing was saved in {run_dir} (--overwrite replaces it)")
+        assert "nothing was saved" in err[0] and "--overwrite" in err[0]
 
 
 def test_device_memory_fraction_is_set_unless_the_user_set_it(monkeypatch):

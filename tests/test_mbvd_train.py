@@ -26,6 +26,11 @@ def cfg_for(algo, **mbvd):
 
 @pytest.mark.parametrize("algo", ["mbvd", "qmix_ls", "qmix_rs"])
 def test_aggregating_algorithms_train_with_finite_losses(algo):
+    """Guards the wiring of each aggregating algorithm in the compiled program: the
+    mixer reads [state, s_roll] (twice the state), the world-model terms the
+    algorithm has (and only those) reach the metrics, and two chunks of updates
+    through every term keep them finite (a NaN from a masked step or a log of zero
+    would show here first; tests/test_imagination.py checks their values)."""
     env = CoordinationGame(episode_limit=4)
     trainer = make_train(cfg_for(algo), env)
     ts = trainer.init()
