@@ -5,6 +5,11 @@ where a program is built, so the code that runs the env reads its members
 directly. An env of one's own (a test's toy game, another simulator) is
 trained on when it has all of them.
 
+Optional: ``reports_wins = True`` where an episode can be won (SMAX); its
+states then carry ``won`` (bool [], the step that won), and the trainer logs
+win rates. States always carry ``obs_state``, ``avail_actions``, ``reward``,
+``terminated`` and ``truncated``, read after every step.
+
 Shapes: n agents, K actions (bins) per joint, O padded observation size, S
 state size, J joints per agent. Replay stores the observed state [S] alone; the
 agents' observations and the mixer's global state are the env's own maps of it.
