@@ -497,15 +497,6 @@ def find_run_dirs(paths: Sequence[Path]) -> list[Path]:
     return list(found)
 
 
-def _config_value(cfg: dict, dotted: str):
-    node = cfg
-    for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return None
-        node = node[part]
-    return node
-
-
 def _same(a, b) -> bool:
     try:
         return float(a) == float(b)
@@ -539,7 +530,7 @@ def read_seeds(
     for point, runs in read_test_returns(run_dir / "metrics.csv", sweep_keys, metric).items():
         values = dict(zip(sweep_keys, point, strict=True))
         if not all(
-            _same(values[k] if k in values else _config_value(cfg, k), v) for k, v in where.items()
+            _same(values[k] if k in values else C.get_dotted(cfg, k), v) for k, v in where.items()
         ):
             continue
         # No commas: marl-eval refuses algorithm names that have one.
