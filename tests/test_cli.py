@@ -336,6 +336,7 @@ print(json.dumps(dict(events)))
 """
 
 
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
 def test_second_run_of_a_config_reuses_the_compilation_cache(tmp_path):
     """`run.compile_cache` (default: a user cache) persists compiled programs across runs."""
     cache = tmp_path / "cache"

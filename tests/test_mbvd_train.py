@@ -24,7 +24,9 @@ def cfg_for(algo, **mbvd):
     )
 
 
-@pytest.mark.parametrize("algo", ["mbvd", "qmix_ls", "qmix_rs"])
+@pytest.mark.parametrize(
+    "algo", ["mbvd", *(pytest.param(a, marks=pytest.mark.slow) for a in ("qmix_ls", "qmix_rs"))]
+)
 def test_aggregating_algorithms_train_with_finite_losses(algo):
     """Guards the wiring of each aggregating algorithm in the compiled program: the
     mixer reads [state, s_roll] (twice the state), the world-model terms the
@@ -49,6 +51,7 @@ def test_aggregating_algorithms_train_with_finite_losses(algo):
         assert {"imagine_err_1", "imagine_err_2", "imagine_err_3"} <= set(m)
 
 
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
 def test_mbvd_with_several_joints_per_agent():
     """One action decoder and one action code per slot (joint), not per agent."""
     env = CoordinationGame(num_actions=3, episode_limit=4, joints=2, pad_last=True)
@@ -65,6 +68,7 @@ def test_mbvd_with_several_joints_per_agent():
         assert np.isfinite(m[key][:, -1]).all(), key
 
 
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
 def test_adaptive_horizon_trains_and_logs_its_horizon():
     """Rollouts of 4 steps cut per state, the mean horizon swept in one program; the
     horizon's mean and spread, the estimate's correlations and its loss reach the
@@ -88,6 +92,7 @@ def test_adaptive_horizon_trains_and_logs_its_horizon():
     np.testing.assert_allclose(m["horizon_mean"][:, -1], [1.5, 1.5, 3.0, 3.0], atol=0.1)
 
 
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
 def test_loss_weights_scale_their_terms():
     """Total = L_TD + sum of weight x term; w_kl_std scales KL(prior || N(0, I)) alone."""
     trainer = make_train(cfg_for("mbvd"), CoordinationGame(episode_limit=4))

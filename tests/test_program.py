@@ -138,6 +138,7 @@ def test_update_groups_take_the_same_step():
         np.testing.assert_allclose(m_g[k], m4[k], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
 def test_update_group_trains_the_same_runs():
     """The trainer wired with train.update_group=2: the runs of all at once."""
     env = CoordinationGame(episode_limit=4)
@@ -201,6 +202,7 @@ def test_terminated_episodes_end_collection_early():
     assert int(ts.env_steps[0]) == 2 * trainer.iterations_per_chunk
 
 
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
 def test_agents_with_several_joints_learn_the_joint_optimum():
     """Each agent drives 2 joints (the second agent 1 real + 1 padding slot): random
     play hits all 3 real joints with probability 1/27 per step; the optimum is 4."""

@@ -54,6 +54,7 @@ def _batched_step(mx, dx, loop):
     return out, jaxpr
 
 
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
 def test_scan_loop_matches_mjx_while_loop_in_contact():
     m = mujoco.MjModel.from_xml_string(XML)
     mx = mjx.put_model(m)
@@ -117,6 +118,7 @@ RK4_XML = """
 """
 
 
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
 @pytest.mark.skipif(not solver_loop.RK4_LOOP_AVAILABLE, reason="MJX internals moved")
 def test_rk4_stages_as_a_loop_match_mjx_unrolled_stages():
     # 20 steps of 2 envs under varied controls, MJX's unrolled stages against the loop.
@@ -149,6 +151,7 @@ def test_rk4_stages_as_a_loop_match_mjx_unrolled_stages():
     assert solver_loop._forward.jax is jax  # MJX's module is left as it was
 
 
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
 @pytest.mark.skipif(not solver_loop.RK4_LOOP_AVAILABLE, reason="MJX internals moved")
 def test_env_profile_selects_the_rk4_loop():
     # Wiring only (a trace, no compile): the hopper's step on fast_rk4loop has no

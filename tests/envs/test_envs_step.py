@@ -16,8 +16,18 @@ from mamujoco_reference import fast_states, random_states, ref_actions, referenc
 import envs
 
 B = 2
-DEFAULT = ["halfcheetah_6x1", "hopper_3x1", "walker2d_6x1", "humanoid_17x1"]  # the paper's four
-SLOW = ["halfcheetah_2x3", "walker2d_2x3", "ant_2x4", "ant_4x2", "ant_8x1", "humanoid_9|8"]
+# The paper's planar three; humanoid_17x1 (2 minutes of compiling) and the other
+# partitions run with -m slow.
+DEFAULT = ["halfcheetah_6x1", "hopper_3x1", "walker2d_6x1"]
+SLOW = [
+    "humanoid_17x1",
+    "halfcheetah_2x3",
+    "walker2d_2x3",
+    "ant_2x4",
+    "ant_4x2",
+    "ant_8x1",
+    "humanoid_9|8",
+]
 ALL = DEFAULT + [pytest.param(name, marks=pytest.mark.slow) for name in SLOW]
 
 
@@ -83,7 +93,8 @@ def test_reset_and_step_under_jit_and_vmap(compiled, name):
 def test_reset_needs_forward_only_where_derived_physics_is_read():
     # Ant's reward reads the torso's xpos before the step, humanoid's the bodies'
     # xipos, and both states hold contact forces; the planar robots read qpos / qvel.
-    needs = {name: envs.make(name).reset_needs_forward for name in DEFAULT}
+    names = ["halfcheetah_6x1", "hopper_3x1", "walker2d_6x1", "ant_4x2", "humanoid_17x1"]
+    needs = {name: envs.make(name).reset_needs_forward for name in names}
     assert needs == {
         "halfcheetah_6x1": False,
         "hopper_3x1": False,
@@ -224,6 +235,7 @@ def test_planar_walkers_terminate_when_unhealthy(compiled, name, changes, expect
     np.testing.assert_allclose(out.reward, x_velocity + healthy, atol=1e-4)
 
 
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
 def test_ant_in_contact_one_step_parity(compiled):
     # In contact the ant needs MuJoCo C's capsule frames (envs/contact.py); with
     # MJX's own frames about a third of such states differ by 0.1 to 1.0.
