@@ -1,6 +1,8 @@
 """The benchmark scripts refuse bad arguments in one line, before compiling anything."""
 
 import json
+import os
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -33,14 +35,34 @@ def run_script(script, *argv, cwd):
         ("profile_update.py", ["--mbvd-set", "mbvd.max_horizon=0"], "mbvd.max_horizon: must be"),
     ],
 )
-def test_bad_argument_is_one_line_exit_2(script, argv, needle, tmp_path):
+def test_bad_argument_is_one_line_exit_2(script, argv, needle, tmp_path, monkeypatch, capsys):
     # env_parity.py prints its rows instead of writing a JSON.
     out = [] if script == "env_parity.py" else ["--json", str(tmp_path / "out.json")]
-    proc = run_script(script, *argv, *out, cwd=tmp_path)
-    assert proc.returncode == 2 and proc.stdout == ""
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0], proc.stderr
+    code = run_in_process(script, [*argv, *out], tmp_path, monkeypatch)
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], captured.err
     assert not (tmp_path / "out.json").exists()
+
+
+def run_in_process(script, argv, cwd, monkeypatch) -> int:
+    """A script run as ``python SCRIPT ARGV`` in this process: its exit code.
+
+    In process, not a subprocess: each subprocess would import the env suite
+    (MJX) again, seconds per case; the one-line errors are the same either way.
+    """
+    monkeypatch.chdir(cwd)
+    monkeypatch.setattr(sys, "argv", [str(BENCHMARKS / script), *argv])
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    monkeypatch.setenv(
+        "XLA_PYTHON_CLIENT_MEM_FRACTION", os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.9")
+    )
+    try:
+        runpy.run_path(str(BENCHMARKS / script), run_name="__main__")
+    except SystemExit as exit_:
+        return 0 if exit_.code is None else int(exit_.code)
+    return 0
 
 
 def test_quickest_profile_skips_rows_without_a_suite_time(tmp_path):

@@ -24,9 +24,9 @@ def cfg_for(algo, **mbvd):
     )
 
 
-@pytest.mark.parametrize(
-    "algo", ["mbvd", *(pytest.param(a, marks=pytest.mark.slow) for a in ("qmix_ls", "qmix_rs"))]
-)
+# MBVD's own wiring is also checked by test_mbvd_learns_the_coordination_game.
+@pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow
+@pytest.mark.parametrize("algo", ["mbvd", "qmix_ls", "qmix_rs"])
 def test_aggregating_algorithms_train_with_finite_losses(algo):
     """Guards the wiring of each aggregating algorithm in the compiled program: the
     mixer reads [state, s_roll] (twice the state), the world-model terms the
@@ -127,7 +127,13 @@ def test_mbvd_learns_the_coordination_game():
     0.071 and 0.072 (mean over the first chunk's updates, the two seeds) to 0.030
     and 0.027 in the last of 8 chunks: last/first 0.42 and 0.37 (2-core CPU).
     """
-    _, history = test_program.train_to_optimum(CoordinationGame(episode_limit=4), "mbvd", 8)
+    env = CoordinationGame(episode_limit=4)
+    ts, history = test_program.train_to_optimum(env, "mbvd", 8)
+    mixer_kernel = ts.params["mixer"]["params"]["hyper_w1_0"]["kernel"]
+    assert mixer_kernel.shape[-2] == 2 * env.state_size  # the mixer sees [state, s_roll]
+    terms = ("loss_rc_prior", "loss_kl_prior_std", "loss_kl_balance", "imagine_err_3")
+    for key in terms:  # every world-model term is trained and stays finite
+        assert np.isfinite(np.asarray(history[-1][key])).all(), key
     chunks = [np.asarray(m["loss_rc"]) for m in history]
     assert len(chunks) == 8
     first, last = chunks[0], chunks[-1]  # [R, iterations]; NaN before the first update
