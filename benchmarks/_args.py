@@ -1,4 +1,4 @@
-"""Argument checks shared by the benchmark scripts.
+"""Argument checks and output helpers shared by the benchmark scripts.
 
 Bad input ends a benchmark before anything compiles, with one line naming the
 problem and the valid choices, and exit code 2: the scripts parse with
@@ -7,6 +7,7 @@ package's CLIs do.
 """
 
 import argparse
+import json
 
 
 def positive_int(text: str) -> int:
@@ -54,3 +55,28 @@ def check_choices(parser: argparse.ArgumentParser, flag: str, names, valid) -> N
     bad = [n for n in names if n not in valid]
     if bad:
         parser.error(f"{flag}: unknown {', '.join(map(str, bad))}; valid: {', '.join(valid)}")
+
+
+def device_header() -> dict:
+    """The first JSON line of a benchmark's output: the device, JAX, host and date."""
+    import platform
+    import time
+
+    import jax
+
+    dev = jax.devices()[0]
+    return {
+        "device": dev.device_kind,
+        "platform": dev.platform,
+        "jax": jax.__version__,
+        "host": platform.node(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+
+
+def write_json(path: str | None, header: dict, rows: list[dict]) -> None:
+    """``{"header", "rows"}`` to ``path`` (nothing without one); rewritten after every
+    row, so a run cut off by a time limit keeps what it measured."""
+    if path:
+        with open(path, "w") as f:
+            json.dump({"header": header, "rows": rows}, f, indent=1)

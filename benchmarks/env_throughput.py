@@ -14,13 +14,12 @@ Gymnasium-Robotics MaMuJoCo (MuJoCo C) in this one process.
 from __future__ import annotations
 
 import json
-import platform
 import sys
 import time
 
 import jax
 import jax.numpy as jnp
-from _args import check_profiles, check_scenarios, positive_int
+from _args import check_profiles, check_scenarios, device_header, positive_int, write_json
 from _timing import timed
 from profiles import add_extra_profile_arg, register_extra_profiles
 
@@ -99,12 +98,6 @@ def mamujoco_steps_per_s(scenario: str, steps: int = 2000) -> float | None:
     return steps / (time.perf_counter() - t0)
 
 
-def write_json(path: str | None, header: dict, rows: list[dict]) -> None:
-    if path:
-        with open(path, "w") as f:
-            json.dump({"header": header, "rows": rows}, f, indent=1)
-
-
 def main(argv=None):
     p = OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenarios", nargs="+", default=["halfcheetah_6x1"])
@@ -126,14 +119,7 @@ def main(argv=None):
     check_scenarios(p, "--scenarios", args.scenarios)
     check_profiles(p, "--profiles", args.profiles)
 
-    dev = jax.devices()[0]
-    header = {
-        "device": dev.device_kind,
-        "platform": dev.platform,
-        "jax": jax.__version__,
-        "host": platform.node(),
-        "date": time.strftime("%Y-%m-%d"),
-    }
+    header = device_header()
     print(json.dumps(header))
     rows = []
     for scenario in args.scenarios:

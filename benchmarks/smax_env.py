@@ -18,13 +18,12 @@ the adapter is measured against (ratio = suite steps/s over raw steps/s).
 from __future__ import annotations
 
 import json
-import platform
 import sys
 import time
 
 import jax
 import jax.numpy as jnp
-from _args import check_scenarios, positive_int
+from _args import check_scenarios, device_header, positive_int, write_json
 
 import envs
 from mbvd_jax.cli import OneLineParser, run_main
@@ -100,12 +99,6 @@ def alternate(fns: dict, key, rounds: int) -> tuple[dict, dict]:
     return best, first
 
 
-def write_json(path: str | None, header: dict, rows: list[dict]) -> None:
-    if path:
-        with open(path, "w") as f:
-            json.dump({"header": header, "rows": rows}, f, indent=1)
-
-
 def main(argv=None):
     p = OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenarios", nargs="+", default=["smax_3m"])
@@ -123,14 +116,7 @@ def main(argv=None):
     if other:
         p.error(f"--scenarios {other[0]}: not a SMAX scenario; valid: {', '.join(smax)}")
 
-    dev = jax.devices()[0]
-    header = {
-        "device": dev.device_kind,
-        "platform": dev.platform,
-        "jax": jax.__version__,
-        "host": platform.node(),
-        "date": time.strftime("%Y-%m-%d"),
-    }
+    header = device_header()
     print(json.dumps(header))
     rows = []
     for scenario in args.scenarios:

@@ -6,7 +6,9 @@
 # halfcheetah_6x1 with 8 seeds x 32 envs did 28,179 env steps/s with learning
 # on one H200 (fast_scan physics; docs/benchmarks.md). lambda 0.8 departs from
 # the paper's one-step target: on halfcheetah_6x1 (5 seeds, H200, 0.45-0.83M
-# env steps) QMIX, MBVD and VDN learned with it and none did without it.
+# env steps) QMIX, MBVD and VDN ended with median returns of +499, +74 and -32
+# with it against -322, -181 and -170 without; only with it did any seed pass
+# the zero-action policy (-0.3).
 #   python -m mbvd_jax.train --env halfcheetah_6x1 --seeds 8 --config configs/presets/gpu.yaml
 # The paper's target on a GPU: add --set train.td_lambda=0.
 train:

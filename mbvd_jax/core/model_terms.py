@@ -111,9 +111,10 @@ class Posterior:
     logvar: jnp.ndarray
     sample: jnp.ndarray
 
-    def joint(self, x):
-        """``[..., n, z] -> [..., Z]``: the agents' latents as one joint latent."""
-        return x.reshape((*x.shape[:-2], -1))
+
+def joint(x):
+    """``[..., n, z] -> [..., Z]``: the agents' latents as one joint latent."""
+    return x.reshape((*x.shape[:-2], -1))
 
 
 def posterior_terms(apply, use_fa_head: bool, x: WorldModelInputs, valid, key):
@@ -145,7 +146,7 @@ def prior_terms(apply, num_actions: int, post: Posterior, actions, valid, key, s
       ``kl_balance``; metrics ``prior_err`` (distance of the prior mean to the posterior
       mean of t) and ``prior_std``.
     """
-    prior_in = post.joint(post.sample if spec.prior_input == "sample" else post.mean)
+    prior_in = joint(post.sample if spec.prior_input == "sample" else post.mean)
     prev_latent = jnp.concatenate([jnp.zeros_like(prior_in[:1]), prior_in[:-1]])
     prev_actions = jnp.concatenate([jnp.zeros_like(actions[:1]), actions]).astype(jnp.int32)
     # Index -1 one-hots to zeros: no previous action at t = 0 (the row is masked anyway).
@@ -156,7 +157,7 @@ def prior_terms(apply, num_actions: int, post: Posterior, actions, valid, key, s
     prior_mean, prior_logvar = prior_out[:2]
     prior_sample = reparameterize(key, prior_mean, prior_logvar)
     latent_rec, action_logits = apply(prior_sample, method=WorldModel.prior_decode)
-    post_mean, post_logvar = post.joint(post.mean), post.joint(post.logvar)
+    post_mean, post_logvar = joint(post.mean), joint(post.logvar)
     kl_bal = balanced_kl(post_mean, post_logvar, prior_mean, prior_logvar, alpha, False)
     action_rc = action_reconstruction_loss(action_logits, prev_actions, spec.action_loss)
     terms = {
@@ -278,7 +279,7 @@ def world_model_forward(
     prior_out, prior_mask, prior_loss, prior_metrics = prior_terms(
         apply, wm_module.num_actions, post, x.actions, valid, key_prior, spec, alpha
     )
-    real = post.joint(post.mean)
+    real = joint(post.mean)
     seq, features, errors = rollout_sequence(wm_module, wm_params, q_fn, x, real, valid, spec)
     metrics = {
         "rc_prior_latent": prior_loss["rc_prior_latent"],
