@@ -128,7 +128,7 @@ def _smax(map_name: str, num_allies: int, num_enemies: int, allies: str, enemies
 
 _RANDOM_UNITS = "random types, SMACv2-like start positions"
 
-# Every map of jaxmarl 0.2's MAP_NAME_TO_SCENARIO (tests/envs/test_smax.py checks it).
+# Every map of jaxmarl 0.2's MAP_NAME_TO_SCENARIO (tests/environments/test_smax.py checks it).
 SMAX_SCENARIOS: dict[str, SmaxScenario] = {
     s.name: s
     for s in (

@@ -362,3 +362,22 @@ def test_second_run_of_a_config_reuses_the_compilation_cache(tmp_path):
     assert second.get("/jax/compilation_cache/cache_hits", 0) == len(entries)
     assert second.get("/jax/compilation_cache/cache_misses", 0) == 0
     assert programs() == entries
+
+
+def test_the_tests_folder_on_sys_path_hides_no_project_package(tmp_path):
+    # Scripts the tests run put tests/ first on sys.path (for toy_env); a folder
+    # there named like a project package would stand in for it as a namespace
+    # package wherever the install is an import hook rather than a path entry.
+    tests = Path(__file__).parent
+    script = (
+        f"import sys; sys.path.insert(0, {str(tests)!r}); import envs, mbvd_jax; "
+        "print(envs.__file__); print(mbvd_jax.__file__)"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run(
+        [sys.executable, "-P", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    files = proc.stdout.split()
+    assert len(files) == 2 and all(f.endswith("__init__.py") for f in files), files
+    assert not any(Path(f).is_relative_to(tests) for f in files), files

@@ -35,7 +35,8 @@ def test_qmix_on_hopper_beats_the_random_policy_by_a_margin(tmp_path):
     env["XLA_FLAGS"] = " ".join(
         f for f in env.get("XLA_FLAGS", "").split() if "xla_backend_optimization_level" not in f
     )
-    # -P: not the script's folder first on sys.path, where tests/envs would hide `envs`.
+    # -P: the script's folder (tests/) not first on sys.path, so `envs` and
+    # `mbvd_jax` come from the checkout as the user's would.
     run = subprocess.run(
         [sys.executable, "-P", str(SCRIPT), str(out)], env=env, capture_output=True, text=True
     )
