@@ -242,6 +242,14 @@ class RunConfig:
     log_every: int = _f(10_000, "env steps per seed between log points (one jitted chunk)", low=1)
     eval_every: int = _f(50_000, "env steps per seed between greedy evaluations", low=1)
     eval_episodes: int = _f(8, "greedy episodes per seed at each evaluation", low=1)
+    fused_eval: bool = _f(
+        False,
+        "play each evaluation's greedy episodes in the env batch of the next chunk's "
+        "iterations instead of on their own: the same episodes, nearly free on a GPU (an env "
+        "step's time is mostly latency), about eval_episodes / envs_per_seed more collection "
+        "per iteration on a CPU; evaluations where a checkpoint is saved or training ends "
+        "play on their own",
+    )
     save_every: int = _f(200_000, "env steps per seed between checkpoints", low=1)
     keep_checkpoints: int = _f(3, "checkpoints kept (latest N)", low=1)
     save_buffer: bool = _f(True, "include the replay buffer in checkpoints (exact resume)")

@@ -160,6 +160,23 @@ def train(
 
     wins = reports_wins(env)
     writer = MetricsWriter(run_dir, list(runs[0].point), cfg.run.tensorboard, resume=resume)
+
+    def write_rows(rows, evaluation):
+        """A chunk's rows, with its evaluation's columns where it had one."""
+        for r, row in enumerate(rows):
+            if wins:  # a column from the first row on, so metrics.csv's header has it
+                row.setdefault("test_win_rate", math.nan)
+            if evaluation is not None:
+                row.update(test_summary(evaluation, r))
+        writer.write(rows, labels)
+
+    # run.fused_eval: the rows of a chunk whose evaluation the next chunk plays wait
+    # for it here ("rows" and the evaluation's "keys"). No checkpoint is saved while
+    # one waits (those evaluations play on their own), so a resume never lacks one.
+    waiting = None
+    # Keys of the test episodes of a fused chunk that has no evaluation to play:
+    # they play and are dropped.
+    idle_keys = jax.random.split(jax.random.key(0), len(runs))
     steps = int(np.min(np.asarray(ts.env_steps)))
     progress = Progress(cfg.train.total_steps, steps, cfg.run.progress)
     next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
@@ -170,7 +187,17 @@ def train(
     try:
         while steps < cfg.train.total_steps and (max_chunks is None or chunks < max_chunks):
             t0 = time.perf_counter()
-            ts, metrics = trainer.chunk(ts)
+            test = None
+            if cfg.run.fused_eval:
+                keys = waiting["keys"] if waiting is not None else idle_keys
+                ts, metrics, played = trainer.chunk_eval(ts, keys)
+                if waiting is not None:
+                    evaluation = jax.device_get(played)
+                    last_test = test = np.asarray(evaluation["returns"])
+                    write_rows(waiting["rows"], evaluation)
+                    waiting = None
+            else:
+                ts, metrics = trainer.chunk(ts)
             metrics = jax.device_get(metrics)
             chunks += 1
             prev = steps
@@ -179,21 +206,21 @@ def train(
             sps = (steps - prev) * len(runs) / max(elapsed, 1e-9)
             _stop_if_nonfinite(metrics, ts, runs, manager)
             rows = summarize_chunk({k: v for k, v in metrics.items() if k != "nonfinite"})
-            test = None
-            if steps >= next_eval or steps >= cfg.train.total_steps:
-                eval_key, k = jax.random.split(eval_key)
-                evaluation = jax.device_get(trainer.evaluate_stats(ts, k))
-                last_test = np.asarray(evaluation["returns"])
-                test = last_test
-                next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
             wall = time.perf_counter() - t_start
             for r, row in enumerate(rows):
                 row.update(run=r, seed=runs[r].seed, sps=sps, wall_time=wall, **runs[r].point)
-                if wins:  # a column from the first row on, so metrics.csv's header has it
-                    row.setdefault("test_win_rate", math.nan)
-                if test is not None:
-                    row.update(test_summary(evaluation, r))
-            writer.write(rows, labels)
+            evaluation = None
+            if steps >= next_eval or steps >= cfg.train.total_steps:
+                eval_key, k = jax.random.split(eval_key)
+                next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
+                last = steps >= cfg.train.total_steps or chunks == max_chunks
+                if cfg.run.fused_eval and not last and steps < next_save:
+                    waiting = {"rows": rows, "keys": jax.random.split(k, len(runs))}
+                else:
+                    evaluation = jax.device_get(trainer.evaluate_stats(ts, k))
+                    last_test = test = np.asarray(evaluation["returns"])
+            if waiting is None or waiting["rows"] is not rows:
+                write_rows(rows, evaluation)
             median = (
                 float(np.median(test.mean(axis=1)))
                 if test is not None
@@ -210,6 +237,8 @@ def train(
                 steps, ts, {"test_returns": last_test, "eval_key": ckpt.key_to_json(eval_key)}
             )
     finally:
+        if waiting is not None:  # stopped before the next chunk played its evaluation
+            write_rows(waiting["rows"], None)
         manager.wait()
         manager.close()
         progress.close()

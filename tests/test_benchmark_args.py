@@ -33,6 +33,9 @@ def run_script(script, *argv, cwd):
         ("env_parity.py", ["--robots", "nosuch"], "--robots: unknown nosuch; valid: halfcheetah"),
         ("env_throughput.py", ["--extra-profile", "p:1"], "--extra-profile 'p:1': expected NAME"),
         ("profile_update.py", ["--mbvd-set", "mbvd.max_horizon=0"], "mbvd.max_horizon: must be"),
+        ("eval_cost.py", ["--algo", "qmix", "nosuch"], "--algo: unknown nosuch; valid: "),
+        ("eval_cost.py", ["--set", "train.lr=0"], "train.lr: must be > 0"),
+        ("eval_cost.py", ["--env", "nosuch"], "--env nosuch: unknown scenario 'nosuch'"),
     ],
 )
 def test_bad_argument_is_one_line_exit_2(script, argv, needle, tmp_path, monkeypatch, capsys):

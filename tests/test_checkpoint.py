@@ -6,6 +6,7 @@ whole train() call compiles and runs in seconds.
 
 import asyncio
 import csv
+import dataclasses
 import os
 import shutil
 import signal
@@ -199,6 +200,66 @@ def run_train_cli(argv, cwd, cache, late_reads_first=False):
         timeout=240,
         cwd=cwd,
     )
+
+
+def test_fused_evaluations_log_what_evaluations_on_their_own_log(straight, tmp_path):
+    """run.fused_eval plays each evaluation beside the next chunk's collection: the
+    same test episodes (the same keys), so the same rows and the same training. Here
+    the evaluations at 32, 64 and 128 are fused; at 96 (a save) and 160 (the end)
+    they play on their own; stopped after 5 chunks and resumed, it still matches."""
+    env = CoordinationGame(episode_limit=4)
+    cfg = toy_config(fused_eval=True)
+    run_dir = new_dir(cfg, tmp_path / "fused")
+    first = train(cfg, run_dir, env=env, max_chunks=5)
+    assert first.env_steps == 80 and saved_steps(run_dir) == [48, 80]
+    result = train(cfg, run_dir, env=env, resume=True)
+    assert result.env_steps == 160
+    rows = metric_rows(run_dir)
+    assert rows == metric_rows(straight.run_dir)
+    tested = sorted({int(r["env_steps"]) for r in rows if r["test_return"]})
+    assert tested == [32, 64, 96, 128, 160]
+    assert len({r["test_return"] for r in rows if r["test_return"]}) > 2
+    for x, y in zip(leaves(straight.state), leaves(result.state), strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(result.test_returns, straight.test_returns)
+
+
+def test_a_fused_run_stopped_while_its_evaluation_waits_keeps_the_chunk_rows(
+    straight, tmp_path, monkeypatch
+):
+    """Interrupted in the chunk that would play step 32's evaluation: step 32's rows
+    are logged without their test columns, nothing else lost or changed."""
+    import mbvd_jax.loop as loop_mod
+
+    real = loop_mod.make_train
+
+    def make_train(cfg, env):
+        trainer = real(cfg, env)
+        calls = []
+
+        def chunk_eval(ts, keys):
+            calls.append(1)
+            if len(calls) == 3:
+                raise KeyboardInterrupt
+            return trainer.chunk_eval(ts, keys)
+
+        return dataclasses.replace(trainer, chunk_eval=chunk_eval)
+
+    monkeypatch.setattr(loop_mod, "make_train", make_train)
+    cfg = toy_config(fused_eval=True)
+    run_dir = new_dir(cfg, tmp_path / "run")
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, run_dir, env=CoordinationGame(episode_limit=4))
+    rows = metric_rows(run_dir)
+    expected = [r for r in metric_rows(straight.run_dir) if int(r["env_steps"]) <= 32]
+    assert len(rows) == len(expected) == 4  # two chunks of two runs
+    test_columns = [k for k in rows[0] if k.startswith("test_")]
+    assert test_columns and expected[-1]["test_return"]
+    for got, want in zip(rows, expected, strict=True):
+        assert all(got[k] == "" for k in test_columns)
+        assert {k: v for k, v in got.items() if k not in test_columns} == {
+            k: v for k, v in want.items() if k not in test_columns
+        }
 
 
 def test_resume_falls_back_past_an_unreadable_checkpoint(

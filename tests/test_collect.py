@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 from toy_env import CoordinationGame
 
-from mbvd_jax.core.collect import Episode, action_magnitude, check_interval, collect, collect_runs
+from mbvd_jax.core.collect import (
+    Episode,
+    PolicyGroup,
+    action_magnitude,
+    check_interval,
+    collect,
+    collect_groups,
+    collect_runs,
+)
 from mbvd_jax.core.networks import AgentRNN, agent_inputs
 
 
@@ -88,6 +96,58 @@ def test_runs_collected_as_one_batch_match_a_vmap_over_runs():
     lengths = batched[1].length
     # Lengths differ between envs and runs, so the loop ran past some episodes' ends.
     assert len(np.unique(lengths)) > 2 and lengths.max() < 24
+
+
+def _groups_alone_and_together(env, hidden=8, check_every=None):
+    """Two policy groups (3 runs x 4 envs epsilon-greedy, 3 runs x 2 envs greedy, as
+    training and its test episodes) collected each on its own and as one env batch."""
+    agent = AgentRNN(num_actions=env.num_actions, hidden_dim=hidden)
+    n = env.num_agents
+    x = agent_inputs(jnp.zeros((n, env.obs_size)), jnp.zeros(n, jnp.int32), env.num_actions)
+    params = jax.vmap(lambda k: agent.init(k, jnp.zeros((n, hidden)), x))(
+        jax.random.split(jax.random.key(1), 3)
+    )
+    train = PolicyGroup(
+        params, None, jnp.array([0.1, 0.5, 1.0]), jax.random.split(jax.random.key(2), 3), 4
+    )
+    test = PolicyGroup(params, None, jnp.zeros(3), jax.random.split(jax.random.key(3), 3), 2)
+
+    def alone(g):
+        return collect_runs(
+            env, agent, g.agent_params, None, g.epsilon, g.keys, g.num_envs, check_every=check_every
+        )
+
+    together = jax.jit(lambda: collect_groups(env, agent, [train, test], check_every=check_every))
+    return [jax.device_get(jax.jit(lambda g=g: alone(g))()) for g in (train, test)], (
+        jax.device_get(together())
+    )
+
+
+def test_policy_groups_in_one_batch_collect_what_each_collects_alone():
+    """Each group draws from its own keys, so sharing the env batch changes nothing of
+    its episodes; the loop runs until the last episode of either group has ended."""
+    alone, together = _groups_alone_and_together(MissEndsGame(episode_limit=24), check_every=4)
+    for one, joint in zip(alone, together, strict=True):
+        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(joint), strict=True):
+            np.testing.assert_array_equal(a, b)
+    train_len, test_len = (stats.length for _, stats in together)
+    assert train_len.shape == (3, 4) and test_len.shape == (3, 2)
+    # The greedy group outlasted every training episode: the loop ran on for it.
+    assert len(np.unique(train_len)) > 2 and test_len.max() > train_len.max()
+
+
+@pytest.mark.slow
+def test_policy_groups_share_the_physics_batch_of_a_mujoco_task():
+    """The same on hopper_3x1 (early terminations): the physics of a larger batch."""
+    import envs
+
+    alone, together = _groups_alone_and_together(envs.make("hopper_3x1", episode_limit=40))
+    for one, joint in zip(alone, together, strict=True):
+        np.testing.assert_array_equal(one[1].length, joint[1].length)
+        np.testing.assert_array_equal(one[0].actions, joint[0].actions)
+        np.testing.assert_allclose(one[0].state, joint[0].state, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(one[1].ret, joint[1].ret, rtol=1e-6)
+    assert together[0][1].length.min() < 40  # some episodes terminated
 
 
 class UnselectableGame(CoordinationGame):

@@ -84,6 +84,9 @@ def duel_config(total_steps):
         "eval_every": 800,
         "eval_episodes": 64,
         "save_every": 100_000,
+        # Win rates through both evaluation paths: fused into the next chunk, and
+        # on their own at the end.
+        "fused_eval": True,
         "progress": False,
         "tensorboard": False,
     }

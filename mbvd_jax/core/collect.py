@@ -11,11 +11,14 @@ steps taken after every env has ended are masked and cost only their compute
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from mbvd_jax.core.networks import agent_inputs
@@ -191,6 +194,27 @@ def collect(
     return jax.tree.map(lambda x: x[0], (episodes, stats))
 
 
+@dataclass(frozen=True)
+class PolicyGroup:
+    """One set of policies and the envs they act on, in a shared env batch
+    (:func:`collect_groups`).
+
+    Attributes:
+      agent_params: the ``AgentRNN``'s parameters, leaves [R, ...] (one per run).
+      norm: statistics of the observed state for the agent's inputs, leaves [R, ...]
+        (None: raw).
+      epsilon: [R] exploration rates (0: greedy); may be traced.
+      keys: [R] PRNG keys, one per run.
+      num_envs: E, the envs (episodes) of each run.
+    """
+
+    agent_params: Any
+    norm: NormStats | None
+    epsilon: Any
+    keys: Any
+    num_envs: int
+
+
 def collect_runs(
     env,
     agent,
@@ -234,69 +258,112 @@ def collect_runs(
       ``Episode`` records with leading axes [R, E] and their returns and lengths [R, E];
       with ``trace``, also the traced pytree with leading axes [R, E, T+1].
     """
+    group = PolicyGroup(agent_params, norm, epsilon, keys, num_envs)
+    (out,) = collect_groups(env, agent, [group], state_dtype, check_every, trace)
+    return out
+
+
+def collect_groups(
+    env,
+    agent,
+    groups: Sequence[PolicyGroup],
+    state_dtype=jnp.float32,
+    check_every: int | None = None,
+    trace=None,
+) -> list[tuple]:
+    """:func:`collect_runs` for several policy groups whose envs step as one batch.
+
+    The training program plays its greedy test episodes this way, beside the
+    next iteration's epsilon-greedy ones: on a GPU an env step's time is mostly
+    latency, which barely grows with the batch, so the test episodes cost little
+    of the time a collection of their own takes. Each group draws its random
+    numbers from its own keys exactly as :func:`collect_runs` of that group alone
+    would, so its episodes are the same, to the physics' rounding in a larger batch
+    (tests/test_collect.py); the loop runs until every group's episodes have ended.
+
+    Returns:
+      One ``(Episode, EpisodeStats)`` per group (with ``trace``, the traced pytree
+      third), leading axes [R_g, E_g], as :func:`collect_runs` returns them.
+    """
     T, n, H = env.episode_limit, env.num_agents, agent.hidden_dim
-    R, E = keys.shape[0], num_envs
     if trace is not None:
         check_every = T
     elif check_every is None:
         check_every = check_interval(T)
     if check_every < 1 or T % check_every:
         raise ValueError(f"check_every must divide the episode limit {T}, got {check_every}")
-
-    def flat(tree):  # [R, E, ...] -> [R * E, ...]
-        return jax.tree.map(lambda x: x.reshape((R * E, *x.shape[2:])), tree)
-
+    shapes = [(g.keys.shape[0], g.num_envs) for g in groups]
+    bounds = np.cumsum([0] + [r * e for r, e in shapes])
     wins = reports_wins(env)
+    m = ActionSlots.from_env(env).num_slots
 
-    def split_runs(tree):  # [R * E, ...] -> [R, E, ...]
-        return jax.tree.map(lambda x: x.reshape((R, E, *x.shape[1:])), tree)
+    def parts(x):  # [sum R_g E_g, ...] -> one [R_g, E_g, ...] per group
+        return [
+            x[a:b].reshape((r, e, *x.shape[1:]))
+            for (r, e), a, b in zip(shapes, bounds[:-1], bounds[1:], strict=True)
+        ]
 
-    def per_run(s):
+    def joined(xs):  # one [R_g, E_g, ...] per group -> [sum R_g E_g, ...]
+        return jnp.concatenate([x.reshape((-1, *x.shape[2:])) for x in xs])
+
+    def per_group(s):
         # The fields read here, not the whole state: MJX's Warp data holds arrays
         # shared by all worlds, without a leading env axis.
         fields = ("obs_state", "avail_actions", "reward", "terminated", "truncated")
         fields += ("won",) if wins else ()
-        return split_runs({f: getattr(s, f) for f in fields})
+        split = {f: parts(getattr(s, f)) for f in fields}
+        return [{f: split[f][i] for f in fields} for i in range(len(groups))]
+
+    def traced(s):  # env states -> one [R_g, E_g, ...] traced pytree per group
+        out = jax.vmap(trace)(s)
+        return [jax.tree.map(lambda x, i=i: parts(x)[i], out) for i in range(len(groups))]
 
     def policy(params, norm, h, obs_state, last_a, avail, eps, key):  # one run's E envs
         obs = env.obs_from_state(normalize(norm, obs_state))
         return policy_step(env, agent, params, h, obs, last_a, avail, eps, key)
 
-    def traced(s):  # [R * E] env states -> [R, E, ...] traced pytree
-        return split_runs(jax.vmap(trace)(s))
-
-    keys, k_reset = split_each(keys)
-    reset_keys = jax.vmap(lambda k: jax.random.split(k, E))(k_reset)
+    keys, reset_keys = [], []
+    for g in groups:
+        k, k_reset = split_each(g.keys)
+        keys.append(k)
+        reset_keys.append(jax.vmap(lambda k, e=g.num_envs: jax.random.split(k, e))(k_reset))
     # Nothing here reads the reset's derived physics (envs' `reset`): where the env
     # can skip its forward pass, the program is a forward pass smaller.
-    env_state = jax.vmap(lambda k: env.reset(k, forward=False))(flat(reset_keys))
-    first = per_run(env_state)
-    ep = empty_episode(env, state_dtype, (R, E))
-    ep = ep.replace(state=ep.state.at[:, :, 0].set(first["obs_state"].astype(state_dtype)))
-    if env.has_action_masks:
-        ep = ep.replace(avail=ep.avail.at[:, :, 0].set(first["avail_actions"] > 0))
+    env_state = jax.vmap(lambda k: env.reset(k, forward=False))(joined(reset_keys))
 
+    def fresh(r, e, first):  # one group's empty records, with its first observations
+        ep = empty_episode(env, state_dtype, (r, e))
+        ep = ep.replace(state=ep.state.at[:, :, 0].set(first["obs_state"].astype(state_dtype)))
+        if env.has_action_masks:
+            ep = ep.replace(avail=ep.avail.at[:, :, 0].set(first["avail_actions"] > 0))
+        return {
+            "h": jnp.zeros((r, e, n, H)),
+            "last_a": jnp.full((r, e, m), -1, jnp.int32),
+            "done": jnp.zeros((r, e), jnp.bool_),
+            "ep": ep,
+            "ret": jnp.zeros((r, e)),
+            "length": jnp.zeros((r, e), jnp.int32),
+            "won": jnp.zeros((r, e), jnp.bool_) if wins else None,
+        }
+
+    firsts = per_group(env_state)
+    carries = [fresh(r, e, f) for (r, e), f in zip(shapes, firsts, strict=True)]
     kept = None
     if trace is not None:
-        kept = jax.tree.map(
-            lambda x: jnp.zeros((R, E, T + 1, *x.shape[2:]), x.dtype).at[:, :, 0].set(x),
-            traced(env_state),
-        )
+        kept = [
+            jax.tree.map(
+                lambda x, r=r, e=e: (
+                    jnp.zeros((r, e, T + 1, *x.shape[2:]), x.dtype).at[:, :, 0].set(x)
+                ),
+                tr,
+            )
+            for (r, e), tr in zip(shapes, traced(env_state), strict=True)
+        ]
 
-    def cond(c):
-        t, _, _, _, done, *_ = c
-        return (t < T) & ~jnp.all(done)
-
-    def step(c):
-        t, env_state, h, last_a, done, keys, ep, ret, length, won, kept = c
-        keys, k_act = split_each(keys)
-        now = per_run(env_state)
-        h, actions, env_actions = jax.vmap(policy)(
-            agent_params, norm, h, now["obs_state"], last_a, now["avail_actions"], epsilon, k_act
-        )
-        nxt_state = jax.vmap(env.step)(env_state, flat(env_actions))
-        nxt = per_run(nxt_state)
-        live = ~done
+    def record(g, t, c, nxt, actions, h, kept_g, traced_g):
+        """One group's records after step ``t``; ``nxt`` its fields of the new states."""
+        live = ~c["done"]
+        ep = c["ep"]
         # Steps after an episode's end are recorded as zeros: masked everywhere,
         # and never a source of non-finite values in masked arithmetic.
         new_state = jnp.where(live[..., None], nxt["obs_state"], 0.0).astype(state_dtype)
@@ -311,41 +378,86 @@ def collect_runs(
         )
         if env.has_action_masks:
             ep = ep.replace(avail=ep.avail.at[:, :, t + 1].set(nxt["avail_actions"] > 0))
-        ret = ret + jnp.where(live, nxt["reward"], 0.0)
-        length = length + live.astype(jnp.int32)
+        won = c["won"]
         if won is not None:
             won = won | (live & nxt["won"])
-        done = done | nxt["terminated"] | nxt["truncated"]
-        if kept is not None:
-            kept = jax.tree.map(
+        if kept_g is not None:
+            r, e = shapes[g]
+            kept_g = jax.tree.map(
                 lambda buf, new: buf.at[:, :, t + 1].set(
-                    jnp.where(live.reshape(R, E, *(1,) * (new.ndim - 2)), new, buf[:, :, t])
+                    jnp.where(live.reshape(r, e, *(1,) * (new.ndim - 2)), new, buf[:, :, t])
                 ),
-                kept,
-                traced(nxt_state),
+                kept_g,
+                traced_g,
             )
-        return t + 1, nxt_state, h, actions, done, keys, ep, ret, length, won, kept
+        carry = {
+            "h": h,
+            "last_a": actions,
+            "done": c["done"] | nxt["terminated"] | nxt["truncated"],
+            "ep": ep,
+            "ret": c["ret"] + jnp.where(live, nxt["reward"], 0.0),
+            "length": c["length"] + live.astype(jnp.int32),
+            "won": won,
+        }
+        return carry, kept_g
+
+    def cond(c):
+        t, _, _, carries, _ = c
+        done = jnp.all(jnp.stack([jnp.all(g["done"]) for g in carries]))
+        return (t < T) & ~done
+
+    def step(c):
+        t, env_state, keys, carries, kept = c
+        now = per_group(env_state)
+        acts, env_acts, hs, new_keys = [], [], [], []
+        for g, k, cg, nw in zip(groups, keys, carries, now, strict=True):
+            k, k_act = split_each(k)
+            h, actions, env_actions = jax.vmap(policy)(
+                g.agent_params,
+                g.norm,
+                cg["h"],
+                nw["obs_state"],
+                cg["last_a"],
+                nw["avail_actions"],
+                g.epsilon,
+                k_act,
+            )
+            acts.append(actions)
+            env_acts.append(env_actions)
+            hs.append(h)
+            new_keys.append(k)
+        nxt_state = jax.vmap(env.step)(env_state, joined(env_acts))
+        nxt = per_group(nxt_state)
+        new_traced = traced(nxt_state) if kept is not None else [None] * len(groups)
+        out = [
+            record(
+                i,
+                t,
+                carries[i],
+                nxt[i],
+                acts[i],
+                hs[i],
+                None if kept is None else kept[i],
+                new_traced[i],
+            )
+            for i in range(len(groups))
+        ]
+        carries = [c for c, _ in out]
+        if kept is not None:
+            kept = [k for _, k in out]
+        return t + 1, nxt_state, new_keys, carries, kept
 
     def body(c):
         # A fixed-length chunk: XLA runs it without reading anything back.
         return jax.lax.fori_loop(0, check_every, lambda _, c: step(c), c)
 
-    carry = (
-        jnp.int32(0),
-        env_state,
-        jnp.zeros((R, E, n, H)),
-        jnp.full((R, E, ActionSlots.from_env(env).num_slots), -1, jnp.int32),
-        jnp.zeros((R, E), jnp.bool_),
-        keys,
-        ep,
-        jnp.zeros((R, E)),
-        jnp.zeros((R, E), jnp.int32),
-        jnp.zeros((R, E), jnp.bool_) if wins else None,
-        kept,
-    )
+    carry = (jnp.int32(0), env_state, keys, carries, kept)
     if check_every == T:
-        *_, ep, ret, length, won, kept = body(carry)
+        *_, carries, kept = body(carry)
     else:
-        *_, ep, ret, length, won, kept = jax.lax.while_loop(cond, body, carry)
-    stats = EpisodeStats(ret=ret, length=length, won=won)
-    return (ep, stats) if trace is None else (ep, stats, kept)
+        *_, carries, kept = jax.lax.while_loop(cond, body, carry)
+    results = []
+    for i, c in enumerate(carries):
+        stats = EpisodeStats(ret=c["ret"], length=c["length"], won=c["won"])
+        results.append((c["ep"], stats) if trace is None else (c["ep"], stats, kept[i]))
+    return results

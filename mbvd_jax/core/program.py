@@ -4,8 +4,10 @@ The program works on a batch of *runs* (sweep points x seeds) along a leading
 axis: ``chunk = jit(scan(iteration))`` with the carry donated, where an
 iteration vmaps each phase over the runs (the gradient steps optionally a group
 of runs at a time, ``train.update_group``). A Python
-loop (``mbvd_jax.train``) calls it, and logs, evaluates and checkpoints between
-calls.
+loop (``mbvd_jax.loop``) calls it, and logs, evaluates and checkpoints between
+calls. ``chunk_eval`` is the same chunk whose iterations also play greedy test
+episodes of the parameters they start from, in the same env batch as their
+collection (``run.fused_eval``).
 """
 
 from __future__ import annotations
@@ -18,7 +20,14 @@ import jax.numpy as jnp
 
 from mbvd_jax.config import Config, point_config, resolve_update_group, sweep_points
 from mbvd_jax.core.algos import get_algo
-from mbvd_jax.core.collect import action_magnitude, collect_runs, empty_episode, split_each
+from mbvd_jax.core.collect import (
+    PolicyGroup,
+    action_magnitude,
+    collect_groups,
+    collect_runs,
+    empty_episode,
+    split_each,
+)
 from mbvd_jax.core.horizon import AdaptiveHorizon
 from mbvd_jax.core.learner import (
     Learner,
@@ -136,6 +145,10 @@ class Trainer:
     Attributes:
       init: ``init() -> TrainState`` with a leading run axis [R].
       chunk: ``chunk(ts) -> (ts, metrics)``; metrics leaves are [R, iterations].
+      chunk_eval: ``chunk_eval(ts, keys [R]) -> (ts, metrics, evaluation)``: the
+        chunk, and beside its first iteration's collection the greedy episodes of
+        the parameters it starts from, which ``evaluate_stats(ts, key)`` plays
+        when ``keys = jax.random.split(key, R)``. The training is the chunk's.
       evaluate: ``evaluate(ts, key) -> returns [R, eval_episodes]`` (greedy).
       evaluate_stats: the same episodes' ``{"returns", "lengths", "action_sq", "won"}``,
         each [R, eval_episodes] (``action_sq``: ``collect.action_magnitude``, for envs
@@ -148,6 +161,7 @@ class Trainer:
 
     init: Any
     chunk: Any
+    chunk_eval: Any
     evaluate: Any
     evaluate_stats: Any
     runs: list[RunInfo]
@@ -177,7 +191,7 @@ def make_train(cfg: Config, env) -> Trainer:
     tc = cfg.train
     tx = learner.optimizer(tc.rms_decay, tc.rms_eps)
     state_dtype = STATE_DTYPES[tc.state_dtype]
-    E = tc.envs_per_seed
+    E, V = tc.envs_per_seed, cfg.run.eval_episodes
     hypers = jax.tree.map(
         lambda *xs: jnp.stack(xs), *[hyper_from_config(point_config(cfg, r.point)) for r in runs]
     )
@@ -203,15 +217,23 @@ def make_train(cfg: Config, env) -> Trainer:
 
     group = resolve_update_group(cfg.train.update_group, len(runs))
 
-    def collect_store(ts: TrainState):
-        """All runs' collection of E episodes each into their replays (leaves [R, ...])."""
+    def collect_store(ts: TrainState, eval_keys=None):
+        """All runs' collection of E episodes each into their replays (leaves [R, ...]).
+
+        With ``eval_keys`` [R], also ``run.eval_episodes`` greedy episodes per run in
+        the same env batch, returned as :func:`evaluation`'s dict (else None).
+        """
         key, k_collect = split_each(ts.key)
         eps = jax.vmap(epsilon_at)(ts.hp, ts.env_steps)
         # One env batch of R x E, not a vmap of each run's collection (collect_runs).
-        episodes, stats = collect_runs(
-            env, learner.agent, ts.params["agent"], ts.norm, eps, k_collect, E, state_dtype
-        )
-        return jax.vmap(store)(ts, episodes, stats, key), stats, eps
+        groups = [PolicyGroup(ts.params["agent"], ts.norm, eps, k_collect, E)]
+        if eval_keys is not None:
+            greedy = jnp.zeros(len(runs))
+            groups.append(PolicyGroup(ts.params["agent"], ts.norm, greedy, eval_keys, V))
+        played = collect_groups(env, learner.agent, groups, state_dtype)
+        episodes, stats = played[0]
+        test = evaluation(*played[1]) if eval_keys is not None else None
+        return jax.vmap(store)(ts, episodes, stats, key), stats, eps, test
 
     def store(ts: TrainState, episodes, stats, key):
         """One run's E new episodes into its replay and state statistics."""
@@ -243,9 +265,13 @@ def make_train(cfg: Config, env) -> Trainer:
         )
         return metrics
 
-    def iteration(ts: TrainState, _):
-        """All runs' iteration: collect and store, then E updates, each with its target check."""
-        ts, stats, eps = collect_store(ts)
+    def iteration(ts: TrainState, eval_keys):
+        """All runs' iteration: collect and store, then E updates, each with its target check.
+
+        ``eval_keys`` [R] or None: greedy test episodes beside the collection
+        (:func:`collect_store`), returned second.
+        """
+        ts, stats, eps, test = collect_store(ts, eval_keys)
         # Update j stands for episode (episodes before this iteration) + j + 1.
         first_episode = ts.episodes - E + 1
 
@@ -255,27 +281,28 @@ def make_train(cfg: Config, env) -> Trainer:
 
         ts, upd = jax.lax.scan(update_then_sync, ts, jnp.arange(E, dtype=jnp.int32))
         # upd leaves are [E, R]: the run axis is their second.
-        return ts, jax.vmap(summarize, in_axes=(0, 1, 0, 0))(ts, upd, stats, eps)
+        metrics = jax.vmap(summarize, in_axes=(0, 1, 0, 0))(ts, upd, stats, eps)
+        return ts, (metrics, test)
 
     steps_per_iter = E * env.episode_limit
     iters = max(1, cfg.run.log_every // steps_per_iter)
 
     def chunk_runs(ts):
-        ts, metrics = jax.lax.scan(iteration, ts, None, length=iters)
+        ts, (metrics, _) = jax.lax.scan(lambda s, _: iteration(s, None), ts, None, length=iters)
         return ts, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [R, iters]
 
-    def eval_runs(ts, keys):
-        """Every run's greedy returns, lengths, action magnitudes, wins [R, eval_episodes]."""
-        episodes, stats = collect_runs(
-            env,
-            learner.agent,
-            ts.params["agent"],
-            ts.norm,
-            jnp.zeros(len(runs)),
-            keys,
-            cfg.run.eval_episodes,
-            state_dtype,
-        )
+    def chunk_eval_runs(ts, eval_keys):
+        # Every iteration of the scan plays test episodes (one body), and only the
+        # first iteration's are kept: the later ones cost their share of the env
+        # batch, little on a GPU, where an env step's time is mostly latency.
+        later = jax.vmap(lambda k: jax.random.split(k, max(iters - 1, 1)))(eval_keys)
+        xs = jnp.concatenate([eval_keys[None], jnp.swapaxes(later, 0, 1)])[:iters]
+        ts, (metrics, test) = jax.lax.scan(iteration, ts, xs)
+        metrics = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [R, iters]
+        return ts, metrics, jax.tree.map(lambda x: x[0], test)
+
+    def evaluation(episodes, stats):
+        """Greedy episodes' returns, lengths, action magnitudes, wins [R, eval_episodes]."""
         out = {"returns": stats.ret, "lengths": stats.length}
         if not env.has_action_masks:
             # The bins' torque magnitude (MuJoCo's tasks); actions of masked envs are choices.
@@ -283,6 +310,14 @@ def make_train(cfg: Config, env) -> Trainer:
         if stats.won is not None:
             out["won"] = stats.won
         return out
+
+    def eval_runs(ts, keys):
+        """Every run's greedy episodes on their own (:func:`evaluation`'s dict)."""
+        greedy = jnp.zeros(len(runs))
+        played = collect_runs(
+            env, learner.agent, ts.params["agent"], ts.norm, greedy, keys, V, state_dtype
+        )
+        return evaluation(*played)
 
     # One run's parameter init, compiled once and called for each run: the flax
     # inits' many small random draws compile in about half the time unbatched
@@ -300,6 +335,7 @@ def make_train(cfg: Config, env) -> Trainer:
         return init_all([init_one(k) for k in k_params], k_run, hypers)
 
     chunk = jax.jit(chunk_runs, donate_argnums=0)
+    chunk_eval = jax.jit(chunk_eval_runs, donate_argnums=0)
     evaluate_v = jax.jit(eval_runs)
 
     def evaluate_stats(ts, key):
@@ -311,6 +347,7 @@ def make_train(cfg: Config, env) -> Trainer:
     return Trainer(
         init=init,
         chunk=chunk,
+        chunk_eval=chunk_eval,
         evaluate=evaluate,
         evaluate_stats=evaluate_stats,
         runs=runs,
