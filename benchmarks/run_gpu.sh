@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|g32|g32-16|target|target-short|rk4|others|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|g32|g32-16|target|target-short|rk4|others|eval|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
@@ -213,6 +213,13 @@ case "${1:-env}" in
     bench train_humanoid 380 train_throughput --envs humanoid_17x1 --algos mbvd qmix \
       --seeds 8 --envs-per-seed 32 $T --buffer-size 1000 --remat
     ;;
+  eval)
+    # About 4 minutes: an evaluation (8 greedy episodes per seed) on its own after a chunk
+    # against one fused into the next chunk's collection (run.fused_eval), as the
+    # halfcheetah reproductions run: 10 runs x 32 envs, QMIX and MBVD.
+    bench eval_cost 300 eval_cost --env halfcheetah_6x1 --algo qmix mbvd --seeds 10 \
+      --envs-per-seed 32 --eval-episodes 8 --repeats 2
+    ;;
   env)
     P="--profiles fast p1_4 --extra-profile p1_4:1:4"
     bench env 400 env_throughput $P --batches 8 128 1024 65536 --small-steps 300 --large-steps 30
@@ -244,7 +251,7 @@ case "${1:-env}" in
       --seeds 8 --chunks 1 --iters 2 --buffer-size 1000
     ;;
   *)
-    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e unroll goals short others latency key env train train-more multi" >&2
+    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e unroll goals short others eval latency key env train train-more multi" >&2
     exit 2
     ;;
 esac
