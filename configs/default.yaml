@@ -51,6 +51,8 @@ mbvd:  # imagination
   w_kl: 1.0
   # factor on KL(prior || N(0, I)) within the KL terms (it pulls imagined latents to 0) (sweepable)
   w_kl_std: 1.0
+  # the prior predicts the latent's change: its mean is s_hat_{t-1}'s mean plus the network's output, so an untrained prior forecasts 'nothing changes' (a departure from the paper; docs/mbvd.md)
+  prior_residual: false
   # TD loss trains the prior through the rollout (paper); false keeps it a pure world model
   td_through_prior: true
   # weight of the feasible-action loss (sweepable)

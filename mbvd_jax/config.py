@@ -296,6 +296,15 @@ def validate(cfg: Config) -> None:
             f"mbvd.horizon_mode=adaptive cuts imagined rollouts; algo {cfg.algo} imagines none "
             "(use algo mbvd)"
         )
+    if (
+        cfg.mbvd.prior_residual
+        and cfg.mbvd.horizon_mode == "adaptive"
+        and cfg.mbvd.horizon_estimate == "ensemble"
+    ):
+        raise ConfigError(
+            "mbvd.prior_residual: the ensemble's extra mean heads predict the latent itself; "
+            "with a residual prior use mbvd.horizon_estimate=error"
+        )
     resolve_update_group(cfg.train.update_group, run_count(cfg))
     for point in sweep_points(cfg):
         where = f" (at sweep point {point})" if point else ""

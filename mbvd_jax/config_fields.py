@@ -121,6 +121,12 @@ class MBVDConfig:
         sweep=True,
         low=0.0,
     )
+    prior_residual: bool = _f(
+        False,
+        "the prior predicts the latent's change: its mean is s_hat_{t-1}'s mean plus the "
+        "network's output, so an untrained prior forecasts 'nothing changes' (a departure "
+        "from the paper; docs/mbvd.md)",
+    )
     td_through_prior: bool = _f(
         True,
         "TD loss trains the prior through the rollout (paper); false keeps it a pure world model",

@@ -82,6 +82,16 @@ def test_every_preset_file_loads():
             {"algo": "qmix_ls", "mbvd": {"horizon_mode": "adaptive"}},
             "mbvd.horizon_mode=adaptive cuts imagined rollouts; algo qmix_ls imagines none",
         ),
+        (
+            {
+                "mbvd": {
+                    "prior_residual": True,
+                    "horizon_mode": "adaptive",
+                    "horizon_estimate": "ensemble",
+                }
+            },
+            "mbvd.prior_residual: the ensemble's extra mean heads predict the latent itself",
+        ),
     ],
 )
 def test_bad_values_name_the_field(data, needle):

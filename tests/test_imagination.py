@@ -440,3 +440,31 @@ def test_prior_input_mean_trains_the_prior_on_what_rollouts_feed_it():
     assert abs(float(sampled[0]) - float(sampled[1])) > 1e-3
     with pytest.raises(ValueError, match="prior_input"):
         forward(wm, p, batch, prior_input="median")
+
+
+def test_residual_prior_adds_its_base_and_starts_at_nothing_changes():
+    """``residual_prior``: the prior's mean is its base plus the same network's mean
+    head. With that head's output zero, imagined latents stay where they start
+    (imagine_err_i = imagine_still_i), and in the losses the prior reading a posterior
+    *sample* still forecasts the posterior *mean* of t-1 (prior_err = the one-step
+    "nothing changes" distance)."""
+    wm, p = make_wm(residual_prior=True)
+    plain, p_plain = make_wm()
+    x, onehot = rand(B, Z), jax.nn.one_hot(jnp.arange(B * N).reshape(B, N) % A, A)
+    got = wm.apply(p, x, onehot, method=WorldModel.prior)
+    want = plain.apply(p_plain, x, onehot, method=WorldModel.prior)
+    np.testing.assert_allclose(got[0] - x, want[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(got[1], want[1])  # the log-variance is not residual
+
+    still = jax.tree.map(lambda v: v, p)
+    for name in ("kernel", "bias"):
+        still["params"]["prior_net"]["mean"][name] *= 0.0
+    batch = make_batch()
+    _, _, m = forward(wm, still, batch, horizon=3)  # the paper's sampled prior input
+    for i in (1, 2, 3):
+        np.testing.assert_allclose(m[f"imagine_err_{i}"], m[f"imagine_still_{i}"], rtol=1e-5)
+    mean, _ = _prior_one_step(wm, still, batch)
+    valid = np.asarray(batch["valid"])
+    pairs = [(t, b) for t in range(1, T + 1) for b in range(B) if valid[t, b] and valid[t - 1, b]]
+    want = np.mean([np.linalg.norm(mean[t - 1, b] - mean[t, b]) for t, b in pairs])
+    np.testing.assert_allclose(m["prior_err"], want, rtol=1e-5)

@@ -52,21 +52,25 @@ class _Prior(nn.Module):
 
     The action embedding Dense(4) is shared by all agents: the concatenation keeps
     each agent's code in its own slot, so the next layer still tells agents apart,
-    and sharing keeps the embedding independent of ``n``.
+    and sharing keeps the embedding independent of ``n``. With ``residual`` the mean
+    head predicts the change from ``base`` (default ``prev_latent``).
     """
 
     mlp_dim: int
     joint_latent_dim: int
     action_embed_dim: int
+    residual: bool = False
 
     @nn.compact
-    def __call__(self, prev_latent, prev_action_onehot, features: bool = False):
+    def __call__(self, prev_latent, prev_action_onehot, features: bool = False, base=None):
         """``(mean, logvar)``, and the trunk's output ``[..., M]`` too with ``features``."""
         lat = _MLP(self.mlp_dim, self.mlp_dim, name="latent_branch")(prev_latent)
         act = nn.Dense(self.action_embed_dim, name="action_embed")(prev_action_onehot)
         act = act.reshape((*act.shape[:-2], -1))
         x = _MLP(self.mlp_dim, self.mlp_dim, name="trunk")(jnp.concatenate([lat, act], -1))
         mean = nn.Dense(self.joint_latent_dim, name="mean")(x)
+        if self.residual:
+            mean = mean + (prev_latent if base is None else base)
         logvar = nn.Dense(self.joint_latent_dim, name="logvar")(x)
         return (mean, logvar, x) if features else (mean, logvar)
 
@@ -136,6 +140,7 @@ class WorldModel(nn.Module):
     use_fa_head: bool = False
     aggregate_states: bool = False
     num_action_slots: int = 0  # m; 0 means one per agent
+    residual_prior: bool = False  # the prior's mean is its input latent plus its output
     # Adaptive horizon's estimators (mbvd_jax/core/horizon.py), absent at 0: the error head's
     # step count k, and the number of extra prior mean heads.
     error_head_steps: int = 0
@@ -152,7 +157,9 @@ class WorldModel(nn.Module):
     def setup(self):
         self.encoder = _Encoder(self.mlp_dim, self.latent_dim)
         self.decoder = _MLP(self.mlp_dim, self.hidden_dim)
-        self.prior_net = _Prior(self.mlp_dim, self.joint_latent_dim, self.action_embed_dim)
+        self.prior_net = _Prior(
+            self.mlp_dim, self.joint_latent_dim, self.action_embed_dim, self.residual_prior
+        )
         self.prior_decoder = _PriorDecoder(
             self.mlp_dim, self.joint_latent_dim, self.num_slots, self.num_actions
         )
@@ -190,16 +197,18 @@ class WorldModel(nn.Module):
         """``lat [..., n, z] -> h_hat [..., n, H]``; tanh because GRU states lie in (-1, 1)."""
         return jnp.tanh(self.decoder(lat))
 
-    def prior(self, prev_latent, prev_action_onehot):
+    def prior(self, prev_latent, prev_action_onehot, base=None):
         """``(prev_latent [..., Z], prev_action_onehot [..., m, A]) -> (mean, logvar) [..., Z]``.
 
-        The caller passes zeros for both at t = 0 (no previous step).
+        The caller passes zeros for both at t = 0 (no previous step). ``base``: with
+        ``residual_prior``, the latent the mean is a change from (default ``prev_latent``;
+        the losses pass the posterior mean where the prior reads a sample).
         """
-        return self.prior_net(prev_latent, prev_action_onehot)
+        return self.prior_net(prev_latent, prev_action_onehot, base=base)
 
-    def prior_features(self, prev_latent, prev_action_onehot):
+    def prior_features(self, prev_latent, prev_action_onehot, base=None):
         """:meth:`prior`'s ``(mean, logvar)`` and its trunk's output ``[..., M]``."""
-        return self.prior_net(prev_latent, prev_action_onehot, features=True)
+        return self.prior_net(prev_latent, prev_action_onehot, features=True, base=base)
 
     def log_error(self, latent0, latents):
         """``latent0 [..., Z]``, ``latents [k, ..., Z] -> [k, ...]``: predicted log distance of

@@ -148,12 +148,16 @@ def prior_terms(apply, num_actions: int, post: Posterior, actions, valid, key, s
     """
     prior_in = joint(post.sample if spec.prior_input == "sample" else post.mean)
     prev_latent = jnp.concatenate([jnp.zeros_like(prior_in[:1]), prior_in[:-1]])
+    # A residual prior's change is from the mean of t-1, which rollouts start from,
+    # not from the sample it reads (the mean, where it reads the mean).
+    post_mean_joint = joint(post.mean)
+    base = jnp.concatenate([jnp.zeros_like(post_mean_joint[:1]), post_mean_joint[:-1]])
     prev_actions = jnp.concatenate([jnp.zeros_like(actions[:1]), actions]).astype(jnp.int32)
     # Index -1 one-hots to zeros: no previous action at t = 0 (the row is masked anyway).
     prev_onehot = jax.nn.one_hot(prev_actions.at[0].set(-1), num_actions, dtype=prev_latent.dtype)
     mask = valid & jnp.concatenate([jnp.zeros_like(valid[:1]), valid[:-1]])
     method = WorldModel.prior_features if spec.ensemble else WorldModel.prior
-    prior_out = apply(prev_latent, prev_onehot, method=method)
+    prior_out = apply(prev_latent, prev_onehot, base, method=method)
     prior_mean, prior_logvar = prior_out[:2]
     prior_sample = reparameterize(key, prior_mean, prior_logvar)
     latent_rec, action_logits = apply(prior_sample, method=WorldModel.prior_decode)

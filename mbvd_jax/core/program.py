@@ -94,6 +94,7 @@ def build_learner(cfg: Config, env) -> Learner:
         from mbvd_jax.core.imagination import WorldModel
 
         world_model = WorldModel(
+            residual_prior=cfg.mbvd.prior_residual,
             num_agents=env.num_agents,
             num_actions=env.num_actions,
             hidden_dim=cfg.model.hidden_dim,
