@@ -468,3 +468,16 @@ def test_residual_prior_adds_its_base_and_starts_at_nothing_changes():
     pairs = [(t, b) for t in range(1, T + 1) for b in range(B) if valid[t, b] and valid[t - 1, b]]
     want = np.mean([np.linalg.norm(mean[t - 1, b] - mean[t, b]) for t, b in pairs])
     np.testing.assert_allclose(m["prior_err"], want, rtol=1e-5)
+
+
+def test_an_untrained_residual_prior_forecasts_nothing_changes():
+    """Its mean head starts at zero (init), so rollouts stay at their start latent."""
+    wm = WorldModel(N, A, H, ZA, S, mlp_dim=M, residual_prior=True)
+    p = jax.jit(wm.init)(jax.random.key(0), jnp.zeros((N, H)))
+    batch = make_batch()
+    latent0 = rand(B, Z)
+    rolled = imagine(p, wm, q_fn, latent0, batch["h_online"][0], batch["avail"][0], 3)
+    np.testing.assert_array_equal(rolled, jnp.broadcast_to(latent0, rolled.shape))
+    plain = WorldModel(N, A, H, ZA, S, mlp_dim=M)
+    q = jax.jit(plain.init)(jax.random.key(0), jnp.zeros((N, H)))
+    assert float(jnp.abs(q["params"]["prior_net"]["mean"]["kernel"]).sum()) > 0  # the paper's

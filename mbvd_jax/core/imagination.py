@@ -68,7 +68,9 @@ class _Prior(nn.Module):
         act = nn.Dense(self.action_embed_dim, name="action_embed")(prev_action_onehot)
         act = act.reshape((*act.shape[:-2], -1))
         x = _MLP(self.mlp_dim, self.mlp_dim, name="trunk")(jnp.concatenate([lat, act], -1))
-        mean = nn.Dense(self.joint_latent_dim, name="mean")(x)
+        # A residual mean head starts at zero: an untrained prior forecasts "nothing changes".
+        zero = {"kernel_init": nn.initializers.zeros} if self.residual else {}
+        mean = nn.Dense(self.joint_latent_dim, name="mean", **zero)(x)
         if self.residual:
             mean = mean + (prev_latent if base is None else base)
         logvar = nn.Dense(self.joint_latent_dim, name="logvar")(x)
