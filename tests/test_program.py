@@ -1,6 +1,7 @@
 """The compiled trainer on a small cooperative task: learning, seeds, determinism."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from toy_env import CoordinationGame
@@ -214,3 +215,39 @@ def test_agents_with_several_joints_learn_the_joint_optimum():
     actions = np.asarray(ts.buffer.data.actions)
     assert actions.shape[-1] == 4
     assert np.all(actions[..., 3] == 0) and np.any(actions[..., 2] != 0)
+
+
+def raw_keys(tree):
+    """Keys as their raw data, so NumPy compares them."""
+    return jax.tree.map(
+        lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x,
+        tree,
+    )
+
+
+def test_chunk_eval_plays_the_evaluation_of_its_start_and_trains_as_chunk():
+    """Two iterations per chunk: the first iteration's test episodes are the
+    evaluation of the parameters the chunk starts from (evaluate_stats's, same
+    key), the training is the plain chunk's, and only the first iteration's
+    episodes come back."""
+    env = CoordinationGame(num_actions=4, episode_limit=4)
+    cfg = C.from_dict(
+        {
+            "algo": "qmix",
+            "train": {"seeds": 2, "buffer_size": 64, "batch_size": 4, "normalize": False},
+            "run": {"log_every": 8, "eval_episodes": 5},
+        }
+    )
+    trainer = make_train(cfg, env)
+    assert trainer.iterations_per_chunk == 2
+    ts, _ = trainer.chunk(trainer.init())  # a start past step 0: a filled replay, moved keys
+    key = jax.random.key(4)
+    want = jax.device_get(trainer.evaluate_stats(ts, key))
+    plain_ts, plain_m = trainer.chunk(jax.tree.map(jnp.copy, ts))
+    fused_ts, fused_m, played = trainer.chunk_eval(ts, jax.random.split(key, 2))
+    for a, b in zip(jax.tree.leaves(jax.device_get(played)), jax.tree.leaves(want), strict=True):
+        assert a.shape == (2, 5)
+        np.testing.assert_array_equal(a, b)
+    raw = lambda t: jax.tree.leaves(jax.device_get(raw_keys(t)))
+    for a, b in zip(raw((plain_ts, plain_m)), raw((fused_ts, fused_m)), strict=True):
+        np.testing.assert_array_equal(a, b)
