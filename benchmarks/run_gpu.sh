@@ -214,11 +214,11 @@ case "${1:-env}" in
       --seeds 8 --envs-per-seed 32 $T --buffer-size 1000 --remat
     ;;
   eval)
-    # About 4 minutes: an evaluation (8 greedy episodes per seed) on its own after a chunk
+    # About 6 minutes: an evaluation (8 greedy episodes per seed) on its own after a chunk
     # against one fused into the next chunk's collection (run.fused_eval), as the
     # halfcheetah reproductions run: 10 runs x 32 envs, QMIX and MBVD.
-    bench eval_cost 300 eval_cost --env halfcheetah_6x1 --algo qmix mbvd --seeds 10 \
-      --envs-per-seed 32 --eval-episodes 8 --repeats 2
+    bench eval_cost 560 eval_cost --env halfcheetah_6x1 --algo qmix mbvd --seeds 10 \
+      --envs-per-seed 32 --eval-episodes 8 --repeats 1
     ;;
   env)
     P="--profiles fast p1_4 --extra-profile p1_4:1:4"
