@@ -128,7 +128,7 @@ def train_command(args: argparse.Namespace, algo: str, run_dir: Path) -> list[st
         f"run.log_every={args.envs_per_seed}",
         f"run.save_every={args.total_steps}",
         # Each evaluation's episodes beside the next chunk's collection: the same
-        # episodes, a small part of the time they take on their own on a GPU.
+        # random numbers, a small part of the time they take on their own on a GPU.
         "run.fused_eval=true",
         *QUIET,
         *args.set,

@@ -123,7 +123,7 @@ run:  # logging and saving
   eval_every: 50000
   # greedy episodes per seed at each evaluation
   eval_episodes: 8
-  # play each evaluation's greedy episodes in the env batch of the next chunk's iterations instead of on their own: the same episodes, nearly free on a GPU (an env step's time is mostly latency), about eval_episodes / envs_per_seed more collection per iteration on a CPU; evaluations where a checkpoint is saved or training ends play on their own
+  # play each evaluation's greedy episodes in the env batch of the next chunk's iterations instead of on their own: the same random numbers (the same episodes where the env's arithmetic does not depend on the batch size, which MJX's does), nearly free on a GPU (an env step's time is mostly latency), about eval_episodes / envs_per_seed more collection per iteration on a CPU; evaluations where a checkpoint is saved or training ends play on their own
   fused_eval: false
   # env steps per seed between checkpoints
   save_every: 200000

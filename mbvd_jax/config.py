@@ -436,11 +436,16 @@ def config_record(cfg: Config) -> dict:
 def config_difference(saved: dict, cfg: Config, where: str = "the checkpoint") -> str | None:
     """The first field where ``saved`` (a config record, from ``where``) and ``cfg`` differ.
 
-    None when they agree on every field outside CONFIG_FREE_KEYS / _SECTIONS.
+    None when they agree on every field outside CONFIG_FREE_KEYS / _SECTIONS. A field
+    the saved record lacks (one added since it was saved) agrees where ``cfg`` holds
+    its default: fields are added with the behaviour before them as their default.
     """
     there, here = _flatten(saved), _flatten(config_record(cfg))
+    defaults = _flatten(config_record(Config()))
     for key in sorted(set(there) | set(here)):
         if key in CONFIG_FREE_KEYS or key.split(".")[0] in CONFIG_FREE_SECTIONS:
+            continue
+        if key not in there and key in defaults and here.get(key) == defaults[key]:
             continue
         if key not in there or key not in here or there[key] != here[key]:
             return (

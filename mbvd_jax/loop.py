@@ -174,8 +174,8 @@ def train(
     # for it here ("rows" and the evaluation's "keys"). No checkpoint is saved while
     # one waits (those evaluations play on their own), so a resume never lacks one.
     waiting = None
-    # Keys of the test episodes of a fused chunk that has no evaluation to play:
-    # they play and are dropped.
+    # Keys of a fused chunk that has no evaluation to play (its test envs start as
+    # ended: they neither play nor hold the collection open).
     idle_keys = jax.random.split(jax.random.key(0), len(runs))
     steps = int(np.min(np.asarray(ts.env_steps)))
     progress = Progress(cfg.train.total_steps, steps, cfg.run.progress)
@@ -190,12 +190,12 @@ def train(
             test = None
             if cfg.run.fused_eval:
                 keys = waiting["keys"] if waiting is not None else idle_keys
-                ts, metrics, played = trainer.chunk_eval(ts, keys)
+                ts, metrics, played = trainer.chunk_eval(ts, keys, np.bool_(waiting is not None))
                 if waiting is not None:
                     evaluation = jax.device_get(played)
                     last_test = test = np.asarray(evaluation["returns"])
-                    write_rows(waiting["rows"], evaluation)
-                    waiting = None
+                    held, waiting = waiting["rows"], None
+                    write_rows(held, evaluation)
             else:
                 ts, metrics = trainer.chunk(ts)
             metrics = jax.device_get(metrics)
@@ -206,9 +206,9 @@ def train(
             sps = (steps - prev) * len(runs) / max(elapsed, 1e-9)
             _stop_if_nonfinite(metrics, ts, runs, manager)
             rows = summarize_chunk({k: v for k, v in metrics.items() if k != "nonfinite"})
-            wall = time.perf_counter() - t_start
             for r, row in enumerate(rows):
-                row.update(run=r, seed=runs[r].seed, sps=sps, wall_time=wall, **runs[r].point)
+                # wall_time set below; named here to keep its column's place.
+                row.update(run=r, seed=runs[r].seed, sps=sps, wall_time=None, **runs[r].point)
             evaluation = None
             if steps >= next_eval or steps >= cfg.train.total_steps:
                 eval_key, k = jax.random.split(eval_key)
@@ -219,6 +219,9 @@ def train(
                 else:
                     evaluation = jax.device_get(trainer.evaluate_stats(ts, k))
                     last_test = test = np.asarray(evaluation["returns"])
+            # After the evaluation played on its own, as the rows' time includes it.
+            for row in rows:
+                row["wall_time"] = time.perf_counter() - t_start
             if waiting is None or waiting["rows"] is not rows:
                 write_rows(rows, evaluation)
             median = (

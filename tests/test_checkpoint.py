@@ -237,11 +237,11 @@ def test_a_fused_run_stopped_while_its_evaluation_waits_keeps_the_chunk_rows(
         trainer = real(cfg, env)
         calls = []
 
-        def chunk_eval(ts, keys):
+        def chunk_eval(ts, keys, active):
             calls.append(1)
             if len(calls) == 3:
                 raise KeyboardInterrupt
-            return trainer.chunk_eval(ts, keys)
+            return trainer.chunk_eval(ts, keys, active)
 
         return dataclasses.replace(trainer, chunk_eval=chunk_eval)
 

@@ -276,3 +276,25 @@ def test_action_magnitude_by_hand():
         filled=jnp.ones((1, 5), bool),
     )
     np.testing.assert_allclose(action_magnitude(every, np.ones((1, 1), bool), 5), [0.5])
+
+
+def test_an_inactive_group_plays_nothing_and_holds_nothing_open():
+    """active=False: the group's envs start as ended (no step recorded, no return),
+    and the other group's episodes are what it collects alone."""
+    env = MissEndsGame(episode_limit=24)
+    agent = AgentRNN(num_actions=env.num_actions, hidden_dim=8)
+    x = agent_inputs(jnp.zeros((2, env.obs_size)), jnp.zeros(2, jnp.int32), env.num_actions)
+    params = jax.vmap(lambda k: agent.init(k, jnp.zeros((2, 8)), x))(
+        jax.random.split(jax.random.key(1), 3)
+    )
+    keys = jax.random.split(jax.random.key(2), 3)
+    train = PolicyGroup(params, None, jnp.full(3, 0.5), keys, 4)
+    idle = PolicyGroup(params, None, jnp.zeros(3), keys, 2, active=jnp.bool_(False))
+    alone = jax.device_get(jax.jit(lambda: collect_groups(env, agent, [train], check_every=4))())
+    both = jax.device_get(
+        jax.jit(lambda: collect_groups(env, agent, [train, idle], check_every=4))()
+    )
+    for a, b in zip(jax.tree.leaves(alone[0]), jax.tree.leaves(both[0]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    ep, stats = both[1]
+    assert not ep.filled.any() and not stats.length.any() and not stats.ret.any()

@@ -216,3 +216,17 @@ def test_resolved_config_round_trips():
         extra={},
     )
     assert C.from_dict(C.to_dict(cfg)) == cfg
+
+
+def test_a_field_added_since_a_checkpoint_agrees_at_its_default():
+    """A record saved before mbvd.prior_residual existed resumes with the default
+    (the earlier behaviour), and is refused with anything else."""
+    saved = C.config_record(C.Config())
+    del saved["mbvd"]["prior_residual"]
+    assert C.config_difference(saved, C.Config()) is None
+    other = C.from_dict({"mbvd": {"prior_residual": True}})
+    assert C.config_difference(saved, other).startswith("mbvd.prior_residual: '(absent)'")
+    # A field the saved record has and the config lacks is still a difference.
+    saved = C.config_record(C.Config())
+    saved["mbvd"]["retired_field"] = 1
+    assert C.config_difference(saved, C.Config()).startswith("mbvd.retired_field: 1")

@@ -12,7 +12,7 @@
 #   python -m mbvd_jax.train --env halfcheetah_6x1 --seeds 8 --config configs/presets/gpu.yaml
 # The paper's target on a GPU: add --set train.td_lambda=0.
 # Each evaluation's greedy episodes step in the env batch of the next chunk's
-# collection (run.fused_eval): the same episodes, without the latency-bound
+# collection (run.fused_eval): the same random numbers, without the latency-bound
 # 1000 steps of a collection of their own (benchmarks/eval_cost.py).
 train:
   envs_per_seed: 32

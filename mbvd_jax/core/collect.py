@@ -11,6 +11,7 @@ steps taken after every env has ended are masked and cost only their compute
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -206,6 +207,8 @@ class PolicyGroup:
       epsilon: [R] exploration rates (0: greedy); may be traced.
       keys: [R] PRNG keys, one per run.
       num_envs: E, the envs (episodes) of each run.
+      active: optional bool (may be traced): False starts every env of the group as
+        ended, so its steps are masked and the loop does not wait for them (None: True).
     """
 
     agent_params: Any
@@ -213,6 +216,7 @@ class PolicyGroup:
     epsilon: Any
     keys: Any
     num_envs: int
+    active: Any = None
 
 
 def collect_runs(
@@ -278,8 +282,10 @@ def collect_groups(
     latency, which barely grows with the batch, so the test episodes cost little
     of the time a collection of their own takes. Each group draws its random
     numbers from its own keys exactly as :func:`collect_runs` of that group alone
-    would, so its episodes are the same, to the physics' rounding in a larger batch
-    (tests/test_collect.py); the loop runs until every group's episodes have ended.
+    would: its episodes are the same where the env's arithmetic does not depend on the
+    batch size (tests/test_collect.py); MJX's rounding does, and chaotic physics makes
+    such episodes drift apart over hundreds of steps. The loop runs until every
+    active group's episodes have ended.
 
     Returns:
       One ``(Episode, EpisodeStats)`` per group (with ``trace``, the traced pytree
@@ -294,16 +300,26 @@ def collect_groups(
         raise ValueError(f"check_every must divide the episode limit {T}, got {check_every}")
     shapes = [(g.keys.shape[0], g.num_envs) for g in groups]
     bounds = np.cumsum([0] + [r * e for r, e in shapes])
+    # Groups of the same runs lie run by run ([R, E_1 + E_2, ...] flattened), so a run
+    # axis sharded over devices keeps each run's envs on its device.
+    by_run = len({r for r, _ in shapes}) == 1
+    env_bounds = np.cumsum([0] + [e for _, e in shapes])
     wins = reports_wins(env)
     m = ActionSlots.from_env(env).num_slots
 
     def parts(x):  # [sum R_g E_g, ...] -> one [R_g, E_g, ...] per group
+        if by_run:
+            x = x.reshape((shapes[0][0], int(env_bounds[-1]), *x.shape[1:]))
+            return [x[:, a:b] for a, b in itertools.pairwise(env_bounds)]
         return [
             x[a:b].reshape((r, e, *x.shape[1:]))
             for (r, e), a, b in zip(shapes, bounds[:-1], bounds[1:], strict=True)
         ]
 
     def joined(xs):  # one [R_g, E_g, ...] per group -> [sum R_g E_g, ...]
+        if by_run:
+            x = jnp.concatenate(xs, axis=1) if len(xs) > 1 else xs[0]
+            return x.reshape((-1, *x.shape[2:]))
         return jnp.concatenate([x.reshape((-1, *x.shape[2:])) for x in xs])
 
     def per_group(s):
@@ -331,7 +347,7 @@ def collect_groups(
     # can skip its forward pass, the program is a forward pass smaller.
     env_state = jax.vmap(lambda k: env.reset(k, forward=False))(joined(reset_keys))
 
-    def fresh(r, e, first):  # one group's empty records, with its first observations
+    def fresh(r, e, first, active):  # one group's empty records, its first observations
         ep = empty_episode(env, state_dtype, (r, e))
         ep = ep.replace(state=ep.state.at[:, :, 0].set(first["obs_state"].astype(state_dtype)))
         if env.has_action_masks:
@@ -339,7 +355,9 @@ def collect_groups(
         return {
             "h": jnp.zeros((r, e, n, H)),
             "last_a": jnp.full((r, e, m), -1, jnp.int32),
-            "done": jnp.zeros((r, e), jnp.bool_),
+            "done": jnp.zeros((r, e), jnp.bool_)
+            if active is None
+            else jnp.broadcast_to(~jnp.asarray(active, jnp.bool_), (r, e)),
             "ep": ep,
             "ret": jnp.zeros((r, e)),
             "length": jnp.zeros((r, e), jnp.int32),
@@ -347,7 +365,9 @@ def collect_groups(
         }
 
     firsts = per_group(env_state)
-    carries = [fresh(r, e, f) for (r, e), f in zip(shapes, firsts, strict=True)]
+    carries = [
+        fresh(r, e, f, g.active) for (r, e), f, g in zip(shapes, firsts, groups, strict=True)
+    ]
     kept = None
     if trace is not None:
         kept = [

@@ -146,10 +146,12 @@ class Trainer:
     Attributes:
       init: ``init() -> TrainState`` with a leading run axis [R].
       chunk: ``chunk(ts) -> (ts, metrics)``; metrics leaves are [R, iterations].
-      chunk_eval: ``chunk_eval(ts, keys [R]) -> (ts, metrics, evaluation)``: the
-        chunk, and beside its first iteration's collection the greedy episodes of
-        the parameters it starts from, which ``evaluate_stats(ts, key)`` plays
-        when ``keys = jax.random.split(key, R)``. The training is the chunk's.
+      chunk_eval: ``chunk_eval(ts, keys [R], active=True) -> (ts, metrics, evaluation)``:
+        the chunk, and beside its first iteration's collection the greedy episodes of
+        the parameters it starts from, those ``evaluate_stats(ts, key)`` plays when
+        ``keys = jax.random.split(key, R)`` (the same random numbers; the same
+        episodes where the env's arithmetic does not depend on the batch size).
+        ``active`` False: no evaluation (its episodes start as ended).
       evaluate: ``evaluate(ts, key) -> returns [R, eval_episodes]`` (greedy).
       evaluate_stats: the same episodes' ``{"returns", "lengths", "action_sq", "won"}``,
         each [R, eval_episodes] (``action_sq``: ``collect.action_magnitude``, for envs
@@ -218,11 +220,12 @@ def make_train(cfg: Config, env) -> Trainer:
 
     group = resolve_update_group(cfg.train.update_group, len(runs))
 
-    def collect_store(ts: TrainState, eval_keys=None):
+    def collect_store(ts: TrainState, eval_keys=None, eval_active=None):
         """All runs' collection of E episodes each into their replays (leaves [R, ...]).
 
         With ``eval_keys`` [R], also ``run.eval_episodes`` greedy episodes per run in
-        the same env batch, returned as :func:`evaluation`'s dict (else None).
+        the same env batch, returned as :func:`evaluation`'s dict (else None); with
+        ``eval_active`` False they start as ended, so they add no steps to the loop.
         """
         key, k_collect = split_each(ts.key)
         eps = jax.vmap(epsilon_at)(ts.hp, ts.env_steps)
@@ -230,7 +233,9 @@ def make_train(cfg: Config, env) -> Trainer:
         groups = [PolicyGroup(ts.params["agent"], ts.norm, eps, k_collect, E)]
         if eval_keys is not None:
             greedy = jnp.zeros(len(runs))
-            groups.append(PolicyGroup(ts.params["agent"], ts.norm, greedy, eval_keys, V))
+            groups.append(
+                PolicyGroup(ts.params["agent"], ts.norm, greedy, eval_keys, V, eval_active)
+            )
         played = collect_groups(env, learner.agent, groups, state_dtype)
         episodes, stats = played[0]
         test = evaluation(*played[1]) if eval_keys is not None else None
@@ -266,13 +271,13 @@ def make_train(cfg: Config, env) -> Trainer:
         )
         return metrics
 
-    def iteration(ts: TrainState, eval_keys):
+    def iteration(ts: TrainState, evals):
         """All runs' iteration: collect and store, then E updates, each with its target check.
 
-        ``eval_keys`` [R] or None: greedy test episodes beside the collection
-        (:func:`collect_store`), returned second.
+        ``evals``: None, or ``(keys [R], active)`` of greedy test episodes beside the
+        collection (:func:`collect_store`), returned second.
         """
-        ts, stats, eps, test = collect_store(ts, eval_keys)
+        ts, stats, eps, test = collect_store(ts, *(evals or (None, None)))
         # Update j stands for episode (episodes before this iteration) + j + 1.
         first_episode = ts.episodes - E + 1
 
@@ -292,13 +297,15 @@ def make_train(cfg: Config, env) -> Trainer:
         ts, (metrics, _) = jax.lax.scan(lambda s, _: iteration(s, None), ts, None, length=iters)
         return ts, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [R, iters]
 
-    def chunk_eval_runs(ts, eval_keys):
-        # Every iteration of the scan plays test episodes (one body), and only the
-        # first iteration's are kept: the later ones cost their share of the env
-        # batch, little on a GPU, where an env step's time is mostly latency.
+    def chunk_eval_runs(ts, eval_keys, active=True):
+        # Every iteration of the scan has test envs (one body); only the first
+        # iteration's play, and only when ``active``: the others start as ended, so
+        # they cost their share of each env step (little on a GPU, where a step's
+        # time is mostly latency) but never hold the loop open.
         later = jax.vmap(lambda k: jax.random.split(k, max(iters - 1, 1)))(eval_keys)
-        xs = jnp.concatenate([eval_keys[None], jnp.swapaxes(later, 0, 1)])[:iters]
-        ts, (metrics, test) = jax.lax.scan(iteration, ts, xs)
+        keys = jnp.concatenate([eval_keys[None], jnp.swapaxes(later, 0, 1)])[:iters]
+        playing = jnp.zeros(iters, jnp.bool_).at[0].set(active)
+        ts, (metrics, test) = jax.lax.scan(iteration, ts, (keys, playing))
         metrics = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [R, iters]
         return ts, metrics, jax.tree.map(lambda x: x[0], test)
 
