@@ -14,10 +14,9 @@ the env steps/s of a run that evaluates after every chunk.
 
 from __future__ import annotations
 
-import time
-
 import jax
 from _args import check_scenarios, device_header, positive_int, write_json
+from _timing import timed
 
 from mbvd_jax import config as C
 from mbvd_jax.build import make_env
@@ -25,12 +24,6 @@ from mbvd_jax.cli import OneLineParser, assemble_config, run_main
 from mbvd_jax.core.algos import ALGOS
 from mbvd_jax.core.program import make_train
 from mbvd_jax.loop import setup_compile_cache
-
-
-def seconds(fn) -> float:
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    return time.perf_counter() - t0
 
 
 def measure(cfg: C.Config, repeats: int) -> dict:
@@ -54,14 +47,12 @@ def measure(cfg: C.Config, repeats: int) -> dict:
 
     row = {}
     for name, fn in (("chunk", chunk), ("eval", alone), ("chunk_eval", fused)):
-        row[f"{name}_first_s"] = round(seconds(fn), 3)
-        times = sorted(seconds(fn) for _ in range(repeats))
-        row[f"{name}_s"] = round(times[len(times) // 2], 4)
+        warm, first = timed(fn, repeats=repeats)
+        row[f"{name}_first_s"], row[f"{name}_s"] = round(first, 3), round(warm, 4)
     steps = int(jax.device_get(box["ts"].env_steps).min())
     calls = 2 * (1 + repeats)  # the chunks made (chunk and chunk_eval), the mean length
     per_chunk = steps / calls * R
     row["env_steps_per_chunk"] = int(per_chunk)
-    row["eval_alone_adds_s"] = row["eval_s"]
     row["eval_fused_adds_s"] = round(row["chunk_eval_s"] - row["chunk_s"], 4)
     row["sps_evaluating_alone"] = round(per_chunk / (row["chunk_s"] + row["eval_s"]))
     row["sps_evaluating_fused"] = round(per_chunk / row["chunk_eval_s"])

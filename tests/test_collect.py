@@ -298,3 +298,12 @@ def test_an_inactive_group_plays_nothing_and_holds_nothing_open():
         np.testing.assert_array_equal(a, b)
     ep, stats = both[1]
     assert not ep.filled.any() and not stats.length.any() and not stats.ret.any()
+
+
+def test_policy_groups_must_act_for_the_same_runs():
+    env = CoordinationGame(episode_limit=4)
+    agent = AgentRNN(num_actions=env.num_actions, hidden_dim=8)
+    two = PolicyGroup(None, None, jnp.zeros(2), jax.random.split(jax.random.key(0), 2), 1)
+    three = PolicyGroup(None, None, jnp.zeros(3), jax.random.split(jax.random.key(0), 3), 1)
+    with pytest.raises(ValueError, match=r"same runs; got run counts \[2, 3\]"):
+        collect_groups(env, agent, [two, three])

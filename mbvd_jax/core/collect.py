@@ -287,9 +287,13 @@ def collect_groups(
     such episodes drift apart over hundreds of steps. The loop runs until every
     active group's episodes have ended.
 
+    All groups act for the same R runs (their ``keys`` [R]); each run's envs lie
+    side by side in the batch ([R, E_1 + E_2, ...] flattened), so a run axis sharded
+    over devices keeps every run's envs on its device.
+
     Returns:
       One ``(Episode, EpisodeStats)`` per group (with ``trace``, the traced pytree
-      third), leading axes [R_g, E_g], as :func:`collect_runs` returns them.
+      third), leading axes [R, E_g], as :func:`collect_runs` returns them.
     """
     T, n, H = env.episode_limit, env.num_agents, agent.hidden_dim
     if trace is not None:
@@ -298,29 +302,22 @@ def collect_groups(
         check_every = check_interval(T)
     if check_every < 1 or T % check_every:
         raise ValueError(f"check_every must divide the episode limit {T}, got {check_every}")
-    shapes = [(g.keys.shape[0], g.num_envs) for g in groups]
-    bounds = np.cumsum([0] + [r * e for r, e in shapes])
-    # Groups of the same runs lie run by run ([R, E_1 + E_2, ...] flattened), so a run
-    # axis sharded over devices keeps each run's envs on its device.
-    by_run = len({r for r, _ in shapes}) == 1
-    env_bounds = np.cumsum([0] + [e for _, e in shapes])
+    R = groups[0].keys.shape[0]
+    if any(g.keys.shape[0] != R for g in groups):
+        runs = [g.keys.shape[0] for g in groups]
+        raise ValueError(f"every group acts for the same runs; got run counts {runs}")
+    shapes = [(R, g.num_envs) for g in groups]
+    env_bounds = np.cumsum([0] + [g.num_envs for g in groups])
     wins = reports_wins(env)
     m = ActionSlots.from_env(env).num_slots
 
-    def parts(x):  # [sum R_g E_g, ...] -> one [R_g, E_g, ...] per group
-        if by_run:
-            x = x.reshape((shapes[0][0], int(env_bounds[-1]), *x.shape[1:]))
-            return [x[:, a:b] for a, b in itertools.pairwise(env_bounds)]
-        return [
-            x[a:b].reshape((r, e, *x.shape[1:]))
-            for (r, e), a, b in zip(shapes, bounds[:-1], bounds[1:], strict=True)
-        ]
+    def parts(x):  # [R * sum E_g, ...] -> one [R, E_g, ...] per group
+        x = x.reshape((R, int(env_bounds[-1]), *x.shape[1:]))
+        return [x[:, a:b] for a, b in itertools.pairwise(env_bounds)]
 
-    def joined(xs):  # one [R_g, E_g, ...] per group -> [sum R_g E_g, ...]
-        if by_run:
-            x = jnp.concatenate(xs, axis=1) if len(xs) > 1 else xs[0]
-            return x.reshape((-1, *x.shape[2:]))
-        return jnp.concatenate([x.reshape((-1, *x.shape[2:])) for x in xs])
+    def joined(xs):  # one [R, E_g, ...] per group -> [R * sum E_g, ...]
+        x = jnp.concatenate(xs, axis=1) if len(xs) > 1 else xs[0]
+        return x.reshape((-1, *x.shape[2:]))
 
     def per_group(s):
         # The fields read here, not the whole state: MJX's Warp data holds arrays
@@ -330,7 +327,7 @@ def collect_groups(
         split = {f: parts(getattr(s, f)) for f in fields}
         return [{f: split[f][i] for f in fields} for i in range(len(groups))]
 
-    def traced(s):  # env states -> one [R_g, E_g, ...] traced pytree per group
+    def traced(s):  # env states -> one [R, E_g, ...] traced pytree per group
         out = jax.vmap(trace)(s)
         return [jax.tree.map(lambda x, i=i: parts(x)[i], out) for i in range(len(groups))]
 

@@ -302,8 +302,8 @@ def make_train(cfg: Config, env) -> Trainer:
         # iteration's play, and only when ``active``: the others start as ended, so
         # they cost their share of each env step (little on a GPU, where a step's
         # time is mostly latency) but never hold the loop open.
-        later = jax.vmap(lambda k: jax.random.split(k, max(iters - 1, 1)))(eval_keys)
-        keys = jnp.concatenate([eval_keys[None], jnp.swapaxes(later, 0, 1)])[:iters]
+        # The later iterations' test envs never play, so any keys serve them.
+        keys = jnp.broadcast_to(eval_keys, (iters, *eval_keys.shape))
         playing = jnp.zeros(iters, jnp.bool_).at[0].set(active)
         ts, (metrics, test) = jax.lax.scan(iteration, ts, (keys, playing))
         metrics = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [R, iters]
