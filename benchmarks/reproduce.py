@@ -140,6 +140,22 @@ def train_command(args: argparse.Namespace, algo: str, run_dir: Path) -> list[st
     return cmd
 
 
+def stop(proc: subprocess.Popen) -> None:
+    """Stop a training process at the deadline: the first SIGINT lets it finish the chunk
+    in flight with that chunk's evaluation and a checkpoint; a second one, if those take
+    over a minute (the checkpoint of a full buffer is the slow part), stops it at once
+    with the rows on disk; SIGKILL last."""
+    for sig, wait in ((signal.SIGINT, 60), (signal.SIGINT, 15)):
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            pass
+    proc.kill()
+    proc.wait()
+
+
 def copy_evidence(run_dir: Path, dest: Path) -> None:
     dest.mkdir(parents=True, exist_ok=True)
     for name in ("metrics.csv", "config.yaml"):
@@ -199,13 +215,7 @@ def main(argv=None) -> int:
             run_dir = work / f"{algo}{variant}"
             copy_evidence(run_dir, results / f"{algo}{variant}")
             if proc.poll() is None and over:
-                # SIGINT lets the trainer stop between chunks; metrics rows are already on disk.
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+                stop(proc)
             if proc.poll() is not None:
                 wall = time.time() - t0
                 copy_evidence(run_dir, results / f"{algo}{variant}")

@@ -7,9 +7,12 @@ program itself is :func:`mbvd_jax.core.program.make_train`'s.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,6 +67,44 @@ class TrainResult:
     run_dir: Path
     env_steps: int
     test_returns: np.ndarray | None  # [R, eval_episodes] of the last evaluation
+    interrupted: bool = False  # stopped early by an interrupt (its checkpoint saved)
+
+
+class StopRequest:
+    """Whether training should stop after the chunk in flight (see :func:`stop_on_interrupt`)."""
+
+    requested: bool = False
+
+
+@contextlib.contextmanager
+def stop_on_interrupt():
+    """Within: the first SIGINT (Ctrl-C, or a deadline's signal) asks :func:`train` to stop
+    after the chunk in flight, with that chunk's rows, its evaluation and a checkpoint
+    (a chunk lasts seconds on a GPU); a second one stops at once (KeyboardInterrupt).
+
+    Yields the :class:`StopRequest` it sets. Outside the main thread, where Python
+    delivers no signals, it installs nothing.
+    """
+    stop = StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, frame):
+        if stop.requested:
+            raise KeyboardInterrupt
+        stop.requested = True
+        print(
+            "interrupt: stopping after this chunk, with its rows, evaluation and a "
+            "checkpoint; interrupt again to stop now",
+            file=sys.stderr,
+        )
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _restore_for_resume(manager, template, step: int | None):
@@ -110,12 +151,20 @@ def train(
     step: int | None = None,
     env=None,
     max_chunks: int | None = None,
+    stop: StopRequest | None = None,
 ) -> TrainResult:
     """Run training to ``cfg.train.total_steps`` env steps per run (Python API).
 
     ``step``: with ``resume``, the checkpoint to continue from (default: the newest
-    that can be read).
+    that can be read). ``stop``: checked after every chunk; once requested, training
+    ends there as at ``total_steps`` (the chunk's evaluation if one is due, a
+    checkpoint). None: the first SIGINT requests it (:func:`stop_on_interrupt`).
     """
+    if stop is None:
+        with stop_on_interrupt() as stop:
+            return train(
+                cfg, run_dir, resume=resume, step=step, env=env, max_chunks=max_chunks, stop=stop
+            )
     if step is not None and not resume:
         raise UsageError("--step needs --resume")
     env = env if env is not None else build.make_env(cfg)
@@ -184,6 +233,7 @@ def train(
     next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
     t_start, steps_start = time.perf_counter(), steps
     chunks = 0
+    stopping = False
     try:
         while steps < cfg.train.total_steps and (max_chunks is None or chunks < max_chunks):
             t0 = time.perf_counter()
@@ -199,6 +249,8 @@ def train(
             else:
                 ts, metrics = trainer.chunk(ts)
             metrics = jax.device_get(metrics)
+            # Read once: a request arriving later in this iteration is the next one's.
+            stopping = stop.requested
             chunks += 1
             prev = steps
             steps = int(np.min(np.asarray(metrics["env_steps"])[:, -1]))
@@ -213,7 +265,7 @@ def train(
             if steps >= next_eval or steps >= cfg.train.total_steps:
                 eval_key, k = jax.random.split(eval_key)
                 next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
-                last = steps >= cfg.train.total_steps or chunks == max_chunks
+                last = steps >= cfg.train.total_steps or chunks == max_chunks or stopping
                 if cfg.run.fused_eval and not last and steps < next_save:
                     waiting = {"rows": rows, "keys": jax.random.split(k, len(runs))}
                 else:
@@ -235,6 +287,8 @@ def train(
                     steps, ts, {"test_returns": last_test, "eval_key": ckpt.key_to_json(eval_key)}
                 )
                 next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
+            if stopping:
+                break
         if steps > 0 and manager.latest_step() != steps:
             manager.save(
                 steps, ts, {"test_returns": last_test, "eval_key": ckpt.key_to_json(eval_key)}
@@ -254,7 +308,13 @@ def train(
             f"run directory {run_dir}",
             file=sys.stderr,
         )
-    return TrainResult(state=ts, run_dir=run_dir, env_steps=steps, test_returns=last_test)
+    return TrainResult(
+        state=ts,
+        run_dir=run_dir,
+        env_steps=steps,
+        test_returns=last_test,
+        interrupted=stopping and steps < cfg.train.total_steps,
+    )
 
 
 def test_summary(evaluation: dict, r: int) -> dict[str, float]:

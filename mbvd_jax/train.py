@@ -181,6 +181,13 @@ def main(argv=None) -> int:
     if result.test_returns is not None and not math.isnan(float(result.test_returns.mean())):
         med = float(np.median(result.test_returns.mean(axis=1)))
         print(f"median test return over runs: {med:.2f}", file=sys.stderr)
+    if result.interrupted:
+        print(
+            f"interrupted at env step {result.env_steps:,} per run; checkpoint saved, "
+            f"--resume --run-dir {run_dir} continues",
+            file=sys.stderr,
+        )
+        return 130
     return 0
 
 

@@ -27,6 +27,7 @@ from mbvd_jax import config as C
 from mbvd_jax.cli import UsageError
 from mbvd_jax.logging import trim_metrics
 from mbvd_jax.loop import NonFiniteLoss, train
+from mbvd_jax.train import main as train_main
 from mbvd_jax.train import prepare_run_dir
 
 TESTS = Path(__file__).resolve().parent
@@ -260,6 +261,89 @@ def test_a_fused_run_stopped_while_its_evaluation_waits_keeps_the_chunk_rows(
         assert {k: v for k, v in got.items() if k not in test_columns} == {
             k: v for k, v in want.items() if k not in test_columns
         }
+
+
+def interrupt_in_chunk(monkeypatch, when: int, times: int = 1) -> None:
+    """Make the ``when``-th chunk of the next train() call receive ``times`` SIGINTs as it
+    starts (fused evaluation: every chunk is a chunk_eval call)."""
+    import mbvd_jax.loop as loop_mod
+
+    real = loop_mod.make_train
+
+    def make_train(cfg, env):
+        trainer = real(cfg, env)
+        calls = []
+
+        def chunk_eval(ts, keys, active):
+            calls.append(1)
+            if len(calls) == when:
+                for _ in range(times):
+                    signal.raise_signal(signal.SIGINT)
+            return trainer.chunk_eval(ts, keys, active)
+
+        return dataclasses.replace(trainer, chunk_eval=chunk_eval)
+
+    monkeypatch.setattr(loop_mod, "make_train", make_train)
+
+
+def test_an_interrupt_stops_after_the_chunk_with_its_evaluation_and_a_checkpoint(
+    straight, tmp_path, monkeypatch, capsys
+):
+    """SIGINT during the chunk that ends at step 64 (an evaluation step, fused): the
+    chunk finishes, its evaluation plays on its own, a checkpoint is saved at 64 and
+    the handler is put back; resumed, the run is the straight run, rows and state."""
+    before = signal.getsignal(signal.SIGINT)
+    interrupt_in_chunk(monkeypatch, when=4)
+    cfg = toy_config(fused_eval=True)
+    run_dir = new_dir(cfg, tmp_path / "run")
+    env = CoordinationGame(episode_limit=4)
+    first = train(cfg, run_dir, env=env)
+    assert signal.getsignal(signal.SIGINT) is before
+    assert "interrupt: stopping after this chunk" in capsys.readouterr().err
+    assert first.interrupted and first.env_steps == 64
+    assert saved_steps(run_dir) == [48, 64]
+    rows = metric_rows(run_dir)
+    assert rows == [r for r in metric_rows(straight.run_dir) if int(r["env_steps"]) <= 64]
+    assert sorted({int(r["env_steps"]) for r in rows if r["test_return"]}) == [32, 64]
+    monkeypatch.undo()
+    result = train(cfg, run_dir, env=env, resume=True)
+    assert not result.interrupted and result.env_steps == 160
+    assert metric_rows(run_dir) == metric_rows(straight.run_dir)
+    for x, y in zip(leaves(straight.state), leaves(result.state), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_a_second_interrupt_stops_at_once(tmp_path, monkeypatch):
+    """Two SIGINTs: KeyboardInterrupt in the chunk ending at 48, before its save; the
+    rows of the chunks before it stay, step 32's without the evaluation that chunk
+    was playing."""
+    before = signal.getsignal(signal.SIGINT)
+    interrupt_in_chunk(monkeypatch, when=3, times=2)
+    cfg = toy_config(fused_eval=True)
+    run_dir = new_dir(cfg, tmp_path / "run")
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, run_dir, env=CoordinationGame(episode_limit=4))
+    assert signal.getsignal(signal.SIGINT) is before
+    assert saved_steps(run_dir) == []
+    rows = metric_rows(run_dir)
+    assert [int(r["env_steps"]) for r in rows] == [16, 16, 32, 32]
+    assert not any(r["test_return"] for r in rows)
+
+
+def test_the_cli_exits_130_naming_the_step_after_an_interrupt(tmp_path, monkeypatch, capsys):
+    import mbvd_jax.loop as loop_mod
+    from mbvd_jax.cli import run_main
+
+    def stopped(cfg, run_dir, **_):
+        return loop_mod.TrainResult(None, run_dir, 64_000, None, interrupted=True)
+
+    monkeypatch.setattr(loop_mod, "train", stopped)
+    run_dir = tmp_path / "run"
+    code = run_main(train_main, ["--env", "hopper_3x1", "--run-dir", str(run_dir)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 130
+    assert err[-1].startswith("interrupted at env step 64,000 per run; checkpoint saved")
+    assert f"--resume --run-dir {run_dir}" in err[-1]
 
 
 def test_resume_falls_back_past_an_unreadable_checkpoint(
