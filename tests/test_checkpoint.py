@@ -277,8 +277,12 @@ def interrupt_in_chunk(monkeypatch, when: int, times: int = 1) -> None:
         def chunk_eval(ts, keys, active):
             calls.append(1)
             if len(calls) == when:
-                for _ in range(times):
-                    signal.raise_signal(signal.SIGINT)
+                signal.raise_signal(signal.SIGINT)
+                for _ in range(times - 1):
+                    # The handler itself: a raised signal's handler runs at Python's
+                    # next check, which may fall inside a gc callback that swallows
+                    # the KeyboardInterrupt a second one raises.
+                    signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
             return trainer.chunk_eval(ts, keys, active)
 
         return dataclasses.replace(trainer, chunk_eval=chunk_eval)
