@@ -11,6 +11,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from toy_env import CoordinationGame
 
@@ -72,9 +73,23 @@ def main(devices: int, out: str) -> None:
     kernel = ts.params["agent"]["params"]["encoder"]["kernel"]
     out_devices = len(kernel.sharding.device_set)
     kernel = np.asarray(kernel)
+    # run.fused_eval's chunk on the sharded carry: its test episodes are the
+    # evaluation of the carry it starts from, its training the plain chunk's.
+    key = jax.random.key(3)
+    wanted = jax.device_get(trainer.evaluate_stats(ts, key))
+    fused_ts, _, played = trainer.chunk_eval(
+        jax.tree.map(jnp.copy, ts), jax.random.split(key, cfg.train.seeds)
+    )
+    played = jax.device_get(played)
+    fused_equal = all(
+        np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(played), jax.tree.leaves(wanted), strict=True)
+    )
+    fused_devices = len(devices_of(fused_ts))
     # chunk donates its input carry: each continuation consumes its own copy.
     next_live, _ = trainer.chunk(ts)
     next_restored, _ = trainer.chunk(restored)
+    fused_trains_as_chunk = same(fused_ts, next_live)
     np.savez(
         out,
         devices_used=len(placed),
@@ -85,6 +100,9 @@ def main(devices: int, out: str) -> None:
         restored_equal=restored_equal,
         restored_devices=restored_devices,
         resumed_equal=same(next_live, next_restored),
+        fused_equal=fused_equal,
+        fused_devices=fused_devices,
+        fused_trains_as_chunk=fused_trains_as_chunk,
     )
 
 
