@@ -55,8 +55,16 @@ class MetricsWriter:
     """Appends one row per run per log point to ``metrics.csv`` (and TensorBoard)."""
 
     def __init__(
-        self, run_dir: Path, run_columns: list[str], tensorboard: bool, resume: bool = False
+        self,
+        run_dir: Path,
+        run_columns: list[str],
+        tensorboard: bool,
+        resume: bool = False,
+        resumed_from: int | None = None,
     ):
+        """``resumed_from``: on a resume, the env step it continues from; TensorBoard then
+        hides the events an earlier process logged past it (the rows trim_metrics cut
+        from metrics.csv), as the new process logs those steps again."""
         self.path = run_dir / "metrics.csv"
         self.run_columns = run_columns
         self._fields: list[str] | None = None
@@ -69,7 +77,8 @@ class MetricsWriter:
             try:
                 from tensorboardX import SummaryWriter
 
-                self._tb = SummaryWriter(str(run_dir / "tensorboard"))
+                purge = None if resumed_from is None else resumed_from + 1
+                self._tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=purge)
             except ImportError:
                 print("note: tensorboardX is not installed; no TensorBoard events", file=sys.stderr)
 

@@ -208,7 +208,13 @@ def train(
     ts = jax.tree.map(lambda x: x if x.committed else jax.device_put(x, x.sharding), ts)
 
     wins = reports_wins(env)
-    writer = MetricsWriter(run_dir, list(runs[0].point), cfg.run.tensorboard, resume=resume)
+    writer = MetricsWriter(
+        run_dir,
+        list(runs[0].point),
+        cfg.run.tensorboard,
+        resume=resume,
+        resumed_from=int(np.min(np.asarray(ts.env_steps))) if resume else None,
+    )
 
     def write_rows(rows, evaluation):
         """A chunk's rows, with its evaluation's columns where it had one."""

@@ -25,7 +25,7 @@ import mbvd_jax.build as build_mod
 from mbvd_jax import checkpoint as ckpt
 from mbvd_jax import config as C
 from mbvd_jax.cli import UsageError
-from mbvd_jax.logging import trim_metrics
+from mbvd_jax.logging import MetricsWriter, trim_metrics
 from mbvd_jax.loop import NonFiniteLoss, train
 from mbvd_jax.train import main as train_main
 from mbvd_jax.train import prepare_run_dir
@@ -122,7 +122,8 @@ def stopped(tmp_path_factory):
 
 
 def test_stopped_and_resumed_run_matches_a_straight_run(straight, stopped, tmp_path, capsys):
-    cfg, env = toy_config(), CoordinationGame(episode_limit=4)
+    # TensorBoard on for the resume (the run section may change on a resume).
+    cfg, env = toy_config(tensorboard=True), CoordinationGame(episode_limit=4)
     run_dir = tmp_path / "b"
     shutil.copytree(stopped, run_dir)
     capsys.readouterr()
@@ -138,6 +139,10 @@ def test_stopped_and_resumed_run_matches_a_straight_run(straight, stopped, tmp_p
     np.testing.assert_allclose(straight.test_returns, resumed.test_returns)
     # Latest two kept; the end of the run is saved.
     assert saved_steps(run_dir) == [144, 160]
+    # Its TensorBoard events hide any an earlier process logged past step 80.
+    assert session_starts(run_dir / "tensorboard") == [81]
+    shown = tensorboard_view(run_dir / "tensorboard")
+    assert [step for step, _ in shown["seed0/loss_td"]] == list(range(96, 161, 16))
 
 
 def truncate_an_array_file(step_dir: Path) -> None:
@@ -627,6 +632,59 @@ def test_trim_metrics_drops_rows_past_the_checkpoint_and_torn_lines(tmp_path):
     path.write_text("run,seed,episodes,x\n0,0,4,1\n1,1,4,2\n0,0,8,3\n1,1,8,4\n0,0,1")
     trim_metrics(path, 4)
     assert path.read_text().splitlines() == ["run,seed,episodes,x", "0,0,4,1", "1,1,4,2"]
+
+
+def tensorboard_events(folder: Path) -> list:
+    """Every Event proto of the TFRecord event files in ``folder``, in the order written."""
+    from tensorboardX.proto.event_pb2 import Event
+
+    events = []
+    for path in sorted(folder.iterdir(), key=lambda f: f.stat().st_mtime_ns):
+        data, at = path.read_bytes(), 0
+        while at < len(data):
+            size = int.from_bytes(data[at : at + 8], "little")
+            events.append(Event.FromString(data[at + 12 : at + 12 + size]))
+            at += 12 + size + 4  # length, its crc, the record, its crc
+    return events
+
+
+def session_starts(folder: Path) -> list[int]:
+    from tensorboardX.proto.event_pb2 import SessionLog
+
+    return [e.step for e in tensorboard_events(folder) if e.session_log.status == SessionLog.START]
+
+
+def tensorboard_view(folder: Path) -> dict[str, list[tuple[int, float]]]:
+    """The (step, value) points TensorBoard shows per tag, a step logged twice twice:
+    a SessionLog START at step s hides what was written before it at steps >= s (its
+    documented purge)."""
+    from tensorboardX.proto.event_pb2 import SessionLog
+
+    shown: dict[str, list[tuple[int, float]]] = {}
+    for event in tensorboard_events(folder):
+        if event.session_log.status == SessionLog.START:
+            shown = {tag: [p for p in points if p[0] < event.step] for tag, points in shown.items()}
+        for value in event.summary.value:
+            shown.setdefault(value.tag, []).append((event.step, value.simple_value))
+    return shown
+
+
+def test_tensorboard_hides_the_steps_a_resume_logs_again(tmp_path):
+    """metrics.csv loses its rows past the restored step (trim_metrics); TensorBoard's
+    events of those steps are hidden by the resumed writer, so each step shows once:
+    the resumed run's value."""
+    first = MetricsWriter(tmp_path, [], tensorboard=True)
+    for step in (16, 32, 48):
+        first.write([{"env_steps": step, "episodes": step // 4, "x": 1.0}], ["a"])
+    first.close()
+    time.sleep(1.1)  # event files are named by the second they open in
+    again = MetricsWriter(tmp_path, [], tensorboard=True, resume=True, resumed_from=16)
+    for step in (32, 48, 64):
+        again.write([{"env_steps": step, "episodes": step // 4, "x": 2.0}], ["a"])
+    again.close()
+    assert len(list((tmp_path / "tensorboard").iterdir())) == 2
+    shown = tensorboard_view(tmp_path / "tensorboard")["a/x"]
+    assert shown == [(16, 1.0), (32, 2.0), (48, 2.0), (64, 2.0)]
 
 
 SIGKILL_SCRIPT = textwrap.dedent("""
