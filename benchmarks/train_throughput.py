@@ -66,6 +66,7 @@ def bench(
     target_scan="auto",
     update_group=0,
     first_only=False,
+    length_buckets=1,
 ):
     env = envs.make(env_name, **({"physics": physics} if physics else {}))
     T = env.episode_limit
@@ -81,6 +82,7 @@ def bench(
                 "remat": remat,
                 "target_scan": target_scan,
                 "update_group": update_group,
+                "length_buckets": length_buckets,
             },
             # eval_episodes = E: `evaluate` is then one iteration's collection alone.
             "run": {"log_every": iters * E * T, "devices": devices, "eval_episodes": E},
@@ -117,6 +119,7 @@ def bench(
         "remat": remat,
         "target_scan": trainer.learner.target_scan,  # "auto" resolved
         "update_group": update_group,
+        "length_buckets": length_buckets,
         "compile_first_chunk_s": compile_s,
         **{f"first_chunk_{k}": v for k, v in stages.items()},
         "replay_bytes_per_step": bytes_per_step(jax.tree.map(lambda x: x[0], ts.buffer), T),
@@ -268,6 +271,14 @@ def main(argv=None):
         "(0 = all; less update memory below the seed count)",
     )
     p.add_argument(
+        "--length-buckets",
+        nargs="+",
+        type=positive_int,
+        default=[1],
+        help="train.length_buckets values: versions of the gradient step on shorter "
+        "prefixes of the batch (1 = the whole episode limit only)",
+    )
+    p.add_argument(
         "--split",
         action="store_true",
         help="also time one iteration's collection alone: the iteration less that, per update, "
@@ -301,12 +312,13 @@ def main(argv=None):
     for env_name in args.envs:
         for seeds in args.seeds:
             for algo in args.algos:
-                for E, devices, physics, target_scan, group in itertools.product(
+                for E, devices, physics, target_scan, group, buckets in itertools.product(
                     args.envs_per_seed,
                     args.devices,
                     args.physics,
                     args.target_scan,
                     args.update_group,
+                    args.length_buckets,
                 ):
                     try:
                         row = bench(
@@ -325,6 +337,7 @@ def main(argv=None):
                             target_scan,
                             group,
                             args.first_chunk_only,
+                            buckets,
                         )
                     except Exception as e:
                         # A configuration that does not fit the card is a result too; the
@@ -340,6 +353,7 @@ def main(argv=None):
                             "physics": physics,
                             "target_scan": target_scan,
                             "update_group": group,
+                            "length_buckets": buckets,
                             "error": str(e).splitlines()[0][:400],
                         }
                     rows.append(row)

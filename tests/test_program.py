@@ -4,11 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from toy_env import CoordinationGame
+from toy_env import CoordinationGame, MaskedDuel
 
 from mbvd_jax import config as C
 from mbvd_jax.core.collect import collect
-from mbvd_jax.core.learner import update_step_groups
+from mbvd_jax.core.learner import sample_step, update_step_groups
 from mbvd_jax.core.program import make_train
 from mbvd_jax.core.replay import buffer_add
 
@@ -137,6 +137,71 @@ def test_update_groups_take_the_same_step():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     for k in m4:
         np.testing.assert_allclose(m_g[k], m4[k], rtol=1e-5, atol=1e-6)
+
+
+def replay_of_random_play(trainer, env, episodes=8):
+    """The trainer's fresh carry with ``episodes`` random-play episodes in each run's replay."""
+
+    def fill(t, key):
+        played, _ = collect(env, trainer.learner.agent, t.params["agent"], None, 1.0, key, episodes)
+        return t.replace(buffer=buffer_add(t.buffer, played))
+
+    runs = len(trainer.runs)
+    return jax.jit(jax.vmap(fill))(trainer.init(), jax.random.split(jax.random.key(0), runs))
+
+
+@pytest.mark.parametrize(
+    "algo, env, td_lambda, steps",
+    [
+        # Episodes of random lengths (a win ends one) and action masks, cut to 16 of 64.
+        ("qmix", MaskedDuel(episode_limit=64, win_hits=1), 0.8, 16),
+        # Every episode 4 steps: the 4-step version, at its boundary; the world model's
+        # terms too (a minute of compiling: -m slow).
+        pytest.param(
+            "mbvd",
+            CoordinationGame(episode_limit=16, terminate_at=4),
+            0.8,
+            4,
+            marks=pytest.mark.slow,
+        ),
+    ],
+)
+def test_length_buckets_take_the_step_of_the_whole_batch(algo, env, td_lambda, steps):
+    """train.length_buckets=3 (versions of 1/16, 1/4 and all of T): the update runs the
+    shortest that holds every episode of every run's batch, and its step is the step
+    on the whole padded batch, to float32 rounding."""
+    cfgs = [small_config(algo, batch_size=8, td_lambda=td_lambda, length_buckets=b) for b in (3, 1)]
+    cut, full = (make_train(cfg, env) for cfg in cfgs)
+    assert cut.learner.length_buckets == tuple(-(-env.episode_limit // d) for d in (16, 4))
+    assert full.learner.length_buckets == ()
+    ts = replay_of_random_play(cut, env)
+    _, batch, _ = jax.vmap(sample_step, in_axes=(0, None))(ts, cut.learner)
+    longest = int(np.asarray(batch.filled).sum(axis=1).max())
+    assert longest <= steps and (steps == env.episode_limit or longest > steps // 4)
+    tx = cut.learner.optimizer(cfgs[0].train.rms_decay, cfgs[0].train.rms_eps)
+    step = lambda learner: jax.jit(lambda s: update_step_groups(s, tx, learner, 2))
+    ts_cut, m_cut = step(cut.learner)(ts)
+    ts_full, m_full = step(full.learner)(ts)
+    np.testing.assert_array_equal(m_cut.pop("update_steps"), [steps, steps])
+    assert np.asarray(m_full["updated"]).all()
+    for a, b in zip(jax.tree.leaves(ts_cut.params), jax.tree.leaves(ts_full.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert m_cut.keys() == m_full.keys()
+    for k in m_full:
+        np.testing.assert_allclose(m_cut[k], m_full[k], rtol=1e-4, atol=1e-6, err_msg=k)
+
+
+def test_length_buckets_are_quarters_down_from_the_limit():
+    from mbvd_jax.core.learner import length_version
+    from mbvd_jax.core.program import length_buckets
+
+    assert length_buckets(1, 1000) == ()
+    assert length_buckets(3, 1000) == (63, 250)
+    assert length_buckets(4, 100) == (2, 7, 25)
+    assert length_buckets(6, 16) == (1, 4)  # no repeats, nothing as long as T
+    # The version that runs: the shortest that holds the longest episode (2: all of T).
+    versions = [int(length_version((63, 250), jnp.int32(n))) for n in (1, 63, 64, 250, 251, 1000)]
+    assert versions == [0, 0, 1, 1, 2, 2]
 
 
 @pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow

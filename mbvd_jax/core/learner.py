@@ -60,6 +60,9 @@ class Learner:
     # targets' reverse time scan (T more sequential steps per update); else the
     # one-step targets, the program as it was before the option existed.
     td_lambda: bool = False
+    # Step counts of the shorter versions of the gradient step, ascending, each below
+    # the episode limit (train.length_buckets; :func:`update_step_groups`).
+    length_buckets: tuple[int, ...] = ()
 
     def optimizer(self, decay: float, eps: float) -> optax.GradientTransformation:
         """RMSProp (PyTorch's form: eps outside the root) after global-norm clipping.
@@ -371,22 +374,78 @@ def update_step_groups(
     ``g, g + R/group, ...``, so that with the runs sharded in contiguous blocks
     over devices each group spreads over all of them. Same results as vmapping
     :func:`update_step` over the runs.
+
+    With ``learner.length_buckets``, the gradient steps read the shortest prefix of
+    the batches (:func:`batch_prefix`) that holds every episode of every run, one of
+    those lengths or the whole T (``metrics["update_steps"]`` says which): the same
+    losses to rounding, a fraction of the work while episodes end early.
     """
     runs = jax.tree.leaves(ts.params)[0].shape[0]
     ts, batch, k_loss = jax.vmap(sample_step, in_axes=(0, None))(ts, learner)
     x = jax.vmap(learn_slice, in_axes=(0, 0, 0, None))(ts, batch, k_loss, learner)
-    step = jax.vmap(lambda s: gradient_step(s, tx, learner))
-    if group >= runs:
-        params, opt_state, metrics = step(x)
+
+    def steps_of(prefix: int | None):
+        """The runs' gradient steps on their batches' first ``prefix`` steps (None: all)."""
+        cut = (
+            (lambda s: s)
+            if prefix is None
+            else (lambda s: s.replace(batch=batch_prefix(s.batch, prefix)))
+        )
+        step = jax.vmap(lambda s: gradient_step(cut(s), tx, learner))
+
+        def run(x):
+            if group >= runs:
+                return step(x)
+            loops = runs // group
+            # [R, ...] -> [loops, group, ...]: run r = i * loops + k sits at [k, i], so
+            # loop trip k takes the runs k, k + loops, k + 2 * loops, ...
+            split = lambda a: jnp.swapaxes(a.reshape(group, loops, *a.shape[1:]), 0, 1)
+            join = lambda a: jnp.swapaxes(a, 0, 1).reshape(runs, *a.shape[2:])
+            return jax.tree.map(join, jax.lax.map(step, jax.tree.map(split, x)))
+
+        return run
+
+    if not learner.length_buckets:
+        params, opt_state, metrics = steps_of(None)(x)
     else:
-        loops = runs // group
-        # [R, ...] -> [loops, group, ...]: run r = i * loops + k sits at [k, i], so loop
-        # trip k takes the runs k, k + loops, k + 2 * loops, ...
-        split = lambda a: jnp.swapaxes(a.reshape(group, loops, *a.shape[1:]), 0, 1)
-        join = lambda a: jnp.swapaxes(a, 0, 1).reshape(runs, *a.shape[2:])
-        out = jax.lax.map(step, jax.tree.map(split, x))
-        params, opt_state, metrics = jax.tree.map(join, out)
+        # One choice for all runs, made outside their vmap so that it stays a branch
+        # (a per-run choice would be a select that runs every version).
+        which = length_version(learner.length_buckets, longest_episode(x.batch))
+        versions = [steps_of(n) for n in learner.length_buckets] + [steps_of(None)]
+        params, opt_state, metrics = jax.lax.switch(which, versions, x)
+        limit = x.batch.filled.shape[1]
+        lengths = jnp.asarray((*learner.length_buckets, limit), jnp.float32)
+        metrics = {**metrics, "update_steps": jnp.broadcast_to(lengths[which], (runs,))}
     return jax.vmap(apply_step)(ts, params, opt_state, metrics), metrics
+
+
+def length_version(buckets: tuple[int, ...], longest: jax.Array) -> jax.Array:
+    """int32 []: which version of the gradient step runs a batch whose longest episode
+    took ``longest`` steps: the first of ``buckets`` (ascending) that holds it, else
+    ``len(buckets)``, the whole T."""
+    return jnp.searchsorted(jnp.asarray(buckets, jnp.int32), longest, side="left")
+
+
+def longest_episode(batch: Episode) -> jax.Array:
+    """int32 []: the most steps taken by an episode of a batch (any leading axes;
+    time-major ``filled [..., T, B]``): the prefix that holds every real step."""
+    return jnp.max(jnp.sum(batch.filled, axis=-2, dtype=jnp.int32))
+
+
+def batch_prefix(batch: Episode, steps: int) -> Episode:
+    """A time-major batch cut to its first ``steps`` steps and the state after them.
+
+    The loss on it equals the loss on the whole batch when no episode is longer
+    (everything after an episode's last step is masked padding).
+    """
+    return batch.replace(
+        state=batch.state[: steps + 1],
+        actions=batch.actions[:steps],
+        reward=batch.reward[:steps],
+        terminated=batch.terminated[:steps],
+        filled=batch.filled[:steps],
+        avail=None if batch.avail is None else batch.avail[: steps + 1],
+    )
 
 
 def target_sync(ts: TrainState, episode: jax.Array) -> TrainState:

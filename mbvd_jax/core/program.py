@@ -136,7 +136,15 @@ def build_learner(cfg: Config, env) -> Learner:
         target_scan=resolve_target_scan(cfg.train.target_scan, jax.default_backend()),
         adaptive=adaptive,
         td_lambda=any(point_config(cfg, p).train.td_lambda > 0 for p in sweep_points(cfg)),
+        length_buckets=length_buckets(cfg.train.length_buckets, env.episode_limit),
     )
+
+
+def length_buckets(count: int, limit: int) -> tuple[int, ...]:
+    """The step counts of train.length_buckets' shorter gradient steps: ceil(T / 4^i)
+    for i = count-1 .. 1, ascending, without repeats or the full T."""
+    steps = {-(-limit // 4**i) for i in range(1, count)}
+    return tuple(sorted(n for n in steps if n < limit))
 
 
 @dataclass(frozen=True)
