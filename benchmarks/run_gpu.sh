@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|g32|g32-16|target|target-short|rk4|others|eval|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|g32|g32-16|target|target-short|rk4|others|eval|buckets|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
@@ -219,6 +219,13 @@ case "${1:-env}" in
     # halfcheetah reproductions run: 10 runs x 32 envs, QMIX and MBVD.
     bench eval_cost 560 eval_cost --env halfcheetah_6x1 --algo qmix mbvd --seeds 10 \
       --envs-per-seed 32 --eval-episodes 8 --repeats 1
+    ;;
+  buckets)
+    # About 7 minutes: hopper_3x1's updates at the start of a run (episodes of ~22 of
+    # 1000 steps) on the whole T against train.length_buckets=3 (63, 250 or 1000 steps),
+    # MBVD and QMIX at 8 seeds x 32 envs; the first chunk's compile of each.
+    bench buckets 400 train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
+      --envs-per-seed 32 --chunks 1 --iters 1 --buffer-size 1000 --length-buckets 1 3
     ;;
   env)
     P="--profiles fast p1_4 --extra-profile p1_4:1:4"

@@ -25,7 +25,7 @@ from envs.physics import PROFILES, apply_profile, load_model, prune_to_foot_cont
 from envs.robots import ROBOTS
 from envs.scenarios import Overrides, Scenario
 from envs.solver_loop import bounded_solver_loop, looped_rk4_stages
-from envs.tasks import PREV_FIELDS, TASKS
+from envs.tasks import PREV_FIELDS, TASKS, TERMINATES
 
 ASSETS = Path(__file__).parent / "assets"
 
@@ -120,6 +120,8 @@ class MultiAgentMujocoEnv:
             impl=self.physics.impl,
         )
         self._task = TASKS[robot.name]
+        # An unhealthy robot ends its episode before the limit (all but halfcheetah).
+        self.ends_early = TERMINATES[robot.name]
         # Whether a reset must run MJX's forward pass: the state, the observations or
         # the first step's reward read what it computes (a step runs its own first).
         reads = {block.field for block in self._layout.blocks} | PREV_FIELDS[robot.name]

@@ -7,8 +7,11 @@ trained on when it has all of them.
 
 Optional: ``reports_wins = True`` where an episode can be won (SMAX); its
 states then carry ``won`` (bool [], the step that won), and the trainer logs
-win rates. States always carry ``obs_state``, ``avail_actions``, ``reward``,
-``terminated`` and ``truncated``, read after every step.
+win rates. ``ends_early = True`` where episodes can terminate before
+``episode_limit`` (the trainer may then compile shorter updates for short
+batches, ``train.length_buckets``). States always carry ``obs_state``,
+``avail_actions``, ``reward``, ``terminated`` and ``truncated``, read after every
+step.
 
 Shapes: n agents, K actions (bins) per joint, O padded observation size, S
 state size, J joints per agent. Replay stores the observed state [S] alone; the

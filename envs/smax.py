@@ -119,6 +119,7 @@ class SmaxEnv:
 
     reports_wins = True
     has_action_masks = True
+    ends_early = True  # a team's elimination ends the episode
     state_is_selectable = True
 
     def __init__(self, scenario: SmaxScenario, options: SmaxOverrides):

@@ -8,7 +8,7 @@ read from the same Data fields as Gymnasium (e.g. ant's torso `xpos`, which
 MuJoCo computes before the last substep's integration) so that rewards match.
 Tasks are looked up by robot name in `TASKS`; `PREV_FIELDS` names the fields of
 `prev` each one reads (a reset may skip MJX's forward pass when those are only
-qpos and qvel, envs/env.py).
+qpos and qvel, envs/env.py); `TERMINATES` whether it can end an episode early.
 """
 
 from collections.abc import Callable
@@ -20,12 +20,16 @@ from envs.layout import read_field
 Task = Callable[..., tuple[jnp.ndarray, jnp.ndarray]]
 TASKS: dict[str, Task] = {}
 PREV_FIELDS: dict[str, frozenset[str]] = {}
+TERMINATES: dict[str, bool] = {}
 
 
-def register(name: str, prev_fields: tuple[str, ...] = ("qpos",)) -> Callable[[Task], Task]:
+def register(
+    name: str, prev_fields: tuple[str, ...] = ("qpos",), terminates: bool = True
+) -> Callable[[Task], Task]:
     def wrap(fn: Task) -> Task:
         TASKS[name] = fn
         PREV_FIELDS[name] = frozenset(prev_fields)
+        TERMINATES[name] = terminates
         return fn
 
     return wrap
@@ -39,7 +43,7 @@ def _x_velocity(prev, data, dt: float) -> jnp.ndarray:
     return (data.qpos[0] - prev.qpos[0]) / dt
 
 
-@register("halfcheetah")
+@register("halfcheetah", terminates=False)
 def halfcheetah(model, prev, data, dt):
     reward = _x_velocity(prev, data, dt) - _ctrl_cost(data, 0.1)
     return reward, jnp.array(False)

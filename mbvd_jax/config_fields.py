@@ -204,12 +204,14 @@ class TrainConfig:
         choices=TARGET_SCANS,
     )
     length_buckets: int = _f(
-        1,
+        0,
         "versions b of the gradient step, on the first ceil(T / 4^i) steps of a batch "
         "(i = b-1 .. 0); an update runs the shortest that holds every episode of every "
         "run's batch: the same losses (the rest is padding), less work where episodes "
-        "end early; each version adds a gradient step's compile. 1: the whole T only",
-        low=1,
+        "end early; each version adds a gradient step's compile. 1: the whole T only; "
+        "0: 3 where episodes can end early (all robots but halfcheetah) and T >= 200, "
+        "else 1",
+        low=0,
         high=6,
     )
     update_group: int = _f(

@@ -136,8 +136,23 @@ def build_learner(cfg: Config, env) -> Learner:
         target_scan=resolve_target_scan(cfg.train.target_scan, jax.default_backend()),
         adaptive=adaptive,
         td_lambda=any(point_config(cfg, p).train.td_lambda > 0 for p in sweep_points(cfg)),
-        length_buckets=length_buckets(cfg.train.length_buckets, env.episode_limit),
+        length_buckets=length_buckets(
+            cfg.train.length_buckets or resolve_length_buckets(env), env.episode_limit
+        ),
     )
+
+
+# Below this episode limit train.length_buckets = 0 compiles one version: the shorter
+# batches' saving is small beside the compile of another gradient step.
+AUTO_BUCKETS_MIN_LIMIT = 200
+
+
+def resolve_length_buckets(env) -> int:
+    """train.length_buckets = 0: 3 versions where the env's episodes can end before its
+    limit (``env.ends_early``, an optional member of the env contract) and the limit is
+    at least :data:`AUTO_BUCKETS_MIN_LIMIT`, else 1."""
+    early = getattr(env, "ends_early", False)
+    return 3 if early and env.episode_limit >= AUTO_BUCKETS_MIN_LIMIT else 1
 
 
 def length_buckets(count: int, limit: int) -> tuple[int, ...]:

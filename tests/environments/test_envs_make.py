@@ -156,3 +156,13 @@ def test_mujoco_compile_warnings_become_python_warnings(monkeypatch):
     assert len(record) == 1  # the known deprecation is dropped
     assert model.nu == 3
     assert mujoco.get_mju_user_warning() is None  # MuJoCo's own handler is back
+
+
+def test_only_the_halfcheetah_never_ends_early():
+    """``ends_early``: which tasks have a termination condition (Gymnasium v5's
+    healthy checks); the trainer compiles shorter updates for them."""
+    ends = {name: envs.make(name).ends_early for name in envs.list_scenarios()}
+    assert {name for name, early in ends.items() if not early} == {
+        "halfcheetah_6x1",
+        "halfcheetah_2x3",
+    }
