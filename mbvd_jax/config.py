@@ -414,6 +414,7 @@ CONFIG_FREE_KEYS = (
     "train.scan_unroll",
     "train.target_scan",
     "train.update_group",
+    "train.length_buckets",
 )
 CONFIG_FREE_SECTIONS = ("run",)
 

@@ -615,6 +615,7 @@ def test_restore_round_trip_without_buffer_and_config_check(tmp_path):
         ("train.scan_unroll", 4),
         ("train.target_scan", "paired"),
         ("train.update_group", 1),
+        ("train.length_buckets", 2),
     )
     for key, value in knobs:
         longer = C.replace_dotted(longer, key, value)
