@@ -140,20 +140,25 @@ def train_command(args: argparse.Namespace, algo: str, run_dir: Path) -> list[st
     return cmd
 
 
-def stop(proc: subprocess.Popen) -> None:
-    """Stop a training process at the deadline: the first SIGINT lets it finish the chunk
-    in flight with that chunk's evaluation and a checkpoint; a second one, if those take
-    over a minute (the checkpoint of a full buffer is the slow part), stops it at once
-    with the rows on disk; SIGKILL last."""
-    for sig, wait in ((signal.SIGINT, 60), (signal.SIGINT, 15)):
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout=wait)
-            return
-        except subprocess.TimeoutExpired:
-            pass
-    proc.kill()
-    proc.wait()
+def stop_all(procs: list[subprocess.Popen]) -> None:
+    """Stop training processes at the deadline, all at once: the first SIGINT lets each
+    finish its chunk in flight with that chunk's evaluation and a checkpoint; a second
+    one, to those still going after a minute (the checkpoint of a full buffer is the
+    slow part), stops them at once with their rows on disk; SIGKILL last."""
+    for wait in (60, 15):
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        end = time.time() + wait
+        for proc in procs:
+            try:
+                proc.wait(timeout=max(0.0, end - time.time()))
+            except subprocess.TimeoutExpired:
+                pass
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def copy_evidence(run_dir: Path, dest: Path) -> None:
@@ -211,13 +216,16 @@ def main(argv=None) -> int:
             running[algo] = (proc, time.time())
         time.sleep(args.poll)
         over = args.deadline and time.time() - start > args.deadline
+        if over:
+            stop_all([proc for proc, _ in running.values()])
         for algo, (proc, t0) in list(running.items()):
             run_dir = work / f"{algo}{variant}"
             copy_evidence(run_dir, results / f"{algo}{variant}")
-            if proc.poll() is None and over:
-                stop(proc)
             if proc.poll() is not None:
-                wall = time.time() - t0
+                # Until its last rows: a stopped run's checkpoint after them is not training.
+                csv_path = run_dir / "metrics.csv"
+                ended = csv_path.stat().st_mtime if csv_path.is_file() else time.time()
+                wall = max(ended - t0, 1e-9)
                 copy_evidence(run_dir, results / f"{algo}{variant}")
                 steps, runs = last_steps(run_dir / "metrics.csv")
                 record["runs"][algo] = {

@@ -52,7 +52,9 @@ def summarize_chunk(metrics: dict[str, np.ndarray]) -> list[dict[str, float]]:
 
 
 class MetricsWriter:
-    """Appends one row per run per log point to ``metrics.csv`` (and TensorBoard)."""
+    """Appends one row per run per log point to ``metrics.csv`` (and TensorBoard: one
+    folder of events per run, ``tensorboard/<run label>/``, so that TensorBoard shows
+    the runs as runs, overlaid on one chart per metric)."""
 
     def __init__(
         self,
@@ -60,11 +62,12 @@ class MetricsWriter:
         run_columns: list[str],
         tensorboard: bool,
         resume: bool = False,
-        resumed_from: int | None = None,
+        resumed_from: dict[str, int] | None = None,
     ):
-        """``resumed_from``: on a resume, the env step it continues from; TensorBoard then
-        hides the events an earlier process logged past it (the rows trim_metrics cut
-        from metrics.csv), as the new process logs those steps again."""
+        """``resumed_from``: on a resume, the env step each run (by label) continues
+        from; TensorBoard then hides the events an earlier process logged past it (as
+        trim_metrics cuts metrics.csv's rows), since the new process logs those steps
+        again. Per run, as runs whose episodes end early reach different steps."""
         self.path = run_dir / "metrics.csv"
         self.run_columns = run_columns
         self._fields: list[str] | None = None
@@ -72,32 +75,57 @@ class MetricsWriter:
             with self.path.open() as f:
                 header = f.readline().strip()
             self._fields = header.split(",") if header else None
-        self._tb = None
+        self._tb_root = None
+        self._tb: dict[str, Any] = {}
+        self._resumed_from = resumed_from or {}
         if tensorboard:
             try:
                 from tensorboardX import SummaryWriter
 
-                purge = None if resumed_from is None else resumed_from + 1
-                self._tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=purge)
+                self._summary_writer = SummaryWriter
+                self._tb_root = run_dir / "tensorboard"
             except ImportError:
                 print("note: tensorboardX is not installed; no TensorBoard events", file=sys.stderr)
+
+    def _events(self, label: str):
+        """The run's TensorBoard writer, opened at its first row."""
+        if label not in self._tb:
+            step = self._resumed_from.get(label)
+            self._tb[label] = self._summary_writer(
+                str(self._tb_root / label), purge_step=None if step is None else step + 1
+            )
+        return self._tb[label]
+
+    def _extend_header(self, names: list[str]) -> None:
+        """Add columns that a resumed run's rows have and the file's header lacks (a
+        metric of an option turned on at the resume): rewritten, the older rows empty
+        there."""
+        with self.path.open(newline="") as f:
+            old = list(csv.DictReader(f))
+        self._fields = self._fields + names
+        with self.path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self._fields)
+            w.writeheader()
+            w.writerows(old)
 
     def write(self, rows: list[dict[str, Any]], run_labels: list[str]) -> None:
         if not rows:
             return
+        names = {k for row in rows for k in row}
         if self._fields is None:
-            names = sorted(
-                {k for row in rows for k in row} - set(LEAD_COLUMNS) - set(self.run_columns)
-            )
+            names = sorted(names - set(LEAD_COLUMNS) - set(self.run_columns))
             self._fields = LEAD_COLUMNS[:2] + self.run_columns + LEAD_COLUMNS[2:] + names
             with self.path.open("w", newline="") as f:
                 csv.writer(f).writerow(self._fields)
+        elif names - set(self._fields):
+            self._extend_header(sorted(names - set(self._fields)))
         with self.path.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self._fields, extrasaction="ignore")
+            w = csv.DictWriter(f, fieldnames=self._fields)
             for row in rows:
                 w.writerow({k: _fmt(row.get(k, "")) for k in self._fields})
-        if self._tb is not None:
+        if self._tb_root is not None:
             for row, label in zip(rows, run_labels, strict=True):
+                events = self._events(label)
                 step = int(row["env_steps"])
                 for key, value in row.items():
                     if (
@@ -105,12 +133,12 @@ class MetricsWriter:
                         and key not in ("run", "seed")
                         and not (isinstance(value, float) and math.isnan(value))
                     ):
-                        self._tb.add_scalar(f"{label}/{key}", value, step)
-            self._tb.flush()
+                        events.add_scalar(key, value, step)
+                events.flush()
 
     def close(self) -> None:
-        if self._tb is not None:
-            self._tb.close()
+        for events in self._tb.values():
+            events.close()
 
 
 def _fmt(v):

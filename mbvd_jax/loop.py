@@ -86,7 +86,12 @@ def stop_on_interrupt():
     delivers no signals, it installs nothing.
     """
     stop = StopRequest()
-    if threading.current_thread() is not threading.main_thread():
+    # Nothing to catch outside the main thread (Python delivers no signals there) or
+    # where SIGINT is ignored (a background job of a shell script keeps ignoring it).
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    ):
         yield stop
         return
 
@@ -94,17 +99,20 @@ def stop_on_interrupt():
         if stop.requested:
             raise KeyboardInterrupt
         stop.requested = True
-        print(
-            "interrupt: stopping after this chunk, with its rows, evaluation and a "
-            "checkpoint; interrupt again to stop now",
-            file=sys.stderr,
+        # os.write, not print: a handler that prints while the interrupted code is
+        # printing to the same stream (the progress bar) raises a reentrant-call error.
+        os.write(
+            2,
+            b"interrupt: stopping after this chunk, with its rows, evaluation and a "
+            b"checkpoint; interrupt again to stop now\n",
         )
 
     previous = signal.signal(signal.SIGINT, handler)
     try:
         yield stop
     finally:
-        signal.signal(signal.SIGINT, previous)
+        # None: a handler installed outside Python, which Python cannot put back.
+        signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
 
 
 def _restore_for_resume(manager, template, step: int | None):
@@ -213,7 +221,9 @@ def train(
         list(runs[0].point),
         cfg.run.tensorboard,
         resume=resume,
-        resumed_from=int(np.min(np.asarray(ts.env_steps))) if resume else None,
+        resumed_from=(
+            dict(zip(labels, np.asarray(ts.env_steps).tolist(), strict=True)) if resume else None
+        ),
     )
 
     def write_rows(rows, evaluation):
@@ -242,6 +252,11 @@ def train(
     stopping = False
     try:
         while steps < cfg.train.total_steps and (max_chunks is None or chunks < max_chunks):
+            if stop.requested and waiting is None:
+                # Requested after the last chunk's check (in its evaluation or save):
+                # no need for another chunk, unless one is to play a waiting evaluation.
+                stopping = True
+                break
             t0 = time.perf_counter()
             test = None
             if cfg.run.fused_eval:

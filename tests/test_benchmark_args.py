@@ -103,3 +103,40 @@ def test_reproduce_counts_every_run_of_a_sweep(tmp_path):
     rows += [f"{r},{r % 2},{0.8 * (r // 2)},{s}" for s in (32000, 64000) for r in range(4)]
     metrics.write_text("\n".join(rows) + "\n")
     assert reproduce.last_steps(metrics) == (64000, 4)
+
+
+def test_reproduce_stops_every_run_at_once(tmp_path):
+    """At the deadline every training process gets its SIGINT at once, not after the
+    one before it has finished stopping (here the first takes 2 s to stop)."""
+    import importlib.util
+    import subprocess
+    import sys
+    import time
+
+    spec = importlib.util.spec_from_file_location("reproduce", BENCHMARKS / "reproduce.py")
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+    script = (
+        "import signal, sys, time\n"
+        "def stop(*_):\n"
+        "    open(sys.argv[1], 'w').write(repr(time.time()))\n"
+        "    time.sleep(float(sys.argv[2]))\n"
+        "    sys.exit(130)\n"
+        "signal.signal(signal.SIGINT, stop)\n"
+        "print('ready', flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", script, str(tmp_path / f"{i}.t"), str(linger)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for i, linger in enumerate((2.0, 0.0))
+    ]
+    assert all(p.stdout.readline().strip() == "ready" for p in procs)
+    t0 = time.time()
+    reproduce.stop_all(procs)
+    assert [p.returncode for p in procs] == [130, 130]
+    got = [float((tmp_path / f"{i}.t").read_text()) for i in range(2)]
+    assert abs(got[1] - got[0]) < 1.0 and time.time() - t0 < 10

@@ -140,9 +140,9 @@ def test_stopped_and_resumed_run_matches_a_straight_run(straight, stopped, tmp_p
     # Latest two kept; the end of the run is saved.
     assert saved_steps(run_dir) == [144, 160]
     # Its TensorBoard events hide any an earlier process logged past step 80.
-    assert session_starts(run_dir / "tensorboard") == [81]
-    shown = tensorboard_view(run_dir / "tensorboard")
-    assert [step for step, _ in shown["seed0/loss_td"]] == list(range(96, 161, 16))
+    assert session_starts(run_dir / "tensorboard" / "seed0") == [81]
+    shown = tensorboard_view(run_dir / "tensorboard" / "seed1")
+    assert [step for step, _ in shown["loss_td"]] == list(range(96, 161, 16))
 
 
 def truncate_an_array_file(step_dir: Path) -> None:
@@ -296,7 +296,7 @@ def interrupt_in_chunk(monkeypatch, when: int, times: int = 1) -> None:
 
 
 def test_an_interrupt_stops_after_the_chunk_with_its_evaluation_and_a_checkpoint(
-    straight, tmp_path, monkeypatch, capsys
+    straight, tmp_path, monkeypatch, capfd
 ):
     """SIGINT during the chunk that ends at step 64 (an evaluation step, fused): the
     chunk finishes, its evaluation plays on its own, a checkpoint is saved at 64 and
@@ -308,7 +308,7 @@ def test_an_interrupt_stops_after_the_chunk_with_its_evaluation_and_a_checkpoint
     env = CoordinationGame(episode_limit=4)
     first = train(cfg, run_dir, env=env)
     assert signal.getsignal(signal.SIGINT) is before
-    assert "interrupt: stopping after this chunk" in capsys.readouterr().err
+    assert "interrupt: stopping after this chunk" in capfd.readouterr().err  # written to fd 2
     assert first.interrupted and first.env_steps == 64
     assert saved_steps(run_dir) == [48, 64]
     rows = metric_rows(run_dir)
@@ -337,6 +337,22 @@ def test_a_second_interrupt_stops_at_once(tmp_path, monkeypatch):
     rows = metric_rows(run_dir)
     assert [int(r["env_steps"]) for r in rows] == [16, 16, 32, 32]
     assert not any(r["test_return"] for r in rows)
+
+
+def test_an_ignored_interrupt_stays_ignored():
+    """A process started with SIGINT ignored (a background job of a shell script)
+    keeps ignoring it while it trains."""
+    from mbvd_jax.loop import stop_on_interrupt
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with stop_on_interrupt() as stop:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            signal.raise_signal(signal.SIGINT)
+            assert not stop.requested
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_the_cli_exits_130_naming_the_step_after_an_interrupt(tmp_path, monkeypatch, capsys):
@@ -671,21 +687,43 @@ def tensorboard_view(folder: Path) -> dict[str, list[tuple[int, float]]]:
 
 
 def test_tensorboard_hides_the_steps_a_resume_logs_again(tmp_path):
-    """metrics.csv loses its rows past the restored step (trim_metrics); TensorBoard's
-    events of those steps are hidden by the resumed writer, so each step shows once:
-    the resumed run's value."""
+    """metrics.csv loses its rows past the restored checkpoint (trim_metrics); each
+    run's TensorBoard events past its own restored step are hidden by the resumed
+    writer, so each step shows once, the resumed run's value. Run b's episodes end
+    sooner, so it is further along at the same checkpoint."""
+    a = lambda step, x: {"env_steps": step, "episodes": step // 100, "x": x}
+    b = lambda step, x: {"env_steps": 3 * step, "episodes": step // 100, "x": x}
     first = MetricsWriter(tmp_path, [], tensorboard=True)
-    for step in (16, 32, 48):
-        first.write([{"env_steps": step, "episodes": step // 4, "x": 1.0}], ["a"])
+    for step in (100, 200, 300):
+        first.write([a(step, 1.0), b(step, 1.0)], ["a", "b"])
     first.close()
     time.sleep(1.1)  # event files are named by the second they open in
-    again = MetricsWriter(tmp_path, [], tensorboard=True, resume=True, resumed_from=16)
-    for step in (32, 48, 64):
-        again.write([{"env_steps": step, "episodes": step // 4, "x": 2.0}], ["a"])
+    again = MetricsWriter(
+        tmp_path, [], tensorboard=True, resume=True, resumed_from={"a": 200, "b": 600}
+    )
+    for step in (300, 400):
+        again.write([a(step, 2.0), b(step, 2.0)], ["a", "b"])
     again.close()
-    assert len(list((tmp_path / "tensorboard").iterdir())) == 2
-    shown = tensorboard_view(tmp_path / "tensorboard")["a/x"]
-    assert shown == [(16, 1.0), (32, 2.0), (48, 2.0), (64, 2.0)]
+    folder = tmp_path / "tensorboard"
+    assert sorted(p.name for p in folder.iterdir()) == ["a", "b"]
+    assert tensorboard_view(folder / "a")["x"] == [(100, 1.0), (200, 1.0), (300, 2.0), (400, 2.0)]
+    assert tensorboard_view(folder / "b")["x"] == [(300, 1.0), (600, 1.0), (900, 2.0), (1200, 2.0)]
+
+
+def test_a_resume_that_logs_a_new_metric_adds_its_column(tmp_path):
+    """A metric the resumed run logs and the file lacks (an option turned on at the
+    resume, e.g. train.length_buckets' update_steps) gets a column; older rows are empty
+    there, and nothing else changes."""
+    row = lambda step, **extra: {"env_steps": step, "episodes": step, "x": 1.0, **extra}
+    first = MetricsWriter(tmp_path, [], tensorboard=False)
+    first.write([row(1)], ["a"])
+    again = MetricsWriter(tmp_path, [], tensorboard=False, resume=True)
+    again.write([row(2, update_steps=63.0)], ["a"])
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert [(r["env_steps"], r["x"], r["update_steps"]) for r in rows] == [
+        ("1", "1", ""),
+        ("2", "1", "63"),
+    ]
 
 
 SIGKILL_SCRIPT = textwrap.dedent("""

@@ -436,7 +436,10 @@ def batch_prefix(batch: Episode, steps: int) -> Episode:
     """A time-major batch cut to its first ``steps`` steps and the state after them.
 
     The loss on it equals the loss on the whole batch when no episode is longer
-    (everything after an episode's last step is masked padding).
+    (everything after an episode's last step is masked padding). MBVD's latent noise
+    over the shorter batch is the first rows of the whole batch's because JAX's
+    threefry keys are partitionable (``jax_threefry_partitionable``, the default
+    since JAX 0.5); with that flag off the two draw other noise.
     """
     return batch.replace(
         state=batch.state[: steps + 1],
