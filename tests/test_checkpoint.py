@@ -339,6 +339,31 @@ def test_a_second_interrupt_stops_at_once(tmp_path, monkeypatch):
     assert not any(r["test_return"] for r in rows)
 
 
+def test_an_interrupt_between_chunks_stops_before_the_next(tmp_path, monkeypatch):
+    """SIGINT during step 32's evaluation (played on its own, after that chunk's
+    check): the run stops there, saved at 32, without another chunk."""
+    import mbvd_jax.loop as loop_mod
+
+    real = loop_mod.make_train
+
+    def make_train(cfg, env):
+        trainer = real(cfg, env)
+
+        def evaluate_stats(ts, key):
+            signal.raise_signal(signal.SIGINT)
+            return trainer.evaluate_stats(ts, key)
+
+        return dataclasses.replace(trainer, evaluate_stats=evaluate_stats)
+
+    monkeypatch.setattr(loop_mod, "make_train", make_train)
+    cfg = toy_config()
+    run_dir = new_dir(cfg, tmp_path / "run")
+    result = train(cfg, run_dir, env=CoordinationGame(episode_limit=4))
+    assert result.interrupted and result.env_steps == 32
+    assert saved_steps(run_dir) == [32]
+    assert [int(r["env_steps"]) for r in metric_rows(run_dir)] == [16, 16, 32, 32]
+
+
 def test_an_ignored_interrupt_stays_ignored():
     """A process started with SIGINT ignored (a background job of a shell script)
     keeps ignoring it while it trains."""
