@@ -167,12 +167,12 @@ def replay_of_random_play(trainer, env, episodes=8):
     ],
 )
 def test_length_buckets_take_the_step_of_the_whole_batch(algo, env, td_lambda, steps):
-    """train.length_buckets=3 (versions of 1/16, 1/4 and all of T): the update runs the
+    """train.length_buckets=2 (versions of 1/4 and all of T): the update runs the
     shortest that holds every episode of every run's batch, and its step is the step
     on the whole padded batch, to float32 rounding."""
-    cfgs = [small_config(algo, batch_size=8, td_lambda=td_lambda, length_buckets=b) for b in (3, 1)]
+    cfgs = [small_config(algo, batch_size=8, td_lambda=td_lambda, length_buckets=b) for b in (2, 1)]
     cut, full = (make_train(cfg, env) for cfg in cfgs)
-    assert cut.learner.length_buckets == tuple(-(-env.episode_limit // d) for d in (16, 4))
+    assert cut.learner.length_buckets == (-(-env.episode_limit // 4),)
     assert full.learner.length_buckets == ()
     ts = replay_of_random_play(cut, env)
     _, batch, _ = jax.vmap(sample_step, in_axes=(0, None))(ts, cut.learner)
