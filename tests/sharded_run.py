@@ -55,11 +55,20 @@ def main(devices: int, out: str) -> None:
             # Raw states, as the other toy-game tests (test_program.py): normalised, one
             # run per device and four vmapped runs drifted 9e-3 apart in the kernel
             # over this run, past what the rounding bound below allows.
-            "train": {"seeds": 4, "buffer_size": 64, "batch_size": 8, "normalize": False},
+            "train": {
+                "seeds": 4,
+                "buffer_size": 64,
+                "batch_size": 8,
+                "normalize": False,
+                # Episodes of 2 of 8 steps: every update takes the 2-step version, its
+                # choice made over the runs of every device.
+                "length_buckets": 2,
+            },
             "run": {"log_every": 80, "devices": devices},
         }
     )
-    trainer = make_train(cfg, CoordinationGame())
+    trainer = make_train(cfg, CoordinationGame(episode_limit=8, terminate_at=2))
+    assert trainer.learner.length_buckets == (2,)
     ts = shard_runs(trainer.init(), devices)
     placed = devices_of(ts)
     for _ in range(2):
@@ -100,6 +109,7 @@ def main(devices: int, out: str) -> None:
         restored_equal=restored_equal,
         restored_devices=restored_devices,
         resumed_equal=same(next_live, next_restored),
+        update_steps=np.asarray(metrics["update_steps"]),
         fused_equal=fused_equal,
         fused_devices=fused_devices,
         fused_trains_as_chunk=fused_trains_as_chunk,

@@ -54,6 +54,7 @@ def test_four_devices_match_one(tmp_path):
         # The fused evaluation plays on the sharded carry as on its own, and keeps it sharded.
         assert bool(r["fused_equal"]) and bool(r["fused_trains_as_chunk"]), devices
         assert int(r["fused_devices"]) == devices
+        assert (r["update_steps"] == 2).all()  # the short version, chosen across devices
     # One run per device instead of four vmapped on one changes XLA's batching of
     # the float32 kernels, so values agree to rounding (amplified by training), not
     # bit for bit; greedy returns are identical. The losses of the last iterations
