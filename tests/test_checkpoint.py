@@ -235,23 +235,12 @@ def test_a_fused_run_stopped_while_its_evaluation_waits_keeps_the_chunk_rows(
 ):
     """Interrupted in the chunk that would play step 32's evaluation: step 32's rows
     are logged without their test columns, nothing else lost or changed."""
-    import mbvd_jax.loop as loop_mod
 
-    real = loop_mod.make_train
+    def third_raises(call):
+        if call == 3:
+            raise KeyboardInterrupt
 
-    def make_train(cfg, env):
-        trainer = real(cfg, env)
-        calls = []
-
-        def chunk_eval(ts, keys, active):
-            calls.append(1)
-            if len(calls) == 3:
-                raise KeyboardInterrupt
-            return trainer.chunk_eval(ts, keys, active)
-
-        return dataclasses.replace(trainer, chunk_eval=chunk_eval)
-
-    monkeypatch.setattr(loop_mod, "make_train", make_train)
+    before_trainer_calls(monkeypatch, "chunk_eval", third_raises)
     cfg = toy_config(fused_eval=True)
     run_dir = new_dir(cfg, tmp_path / "run")
     with pytest.raises(KeyboardInterrupt):
@@ -268,9 +257,9 @@ def test_a_fused_run_stopped_while_its_evaluation_waits_keeps_the_chunk_rows(
         }
 
 
-def interrupt_in_chunk(monkeypatch, when: int, times: int = 1) -> None:
-    """Make the ``when``-th chunk of the next train() call receive ``times`` SIGINTs as it
-    starts (fused evaluation: every chunk is a chunk_eval call)."""
+def before_trainer_calls(monkeypatch, method: str, before) -> None:
+    """Make the trainer of the next train() call run ``before(n)`` ahead of its n-th
+    call of ``method`` (n from 1)."""
     import mbvd_jax.loop as loop_mod
 
     real = loop_mod.make_train
@@ -279,20 +268,30 @@ def interrupt_in_chunk(monkeypatch, when: int, times: int = 1) -> None:
         trainer = real(cfg, env)
         calls = []
 
-        def chunk_eval(ts, keys, active):
+        def wrapped(*args):
             calls.append(1)
-            if len(calls) == when:
-                signal.raise_signal(signal.SIGINT)
-                for _ in range(times - 1):
-                    # The handler itself: a raised signal's handler runs at Python's
-                    # next check, which may fall inside a gc callback that swallows
-                    # the KeyboardInterrupt a second one raises.
-                    signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
-            return trainer.chunk_eval(ts, keys, active)
+            before(len(calls))
+            return getattr(trainer, method)(*args)
 
-        return dataclasses.replace(trainer, chunk_eval=chunk_eval)
+        return dataclasses.replace(trainer, **{method: wrapped})
 
     monkeypatch.setattr(loop_mod, "make_train", make_train)
+
+
+def interrupt_in_chunk(monkeypatch, when: int, times: int = 1) -> None:
+    """Make the ``when``-th chunk of the next train() call receive ``times`` SIGINTs as it
+    starts (fused evaluation: every chunk is a chunk_eval call)."""
+
+    def interrupt(call):
+        if call == when:
+            signal.raise_signal(signal.SIGINT)
+            for _ in range(times - 1):
+                # The handler itself: a raised signal's handler runs at Python's next
+                # check, which may fall inside a gc callback that swallows the
+                # KeyboardInterrupt a second one raises.
+                signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
+
+    before_trainer_calls(monkeypatch, "chunk_eval", interrupt)
 
 
 def test_an_interrupt_stops_after_the_chunk_with_its_evaluation_and_a_checkpoint(
@@ -342,20 +341,9 @@ def test_a_second_interrupt_stops_at_once(tmp_path, monkeypatch):
 def test_an_interrupt_between_chunks_stops_before_the_next(tmp_path, monkeypatch):
     """SIGINT during step 32's evaluation (played on its own, after that chunk's
     check): the run stops there, saved at 32, without another chunk."""
-    import mbvd_jax.loop as loop_mod
-
-    real = loop_mod.make_train
-
-    def make_train(cfg, env):
-        trainer = real(cfg, env)
-
-        def evaluate_stats(ts, key):
-            signal.raise_signal(signal.SIGINT)
-            return trainer.evaluate_stats(ts, key)
-
-        return dataclasses.replace(trainer, evaluate_stats=evaluate_stats)
-
-    monkeypatch.setattr(loop_mod, "make_train", make_train)
+    before_trainer_calls(
+        monkeypatch, "evaluate_stats", lambda call: signal.raise_signal(signal.SIGINT)
+    )
     cfg = toy_config()
     run_dir = new_dir(cfg, tmp_path / "run")
     result = train(cfg, run_dir, env=CoordinationGame(episode_limit=4))
