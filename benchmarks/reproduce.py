@@ -227,7 +227,7 @@ def main(argv=None) -> int:
                 ended = csv_path.stat().st_mtime if csv_path.is_file() else time.time()
                 wall = max(ended - t0, 1e-9)
                 copy_evidence(run_dir, results / f"{algo}{variant}")
-                steps, runs = last_steps(run_dir / "metrics.csv")
+                steps, runs = last_steps(csv_path)
                 record["runs"][algo] = {
                     "returncode": proc.returncode,
                     "wall_s": round(wall, 1),

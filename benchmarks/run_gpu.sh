@@ -221,10 +221,10 @@ case "${1:-env}" in
       --envs-per-seed 32 --eval-episodes 8 --repeats 1
     ;;
   buckets)
-    # About 7 minutes: hopper_3x1's updates at the start of a run (episodes of ~22 of
-    # 1000 steps) on the whole T against train.length_buckets=3 (63, 250 or 1000 steps),
-    # MBVD and QMIX at 8 seeds x 32 envs; the first chunk's compile of each.
-    bench buckets 400 train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
+    # About 9 minutes (four first chunks of 60-120 s each): hopper_3x1's updates at the
+    # start of a run (episodes of ~22 of 1000 steps) on the whole T against
+    # train.length_buckets=3 (63, 250 or 1000 steps), MBVD and QMIX at 8 seeds x 32 envs.
+    bench buckets 520 train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
       --envs-per-seed 32 --chunks 1 --iters 1 --buffer-size 1000 --length-buckets 1 3
     ;;
   env)

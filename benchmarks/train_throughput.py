@@ -196,22 +196,24 @@ def _fmt(row: dict, key: str, spec: str) -> str:
 def print_table(rows: list[dict]) -> None:
     """The rows as a markdown table."""
     print(
-        "\n| env | physics | algo | target scan | seeds | E | dev | group | agg steps/s "
-        "| update s | in-loop update s | iter s | first chunk s (trace / XLA) | B/step |"
+        "\n| env | physics | algo | target scan | seeds | E | dev | group | buckets "
+        "| agg steps/s | update s | in-loop update s | iter s | first chunk s (trace / XLA) "
+        "| B/step |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "error" in r:
             print(
                 f"| {r['env']} | {r['physics']} | {r['algo']} | {r['target_scan']} | "
                 f"{r['seeds']} | {r['envs_per_seed']} | {r['devices']} | {r['update_group']} | "
-                f"{r['error'][:60]} |"
+                f"{r['length_buckets']} | {r['error'][:60]} |"
             )
             continue
         print(
             f"| {r['env']} | {r['physics']} | {r['algo']} | {r['target_scan']} | {r['seeds']} | "
             f"{r['envs_per_seed']} | {r['devices']} | {r['update_group'] or r['seeds']} | "
-            f"{_fmt(r, 'aggregate_sps', ',.0f')} | {_fmt(r, 'update_s', '.3f')} | "
+            f"{r['length_buckets']} | {_fmt(r, 'aggregate_sps', ',.0f')} | "
+            f"{_fmt(r, 'update_s', '.3f')} | "
             f"{_fmt(r, 'in_loop_update_s', '.3f')} | {_fmt(r, 'iteration_s', '.2f')} | "
             f"{r['compile_first_chunk_s']:.0f} "
             f"({r['first_chunk_trace_s']:.0f} / {r['first_chunk_compile_s']:.0f}) | "

@@ -75,25 +75,24 @@ class MetricsWriter:
             with self.path.open() as f:
                 header = f.readline().strip()
             self._fields = header.split(",") if header else None
-        self._tb_root = None
-        self._tb: dict[str, Any] = {}
-        self._resumed_from = resumed_from or {}
+        self._tb: dict[str, Any] = {}  # run label -> its open SummaryWriter
+        self._open_events = None  # run label -> a new SummaryWriter; None: no TensorBoard
         if tensorboard:
             try:
                 from tensorboardX import SummaryWriter
-
-                self._summary_writer = SummaryWriter
-                self._tb_root = run_dir / "tensorboard"
             except ImportError:
                 print("note: tensorboardX is not installed; no TensorBoard events", file=sys.stderr)
+            else:
+                resumed = resumed_from or {}
+                self._open_events = lambda label: SummaryWriter(
+                    str(run_dir / "tensorboard" / label),
+                    purge_step=resumed[label] + 1 if label in resumed else None,
+                )
 
     def _events(self, label: str):
         """The run's TensorBoard writer, opened at its first row."""
         if label not in self._tb:
-            step = self._resumed_from.get(label)
-            self._tb[label] = self._summary_writer(
-                str(self._tb_root / label), purge_step=None if step is None else step + 1
-            )
+            self._tb[label] = self._open_events(label)
         return self._tb[label]
 
     def _extend_header(self, names: list[str]) -> None:
@@ -113,17 +112,17 @@ class MetricsWriter:
             return
         names = {k for row in rows for k in row}
         if self._fields is None:
-            names = sorted(names - set(LEAD_COLUMNS) - set(self.run_columns))
-            self._fields = LEAD_COLUMNS[:2] + self.run_columns + LEAD_COLUMNS[2:] + names
+            rest = sorted(names - set(LEAD_COLUMNS) - set(self.run_columns))
+            self._fields = LEAD_COLUMNS[:2] + self.run_columns + LEAD_COLUMNS[2:] + rest
             with self.path.open("w", newline="") as f:
                 csv.writer(f).writerow(self._fields)
-        elif names - set(self._fields):
-            self._extend_header(sorted(names - set(self._fields)))
+        elif new := sorted(names - set(self._fields)):
+            self._extend_header(new)
         with self.path.open("a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=self._fields)
             for row in rows:
                 w.writerow({k: _fmt(row.get(k, "")) for k in self._fields})
-        if self._tb_root is not None:
+        if self._open_events is not None:
             for row, label in zip(rows, run_labels, strict=True):
                 events = self._events(label)
                 step = int(row["env_steps"])

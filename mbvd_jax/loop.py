@@ -70,8 +70,10 @@ class TrainResult:
     interrupted: bool = False  # stopped early by an interrupt (its checkpoint saved)
 
 
+@dataclass
 class StopRequest:
-    """Whether training should stop after the chunk in flight (see :func:`stop_on_interrupt`)."""
+    """Whether training should stop after the chunk in flight (see :func:`stop_on_interrupt`);
+    mutable: a signal handler sets it while the loop runs."""
 
     requested: bool = False
 

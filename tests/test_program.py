@@ -1,5 +1,7 @@
 """The compiled trainer on a small cooperative task: learning, seeds, determinism."""
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,8 +10,8 @@ from toy_env import CoordinationGame, MaskedDuel
 
 from mbvd_jax import config as C
 from mbvd_jax.core.collect import collect
-from mbvd_jax.core.learner import sample_step, update_step_groups
-from mbvd_jax.core.program import make_train
+from mbvd_jax.core.learner import length_version, sample_step, update_step_groups
+from mbvd_jax.core.program import length_buckets, make_train, resolve_length_buckets
 from mbvd_jax.core.replay import buffer_add
 
 
@@ -98,6 +100,17 @@ def test_sweep_runs_every_value_in_one_program():
     assert np.asarray(m["env_steps"]).shape == (4, trainer.iterations_per_chunk)
 
 
+def replay_of_random_play(trainer, env, episodes=8):
+    """The trainer's fresh carry with ``episodes`` random-play episodes in each run's replay."""
+
+    def fill(t, key):
+        played, _ = collect(env, trainer.learner.agent, t.params["agent"], None, 1.0, key, episodes)
+        return t.replace(buffer=buffer_add(t.buffer, played))
+
+    runs = len(trainer.runs)
+    return jax.jit(jax.vmap(fill))(trainer.init(), jax.random.split(jax.random.key(0), runs))
+
+
 @pytest.mark.slow
 def test_update_groups_take_the_same_step():
     """An MBVD gradient step of 4 runs taken 2 runs at a time (train.update_group) is
@@ -108,12 +121,7 @@ def test_update_groups_take_the_same_step():
     env = CoordinationGame(episode_limit=4)
     cfg = small_config("mbvd", seeds=4, batch_size=8, envs_per_seed=2)
     trainer = make_train(cfg, env)
-
-    def fill(t, key):  # a batch of random-play episodes in each run's replay
-        episodes, _ = collect(env, trainer.learner.agent, t.params["agent"], None, 1.0, key, 8)
-        return t.replace(buffer=buffer_add(t.buffer, episodes))
-
-    ts = jax.jit(jax.vmap(fill))(trainer.init(), jax.random.split(jax.random.key(0), 4))
+    ts = replay_of_random_play(trainer, env)
     tx = trainer.learner.optimizer(cfg.train.rms_decay, cfg.train.rms_eps)
     step = {
         g: jax.jit(lambda s, g=g: update_step_groups(s, tx, trainer.learner, g))(ts) for g in (4, 2)
@@ -137,17 +145,6 @@ def test_update_groups_take_the_same_step():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     for k in m4:
         np.testing.assert_allclose(m_g[k], m4[k], rtol=1e-5, atol=1e-6)
-
-
-def replay_of_random_play(trainer, env, episodes=8):
-    """The trainer's fresh carry with ``episodes`` random-play episodes in each run's replay."""
-
-    def fill(t, key):
-        played, _ = collect(env, trainer.learner.agent, t.params["agent"], None, 1.0, key, episodes)
-        return t.replace(buffer=buffer_add(t.buffer, played))
-
-    runs = len(trainer.runs)
-    return jax.jit(jax.vmap(fill))(trainer.init(), jax.random.split(jax.random.key(0), runs))
 
 
 @pytest.mark.parametrize(
@@ -192,18 +189,11 @@ def test_length_buckets_take_the_step_of_the_whole_batch(algo, env, td_lambda, s
 
 
 def test_length_buckets_are_quarters_down_from_the_limit():
-    from mbvd_jax.core.learner import length_version
-    from mbvd_jax.core.program import length_buckets
-
     assert length_buckets(1, 1000) == ()
     assert length_buckets(3, 1000) == (63, 250)
     assert length_buckets(4, 100) == (2, 7, 25)
     assert length_buckets(6, 16) == (1, 4)  # no repeats, nothing as long as T
     # train.length_buckets = 0: 3 where episodes end early and are long enough to pay.
-    from types import SimpleNamespace
-
-    from mbvd_jax.core.program import resolve_length_buckets
-
     auto = lambda **env: resolve_length_buckets(SimpleNamespace(**env))
     assert auto(ends_early=True, episode_limit=1000) == 3
     assert auto(ends_early=True, episode_limit=199) == 1

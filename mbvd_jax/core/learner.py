@@ -384,39 +384,40 @@ def update_step_groups(
     ts, batch, k_loss = jax.vmap(sample_step, in_axes=(0, None))(ts, learner)
     x = jax.vmap(learn_slice, in_axes=(0, 0, 0, None))(ts, batch, k_loss, learner)
 
-    def steps_of(prefix: int | None):
-        """The runs' gradient steps on their batches' first ``prefix`` steps (None: all)."""
-        cut = (
-            (lambda s: s)
-            if prefix is None
-            else (lambda s: s.replace(batch=batch_prefix(s.batch, prefix)))
-        )
-        step = jax.vmap(lambda s: gradient_step(cut(s), tx, learner))
+    def steps_on(prefix: int | None):
+        """The runs' gradient steps on their batches' first ``prefix`` steps (None: all),
+        ``group`` runs at a time."""
 
-        def run(x):
-            if group >= runs:
-                return step(x)
-            loops = runs // group
-            # [R, ...] -> [loops, group, ...]: run r = i * loops + k sits at [k, i], so
-            # loop trip k takes the runs k, k + loops, k + 2 * loops, ...
-            split = lambda a: jnp.swapaxes(a.reshape(group, loops, *a.shape[1:]), 0, 1)
-            join = lambda a: jnp.swapaxes(a, 0, 1).reshape(runs, *a.shape[2:])
-            return jax.tree.map(join, jax.lax.map(step, jax.tree.map(split, x)))
+        def one(s: LearnSlice):
+            if prefix is not None:
+                s = s.replace(batch=batch_prefix(s.batch, prefix))
+            return gradient_step(s, tx, learner)
 
-        return run
+        return lambda x: in_groups(jax.vmap(one), x, group, runs)
 
     if not learner.length_buckets:
-        params, opt_state, metrics = steps_of(None)(x)
+        params, opt_state, metrics = steps_on(None)(x)
     else:
         # One choice for all runs, made outside their vmap so that it stays a branch
         # (a per-run choice would be a select that runs every version).
         which = length_version(learner.length_buckets, longest_episode(x.batch))
-        versions = [steps_of(n) for n in learner.length_buckets] + [steps_of(None)]
+        versions = [steps_on(n) for n in learner.length_buckets] + [steps_on(None)]
         params, opt_state, metrics = jax.lax.switch(which, versions, x)
-        limit = x.batch.filled.shape[1]
-        lengths = jnp.asarray((*learner.length_buckets, limit), jnp.float32)
+        lengths = jnp.asarray((*learner.length_buckets, x.batch.filled.shape[1]), jnp.float32)
         metrics = {**metrics, "update_steps": jnp.broadcast_to(lengths[which], (runs,))}
     return jax.vmap(apply_step)(ts, params, opt_state, metrics), metrics
+
+
+def in_groups(step, x, group: int, runs: int):
+    """``step`` (vmapped over the run axis) of the ``runs`` runs in ``x``, ``group`` at
+    a time in a loop. Group k holds the runs k, k + loops, k + 2 * loops, ...: run
+    r = i * loops + k sits at [k, i] of the [loops, group, ...] split."""
+    if group >= runs:
+        return step(x)
+    loops = runs // group
+    split = lambda a: jnp.swapaxes(a.reshape(group, loops, *a.shape[1:]), 0, 1)
+    join = lambda a: jnp.swapaxes(a, 0, 1).reshape(runs, *a.shape[2:])
+    return jax.tree.map(join, jax.lax.map(step, jax.tree.map(split, x)))
 
 
 def length_version(buckets: tuple[int, ...], longest: jax.Array) -> jax.Array:
