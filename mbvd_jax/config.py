@@ -10,7 +10,6 @@ Loading is strict: an unknown key, a wrong type or an out-of-range value raises
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import json
 import math
 import typing
@@ -32,6 +31,11 @@ from mbvd_jax.config_fields import (  # noqa: F401 (the schema, re-exported)
     ModelConfig,
     RunConfig,
     TrainConfig,
+    point_config,
+    replace_dotted,
+    resolve_update_group,
+    run_count,
+    sweep_points,
 )
 
 
@@ -256,13 +260,6 @@ def sweepable_fields() -> list[str]:
     return out
 
 
-def replace_dotted(cfg, key: str, value):
-    head, _, rest = key.partition(".")
-    if not rest:
-        return dataclasses.replace(cfg, **{head: value})
-    return dataclasses.replace(cfg, **{head: replace_dotted(getattr(cfg, head), rest, value)})
-
-
 def _check_point(cfg: Config, where: str) -> None:
     if cfg.train.eps_finish > cfg.train.eps_start:
         raise ConfigError(f"train.eps_finish must not exceed train.eps_start{where}")
@@ -309,40 +306,6 @@ def validate(cfg: Config) -> None:
     for point in sweep_points(cfg):
         where = f" (at sweep point {point})" if point else ""
         _check_point(point_config(cfg, point), where)
-
-
-def resolve_update_group(group: int, num_runs: int) -> int:
-    """Runs whose gradient steps run side by side: ``group`` (0 = all ``num_runs``).
-
-    ConfigError unless it divides the runs (sweep points x seeds)."""
-    group = group or num_runs
-    if num_runs % group:
-        raise ConfigError(
-            f"train.update_group={group} does not divide the {num_runs} runs (sweep points "
-            f"x seeds); choose a divisor of {num_runs} (0 = all at once)"
-        )
-    return group
-
-
-def sweep_points(cfg: Config) -> list[dict[str, Any]]:
-    """Every combination of swept values, as ``{dotted key: value}`` (one entry if no sweep)."""
-    keys = list(cfg.sweep)
-    return [
-        dict(zip(keys, combo, strict=True))
-        for combo in itertools.product(*(cfg.sweep[k] for k in keys))
-    ]
-
-
-def run_count(cfg: Config) -> int:
-    """Runs trained side by side: sweep points times seeds (the leading axis R)."""
-    return len(sweep_points(cfg)) * cfg.train.seeds
-
-
-def point_config(cfg: Config, point: dict[str, Any]) -> Config:
-    """The config of one sweep point: its swept values set, no sweep left."""
-    for key, value in point.items():
-        cfg = replace_dotted(cfg, key, value)
-    return dataclasses.replace(cfg, sweep={})
 
 
 def describe(cls=Config, prefix: str = "") -> list[str]:

@@ -9,6 +9,8 @@ overrides and validation are in mbvd_jax/config.py, which re-exports these.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -293,3 +295,48 @@ class Config:
     sweep: dict = field(
         default_factory=dict, metadata={"help": "dotted sweepable field -> list of values"}
     )
+
+
+# Runs of one config: its sweep points, each point's own config. Here, beside the
+# schema, so the compiled core enumerates runs without the host side's YAML loading.
+
+
+def replace_dotted(cfg, key: str, value):
+    head, _, rest = key.partition(".")
+    if not rest:
+        return dataclasses.replace(cfg, **{head: value})
+    return dataclasses.replace(cfg, **{head: replace_dotted(getattr(cfg, head), rest, value)})
+
+
+def resolve_update_group(group: int, num_runs: int) -> int:
+    """Runs whose gradient steps run side by side: ``group`` (0 = all ``num_runs``).
+
+    ConfigError unless it divides the runs (sweep points x seeds)."""
+    group = group or num_runs
+    if num_runs % group:
+        raise ConfigError(
+            f"train.update_group={group} does not divide the {num_runs} runs (sweep points "
+            f"x seeds); choose a divisor of {num_runs} (0 = all at once)"
+        )
+    return group
+
+
+def sweep_points(cfg: Config) -> list[dict[str, Any]]:
+    """Every combination of swept values, as ``{dotted key: value}`` (one entry if no sweep)."""
+    keys = list(cfg.sweep)
+    return [
+        dict(zip(keys, combo, strict=True))
+        for combo in itertools.product(*(cfg.sweep[k] for k in keys))
+    ]
+
+
+def run_count(cfg: Config) -> int:
+    """Runs trained side by side: sweep points times seeds (the leading axis R)."""
+    return len(sweep_points(cfg)) * cfg.train.seeds
+
+
+def point_config(cfg: Config, point: dict[str, Any]) -> Config:
+    """The config of one sweep point: its swept values set, no sweep left."""
+    for key, value in point.items():
+        cfg = replace_dotted(cfg, key, value)
+    return dataclasses.replace(cfg, sweep={})

@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mbvd_jax.config import Config, point_config, resolve_update_group, sweep_points
+from mbvd_jax.config_fields import Config, point_config, resolve_update_group, sweep_points
 from mbvd_jax.core.algos import get_algo
 from mbvd_jax.core.collect import (
     PolicyGroup,
