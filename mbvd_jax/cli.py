@@ -89,6 +89,16 @@ def check_seed_index(index: int, num_runs: int) -> int:
     return index
 
 
+def check_at_least(flag: str, value: int | None, low: int) -> None:
+    """UsageError unless ``value`` (a flag's, None when not given) is at least ``low``;
+    for flags that set no config field (a field's own bounds check the others)."""
+    if value is not None and value < low:
+        raise UsageError(f"{flag} must be >= {low}, got {value}")
+
+
+STEP_NEEDS_RESUME = "--step needs --resume (it picks the checkpoint to continue from)"
+
+
 def check_run_dir(run_dir: Path) -> Path:
     """UsageError unless ``run_dir`` is a directory holding a run (its config.yaml)."""
     if run_dir.exists() and not run_dir.is_dir():
@@ -144,8 +154,13 @@ def assemble_config(
     sets: list[str],
     sweeps: list[str],
     extra: dict,
+    flags: dict[str, str] | None = None,
 ) -> C.Config:
-    """Defaults < --config files, in order < flags < --set < --sweep."""
+    """Defaults < --config files, in order < flags < --set < --sweep.
+
+    ``extra``: ``{dotted field: value}`` of the flags, None where not given; ``flags``:
+    ``{dotted field: flag}``, so an error in a field a flag set names the flag.
+    """
     user: dict = {}
     for path in config_files:
         user = C.merge(user, C.load_yaml(path))
@@ -165,9 +180,11 @@ def assemble_config(
     for key, value in extra.items():
         if value is not None:
             data = C.set_dotted(data, key, value)
+    by_flag = {k: f for k, f in (flags or {}).items() if extra.get(k) is not None}
     for text in sets:
         key, value = C.parse_assignment(text)
         data = C.set_dotted(data, key, value)
+        by_flag.pop(key, None)  # --set, later, gave this field its value
     # The scenario's own defaults (the registry's), below everything the user gave.
     for key, value in scenario_config(env_name).items():
         if C.get_dotted(data, key) is None:
@@ -181,4 +198,4 @@ def assemble_config(
             key, values = C.parse_sweep(text)
             sweep[key] = values
         data["sweep"] = sweep
-    return C.from_dict(data)
+    return C.from_dict(data, by_flag)

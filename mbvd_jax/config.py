@@ -117,11 +117,31 @@ def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(data: dict) -> Config:
-    """Build and validate a config from a nested mapping."""
-    cfg = _build(Config, data)
-    validate(cfg)
+def from_dict(data: dict, flags: dict[str, str] | None = None) -> Config:
+    """Build and validate a config from a nested mapping.
+
+    ``flags``: ``{dotted field: command-line flag}`` of the fields a flag set; an
+    error in one of them names the flag first (``--seeds (train.seeds): ...``).
+    """
+    try:
+        cfg = _build(Config, data)
+        validate(cfg)
+    except ConfigError as err:
+        message = str(err)
+        for key, flag in (flags or {}).items():
+            if message.startswith(f"{key}:"):
+                raise ConfigError(f"{flag} ({key}){message[len(key) :]}") from None
+        raise
     return cfg
+
+
+def with_values(cfg: Config, values: dict[str, Any], flags: dict[str, str] | None = None) -> Config:
+    """``cfg`` with ``{dotted field: value}`` set, coerced and validated as a loaded config
+    is (the one way a command changes a saved config; ``flags`` as in :func:`from_dict`)."""
+    data = to_dict(cfg)
+    for key, value in values.items():
+        data = set_dotted(data, key, value)
+    return from_dict(data, flags)
 
 
 def load_yaml(path: str | Path) -> dict:

@@ -34,6 +34,7 @@ from mbvd_jax import config as C
 from mbvd_jax.cli import (
     OneLineParser,
     UsageError,
+    check_at_least,
     check_seed_index,
     prepare_output_file,
     prng_seed,
@@ -105,7 +106,9 @@ def evaluate_run(
     run_dir = Path(run_dir)
     cfg = build.load_run_config(run_dir)
     if episodes is not None:
-        cfg = C.replace_dotted(cfg, "run.eval_episodes", episodes)
+        cfg = C.with_values(
+            cfg, {"run.eval_episodes": episodes}, {"run.eval_episodes": "--episodes"}
+        )
     env, trainer = build.build(cfg, env)
     step, ts = build.restore(run_dir, cfg, trainer, step)
     stats = jax.device_get(trainer.evaluate_stats(ts, jax.random.key(eval_seed)))
@@ -172,10 +175,7 @@ def render_video(result: Evaluation, index: int, path: str, size, eval_seed: int
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.episodes is not None and args.episodes < 1:
-        raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.step is not None and args.step < 0:
-        raise UsageError(f"--step must be >= 0, got {args.step}")
+    check_at_least("--step", args.step, 0)
     if args.size[0] < 1 or args.size[1] < 1:
         raise UsageError(f"--size must be positive, got {args.size[0]} {args.size[1]}")
     if args.video:

@@ -29,6 +29,7 @@ from mbvd_jax import config as C
 from mbvd_jax.cli import (
     OneLineParser,
     UsageError,
+    check_at_least,
     check_seed_index,
     prepare_output_file,
     prng_seed,
@@ -241,8 +242,7 @@ def read_config(run_dir: Path) -> C.Config:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     run_dir = Path(args.run)
-    if args.episode_steps is not None and args.episode_steps < 1:
-        raise UsageError(f"--episode-steps must be >= 1, got {args.episode_steps}")
+    check_at_least("--step", args.step, 0)
     if not args.out.lower().endswith(".png"):
         raise UsageError(f"--out must name a .png file, got {args.out}")
     prepare_output_file(args.out, "--out")
@@ -250,7 +250,9 @@ def main(argv=None) -> int:
     check_seed_index(args.seed_index, C.run_count(cfg))
     play_cfg = cfg
     if args.episode_steps is not None:
-        play_cfg = C.replace_dotted(cfg, "env.episode_limit", args.episode_steps)
+        play_cfg = C.with_values(
+            cfg, {"env.episode_limit": args.episode_steps}, {"env.episode_limit": "--episode-steps"}
+        )
     # Parameters and normaliser do not depend on the episode length, so the
     # trainer of the saved config can be built on the env that plays; the
     # replay buffer, whose shape does, is not restored.

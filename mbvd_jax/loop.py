@@ -24,7 +24,7 @@ import yaml
 from mbvd_jax import build
 from mbvd_jax import checkpoint as ckpt
 from mbvd_jax import config as C
-from mbvd_jax.cli import UsageError
+from mbvd_jax.cli import STEP_NEEDS_RESUME, UsageError
 from mbvd_jax.core.collect import reports_wins
 from mbvd_jax.core.program import make_train
 from mbvd_jax.logging import MetricsWriter, Progress, summarize_chunk, trim_metrics
@@ -176,7 +176,7 @@ def train(
                 cfg, run_dir, resume=resume, step=step, env=env, max_chunks=max_chunks, stop=stop
             )
     if step is not None and not resume:
-        raise UsageError("--step needs --resume")
+        raise UsageError(STEP_NEEDS_RESUME)
     env = env if env is not None else build.make_env(cfg)
     run_dir = Path(run_dir)
     if not resume:

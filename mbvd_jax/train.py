@@ -18,7 +18,14 @@ import numpy as np
 
 from mbvd_jax import build
 from mbvd_jax import config as C
-from mbvd_jax.cli import OneLineParser, UsageError, assemble_config, run_main
+from mbvd_jax.cli import (
+    STEP_NEEDS_RESUME,
+    OneLineParser,
+    UsageError,
+    assemble_config,
+    check_at_least,
+    run_main,
+)
 from mbvd_jax.core.algos import ALGOS
 
 
@@ -131,19 +138,16 @@ def prepare_run_dir(cfg: C.Config, run_dir: str | None, resume: bool, overwrite:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    bounds = (("seeds", 1), ("total_steps", 1), ("envs_per_seed", 1), ("devices", 0), ("step", 0))
-    for name, low in bounds:
-        v = getattr(args, name)
-        if v is not None and v < low:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= {low}, got {v}")
+    check_at_least("--step", args.step, 0)
     if args.step is not None and not args.resume:
-        raise UsageError("--step needs --resume (it picks the checkpoint to continue from)")
-    extra = {
-        "train.seeds": args.seeds,
-        "train.total_steps": args.total_steps,
-        "train.envs_per_seed": args.envs_per_seed,
-        "run.devices": args.devices,
+        raise UsageError(STEP_NEEDS_RESUME)
+    flags = {
+        "train.seeds": "--seeds",
+        "train.total_steps": "--total-steps",
+        "train.envs_per_seed": "--envs-per-seed",
+        "run.devices": "--devices",
     }
+    extra = {key: getattr(args, flag[2:].replace("-", "_")) for key, flag in flags.items()}
     config_files = args.config
     if (
         args.resume
@@ -161,6 +165,7 @@ def main(argv=None) -> int:
         sets=args.set,
         sweeps=args.sweep,
         extra=extra,
+        flags=flags,
     )
     # Imported once the arguments are known to be good: the loop imports JAX and
     # the env suite (MJX), seconds that --help and a mistyped flag need not wait.

@@ -175,7 +175,7 @@ def other_config(path: Path) -> None:
         ("ok", ["--step", "7"], "no checkpoint at step 7; saved steps: 16, 32"),
         ("ok", ["--seed-index", "2"], "--seed-index 2 is out of range: the run holds 2 runs"),
         ("ok", ["--seed-index", "-1"], "--seed-index -1 is out of range"),
-        ("ok", ["--episodes", "0"], "--episodes must be >= 1"),
+        ("ok", ["--episodes", "0"], "--episodes (run.eval_episodes): must be >= 1"),
         ("ok", ["--step", "x"], "invalid int value"),
         # The step named cannot be read: no fallback to the older one.
         ("corrupt", ["--step", "32"], "cannot restore checkpoint 32"),
