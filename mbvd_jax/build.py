@@ -24,7 +24,6 @@ def make_env(cfg: C.Config):
     error, not ignored.
     """
     import envs
-    from mbvd_jax.core.program import check_supported
 
     try:
         accepted = envs.scenario_overrides(cfg.env.name)
@@ -39,7 +38,6 @@ def make_env(cfg: C.Config):
             )
     try:
         env = envs.make(cfg.env.name, **{k: v for k, v in given.items() if k in accepted})
-        check_supported(cfg, env)
     except ValueError as err:
         message = str(err).splitlines()[0]
         # The env suite names its own options; the user set them as config fields.
@@ -51,11 +49,18 @@ def make_env(cfg: C.Config):
 
 
 def build(cfg: C.Config, env=None):
-    """``(env, trainer)`` of a config; ``env`` given, the trainer is built on it."""
-    from mbvd_jax.core.program import make_train
+    """``(env, trainer)`` of a config; ``env`` given, the trainer is built on it.
+
+    A config the trainer cannot run on the env (``check_supported``'s) is a one-line
+    UsageError. Nothing is compiled yet: the program compiles at its first call.
+    """
+    from mbvd_jax.core.program import UnsupportedConfig, make_train
 
     env = env if env is not None else make_env(cfg)
-    return env, make_train(cfg, env)
+    try:
+        return env, make_train(cfg, env)
+    except UnsupportedConfig as err:
+        raise UsageError(str(err)) from None
 
 
 def run_labels(runs) -> list[str]:

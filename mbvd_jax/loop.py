@@ -26,7 +26,6 @@ from mbvd_jax import checkpoint as ckpt
 from mbvd_jax import config as C
 from mbvd_jax.cli import STEP_NEEDS_RESUME, UsageError
 from mbvd_jax.core.collect import reports_wins
-from mbvd_jax.core.program import make_train
 from mbvd_jax.logging import MetricsWriter, Progress, summarize_chunk, trim_metrics
 from mbvd_jax.sharding import ShardingError, choose_device_count, shard_runs
 
@@ -160,184 +159,192 @@ def train(
     resume: bool = False,
     step: int | None = None,
     env=None,
+    trainer=None,
     max_chunks: int | None = None,
     stop: StopRequest | None = None,
 ) -> TrainResult:
     """Run training to ``cfg.train.total_steps`` env steps per run (Python API).
 
     ``step``: with ``resume``, the checkpoint to continue from (default: the newest
-    that can be read). ``stop``: checked after every chunk; once requested, training
-    ends there as at ``total_steps`` (the chunk's evaluation if one is due, a
-    checkpoint). None: the first SIGINT requests it (:func:`stop_on_interrupt`).
+    that can be read). ``env``, ``trainer``: those of :func:`mbvd_jax.build.build`
+    where the caller built them (``env`` alone: the trainer is built on it); by
+    default built from ``cfg``. ``stop``: checked after every chunk; once requested,
+    training ends there as at ``total_steps`` (the chunk's evaluation if one is due,
+    a checkpoint). None: the first SIGINT requests it (:func:`stop_on_interrupt`).
     """
-    if stop is None:
-        with stop_on_interrupt() as stop:
-            return train(
-                cfg, run_dir, resume=resume, step=step, env=env, max_chunks=max_chunks, stop=stop
-            )
-    if step is not None and not resume:
-        raise UsageError(STEP_NEEDS_RESUME)
-    env = env if env is not None else build.make_env(cfg)
-    run_dir = Path(run_dir)
-    if not resume:
-        # First, so that even a run that fails to compile is one --overwrite may replace.
-        write_config(cfg, run_dir)
+    given = contextlib.nullcontext(stop) if stop is not None else stop_on_interrupt()
+    with given as stop:
+        if step is not None and not resume:
+            raise UsageError(STEP_NEEDS_RESUME)
+        if trainer is None:
+            env, trainer = build.build(cfg, env)
+        run_dir = Path(run_dir)
+        if not resume:
+            # First, so that even a run that fails to compile is one --overwrite may replace.
+            write_config(cfg, run_dir)
 
-    trainer = make_train(cfg, env)
-    runs = trainer.runs
-    labels = build.run_labels(runs)
-    manager = ckpt.CheckpointManager(run_dir, cfg)
-    ts = trainer.init()
-    last_test = None
-    # The evaluation keys are a stream of their own, carried across a resume
-    # so a resumed run evaluates on exactly the episodes of an unbroken one.
-    eval_key = jax.random.key(cfg.train.seed + 10_007)
-    if resume:
-        try:
-            found = _restore_for_resume(manager, ts, step)
-        except UsageError:
-            manager.close()
-            raise
-        if found is not None:
-            restored, ts, extra = found
-            last_test = extra.get("test_returns")
-            if extra.get("eval_key") is not None:
-                eval_key = ckpt.key_from_json(extra["eval_key"], eval_key)
-            print(f"resuming from the checkpoint at env step {restored}", file=sys.stderr)
-        # Rows logged after the restored checkpoint (which may be older than the
-        # newest, see above) are logged again by this run: cut at its episode count.
-        trim_metrics(run_dir / "metrics.csv", int(np.max(np.asarray(ts.episodes))))
-        # Rewritten only after the restore, so a refused resume leaves the saved config.
-        write_config(cfg, run_dir)
-    # After the restore, so that a refused resume says only why, in one line.
-    if jax.default_backend() == "cpu":
-        print("note: no GPU found, training on the CPU", file=sys.stderr)
-    ts = shard_runs(ts, cfg.run.devices)
-    # Restored arrays are committed to their device and fresh ones are not; jit
-    # compiles a program for each, so commit both alike (one compile, one cache entry).
-    ts = jax.tree.map(lambda x: x if x.committed else jax.device_put(x, x.sharding), ts)
+        runs = trainer.runs
+        labels = build.run_labels(runs)
+        manager = ckpt.CheckpointManager(run_dir, cfg)
+        ts = trainer.init()
+        last_test = None
+        # The evaluation keys are a stream of their own, carried across a resume
+        # so a resumed run evaluates on exactly the episodes of an unbroken one.
+        eval_key = jax.random.key(cfg.train.seed + 10_007)
+        if resume:
+            try:
+                found = _restore_for_resume(manager, ts, step)
+            except UsageError:
+                manager.close()
+                raise
+            if found is not None:
+                restored, ts, extra = found
+                last_test = extra.get("test_returns")
+                if extra.get("eval_key") is not None:
+                    eval_key = ckpt.key_from_json(extra["eval_key"], eval_key)
+                print(f"resuming from the checkpoint at env step {restored}", file=sys.stderr)
+            # Rows logged after the restored checkpoint (which may be older than the
+            # newest, see above) are logged again by this run: cut at its episode count.
+            trim_metrics(run_dir / "metrics.csv", int(np.max(np.asarray(ts.episodes))))
+            # Rewritten only after the restore, so a refused resume leaves the saved config.
+            write_config(cfg, run_dir)
+        # After the restore, so that a refused resume says only why, in one line.
+        if jax.default_backend() == "cpu":
+            print("note: no GPU found, training on the CPU", file=sys.stderr)
+        ts = shard_runs(ts, cfg.run.devices)
+        # Restored arrays are committed to their device and fresh ones are not; jit
+        # compiles a program for each, so commit both alike (one compile, one cache entry).
+        ts = jax.tree.map(lambda x: x if x.committed else jax.device_put(x, x.sharding), ts)
 
-    wins = reports_wins(env)
-    writer = MetricsWriter(
-        run_dir,
-        list(runs[0].point),
-        cfg.run.tensorboard,
-        resume=resume,
-        resumed_from=(
-            dict(zip(labels, np.asarray(ts.env_steps).tolist(), strict=True)) if resume else None
-        ),
-    )
+        wins = reports_wins(env)
+        writer = MetricsWriter(
+            run_dir,
+            list(runs[0].point),
+            cfg.run.tensorboard,
+            resume=resume,
+            resumed_from=(
+                dict(zip(labels, np.asarray(ts.env_steps).tolist(), strict=True))
+                if resume
+                else None
+            ),
+        )
 
-    def write_rows(rows, evaluation):
-        """A chunk's rows, with its evaluation's columns where it had one."""
-        for r, row in enumerate(rows):
-            if wins:  # a column from the first row on, so metrics.csv's header has it
-                row.setdefault("test_win_rate", math.nan)
-            if evaluation is not None:
-                row.update(test_summary(evaluation, r))
-        writer.write(rows, labels)
-
-    # run.fused_eval: the rows of a chunk whose evaluation the next chunk plays wait
-    # for it here ("rows" and the evaluation's "keys"). No checkpoint is saved while
-    # one waits (those evaluations play on their own), so a resume never lacks one.
-    waiting = None
-    # Keys of a fused chunk that has no evaluation to play (its test envs start as
-    # ended: they neither play nor hold the collection open).
-    idle_keys = jax.random.split(jax.random.key(0), len(runs))
-    steps = int(np.min(np.asarray(ts.env_steps)))
-    progress = Progress(cfg.train.total_steps, steps, cfg.run.progress)
-    next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
-    # Both schedules are functions of the step alone, so a resumed run keeps them.
-    next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
-    t_start, steps_start = time.perf_counter(), steps
-    chunks = 0
-    stopping = False
-    try:
-        while steps < cfg.train.total_steps and (max_chunks is None or chunks < max_chunks):
-            if stop.requested and waiting is None:
-                # Requested after the last chunk's check (in its evaluation or save):
-                # no need for another chunk, unless one is to play a waiting evaluation.
-                stopping = True
-                break
-            t0 = time.perf_counter()
-            test = None
-            if cfg.run.fused_eval:
-                keys = waiting["keys"] if waiting is not None else idle_keys
-                ts, metrics, played = trainer.chunk_eval(ts, keys, np.bool_(waiting is not None))
-                if waiting is not None:
-                    evaluation = jax.device_get(played)
-                    last_test = test = np.asarray(evaluation["returns"])
-                    held, waiting = waiting["rows"], None
-                    write_rows(held, evaluation)
-            else:
-                ts, metrics = trainer.chunk(ts)
-            metrics = jax.device_get(metrics)
-            # Read once: a request arriving later in this iteration is the next one's.
-            stopping = stop.requested
-            chunks += 1
-            prev = steps
-            steps = int(np.min(np.asarray(metrics["env_steps"])[:, -1]))
-            elapsed = time.perf_counter() - t0
-            sps = (steps - prev) * len(runs) / max(elapsed, 1e-9)
-            _stop_if_nonfinite(metrics, ts, runs, manager)
-            rows = summarize_chunk({k: v for k, v in metrics.items() if k != "nonfinite"})
+        def write_rows(rows, evaluation):
+            """A chunk's rows, with its evaluation's columns where it had one."""
             for r, row in enumerate(rows):
-                # wall_time set below; named here to keep its column's place.
-                row.update(run=r, seed=runs[r].seed, sps=sps, wall_time=None, **runs[r].point)
-            evaluation = None
-            if steps >= next_eval or steps >= cfg.train.total_steps:
-                eval_key, k = jax.random.split(eval_key)
-                next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
-                last = steps >= cfg.train.total_steps or chunks == max_chunks or stopping
-                if cfg.run.fused_eval and not last and steps < next_save:
-                    waiting = {"rows": rows, "keys": jax.random.split(k, len(runs))}
+                if wins:  # a column from the first row on, so metrics.csv's header has it
+                    row.setdefault("test_win_rate", math.nan)
+                if evaluation is not None:
+                    row.update(test_summary(evaluation, r))
+            writer.write(rows, labels)
+
+        # run.fused_eval: the rows of a chunk whose evaluation the next chunk plays wait
+        # for it here ("rows" and the evaluation's "keys"). No checkpoint is saved while
+        # one waits (those evaluations play on their own), so a resume never lacks one.
+        waiting = None
+        # Keys of a fused chunk that has no evaluation to play (its test envs start as
+        # ended: they neither play nor hold the collection open).
+        idle_keys = jax.random.split(jax.random.key(0), len(runs))
+        steps = int(np.min(np.asarray(ts.env_steps)))
+        progress = Progress(cfg.train.total_steps, steps, cfg.run.progress)
+        next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
+        # Both schedules are functions of the step alone, so a resumed run keeps them.
+        next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
+        t_start, steps_start = time.perf_counter(), steps
+        chunks = 0
+        stopping = False
+        try:
+            while steps < cfg.train.total_steps and (max_chunks is None or chunks < max_chunks):
+                if stop.requested and waiting is None:
+                    # Requested after the last chunk's check (in its evaluation or save):
+                    # no need for another chunk, unless one is to play a waiting evaluation.
+                    stopping = True
+                    break
+                t0 = time.perf_counter()
+                test = None
+                if cfg.run.fused_eval:
+                    keys = waiting["keys"] if waiting is not None else idle_keys
+                    ts, metrics, played = trainer.chunk_eval(
+                        ts, keys, np.bool_(waiting is not None)
+                    )
+                    if waiting is not None:
+                        evaluation = jax.device_get(played)
+                        last_test = test = np.asarray(evaluation["returns"])
+                        held, waiting = waiting["rows"], None
+                        write_rows(held, evaluation)
                 else:
-                    evaluation = jax.device_get(trainer.evaluate_stats(ts, k))
-                    last_test = test = np.asarray(evaluation["returns"])
-            # After the evaluation played on its own, as the rows' time includes it.
-            for row in rows:
-                row["wall_time"] = time.perf_counter() - t_start
-            if waiting is None or waiting["rows"] is not rows:
-                write_rows(rows, evaluation)
-            median = (
-                float(np.median(test.mean(axis=1)))
-                if test is not None
-                else (float(np.median(last_test.mean(axis=1))) if last_test is not None else None)
-            )
-            progress.update(min(steps, cfg.train.total_steps), sps, median)
-            if steps >= next_save:
+                    ts, metrics = trainer.chunk(ts)
+                metrics = jax.device_get(metrics)
+                # Read once: a request arriving later in this iteration is the next one's.
+                stopping = stop.requested
+                chunks += 1
+                prev = steps
+                steps = int(np.min(np.asarray(metrics["env_steps"])[:, -1]))
+                elapsed = time.perf_counter() - t0
+                sps = (steps - prev) * len(runs) / max(elapsed, 1e-9)
+                _stop_if_nonfinite(metrics, ts, runs, manager)
+                rows = summarize_chunk({k: v for k, v in metrics.items() if k != "nonfinite"})
+                for r, row in enumerate(rows):
+                    # wall_time set below; named here to keep its column's place.
+                    row.update(run=r, seed=runs[r].seed, sps=sps, wall_time=None, **runs[r].point)
+                evaluation = None
+                if steps >= next_eval or steps >= cfg.train.total_steps:
+                    eval_key, k = jax.random.split(eval_key)
+                    next_eval = (steps // cfg.run.eval_every + 1) * cfg.run.eval_every
+                    last = steps >= cfg.train.total_steps or chunks == max_chunks or stopping
+                    if cfg.run.fused_eval and not last and steps < next_save:
+                        waiting = {"rows": rows, "keys": jax.random.split(k, len(runs))}
+                    else:
+                        evaluation = jax.device_get(trainer.evaluate_stats(ts, k))
+                        last_test = test = np.asarray(evaluation["returns"])
+                # After the evaluation played on its own, as the rows' time includes it.
+                for row in rows:
+                    row["wall_time"] = time.perf_counter() - t_start
+                if waiting is None or waiting["rows"] is not rows:
+                    write_rows(rows, evaluation)
+                median = (
+                    float(np.median(test.mean(axis=1)))
+                    if test is not None
+                    else (
+                        float(np.median(last_test.mean(axis=1))) if last_test is not None else None
+                    )
+                )
+                progress.update(min(steps, cfg.train.total_steps), sps, median)
+                if steps >= next_save:
+                    manager.save(
+                        steps,
+                        ts,
+                        {"test_returns": last_test, "eval_key": ckpt.key_to_json(eval_key)},
+                    )
+                    next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
+                if stopping:
+                    break
+            if steps > 0 and manager.latest_step() != steps:
                 manager.save(
                     steps, ts, {"test_returns": last_test, "eval_key": ckpt.key_to_json(eval_key)}
                 )
-                next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
-            if stopping:
-                break
-        if steps > 0 and manager.latest_step() != steps:
-            manager.save(
-                steps, ts, {"test_returns": last_test, "eval_key": ckpt.key_to_json(eval_key)}
+        finally:
+            if waiting is not None:  # stopped before the next chunk played its evaluation
+                write_rows(waiting["rows"], None)
+            manager.wait()
+            manager.close()
+            progress.close()
+            writer.close()
+        total = time.perf_counter() - t_start
+        if cfg.run.progress and total > 0:
+            print(
+                f"done: {steps:,} env steps per run, {len(runs)} runs, "
+                f"{(steps - steps_start) * len(runs) / total:,.0f} env steps/s overall; "
+                f"run directory {run_dir}",
+                file=sys.stderr,
             )
-    finally:
-        if waiting is not None:  # stopped before the next chunk played its evaluation
-            write_rows(waiting["rows"], None)
-        manager.wait()
-        manager.close()
-        progress.close()
-        writer.close()
-    total = time.perf_counter() - t_start
-    if cfg.run.progress and total > 0:
-        print(
-            f"done: {steps:,} env steps per run, {len(runs)} runs, "
-            f"{(steps - steps_start) * len(runs) / total:,.0f} env steps/s overall; "
-            f"run directory {run_dir}",
-            file=sys.stderr,
+        return TrainResult(
+            state=ts,
+            run_dir=run_dir,
+            env_steps=steps,
+            test_returns=last_test,
+            interrupted=stopping and steps < cfg.train.total_steps,
         )
-    return TrainResult(
-        state=ts,
-        run_dir=run_dir,
-        env_steps=steps,
-        test_returns=last_test,
-        interrupted=stopping and steps < cfg.train.total_steps,
-    )
 
 
 def test_summary(evaluation: dict, r: int) -> dict[str, float]:

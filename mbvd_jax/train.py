@@ -109,7 +109,7 @@ def prepare_run_dir(cfg: C.Config, run_dir: str | None, resume: bool, overwrite:
     if resume:
         if not (path / "config.yaml").is_file():
             raise UsageError(f"--resume: {path} holds no run (no config.yaml)")
-        saved = C.from_dict(C.load_yaml(path / "config.yaml"))
+        saved = build.load_run_config(path)
         diff = C.config_difference(C.config_record(saved), cfg, "config.yaml")
         if diff is not None:
             free = [*C.CONFIG_FREE_KEYS, *(f"the {s} section" for s in C.CONFIG_FREE_SECTIONS)]
@@ -171,13 +171,16 @@ def main(argv=None) -> int:
     # the env suite (MJX), seconds that --help and a mistyped flag need not wait.
     from mbvd_jax import loop
 
-    # Bad scenarios and device counts fail before the run directory is touched.
-    env = build.make_env(cfg)
+    # Bad scenarios, configs the env cannot take and device counts fail before the run
+    # directory is touched.
+    env, trainer = build.build(cfg)
     loop.check_devices(cfg)
     run_dir = prepare_run_dir(cfg, args.run_dir, args.resume, args.overwrite)
     loop.setup_compile_cache(cfg.run.compile_cache)
     try:
-        result = loop.train(cfg, run_dir, resume=args.resume, step=args.step, env=env)
+        result = loop.train(
+            cfg, run_dir, resume=args.resume, step=args.step, env=env, trainer=trainer
+        )
     except Exception as err:
         oom = loop.out_of_memory(err, cfg, run_dir)
         if oom is None:

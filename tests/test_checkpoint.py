@@ -260,9 +260,9 @@ def test_a_fused_run_stopped_while_its_evaluation_waits_keeps_the_chunk_rows(
 def before_trainer_calls(monkeypatch, method: str, before) -> None:
     """Make the trainer of the next train() call run ``before(n)`` ahead of its n-th
     call of ``method`` (n from 1)."""
-    import mbvd_jax.loop as loop_mod
+    import mbvd_jax.core.program as program_mod
 
-    real = loop_mod.make_train
+    real = program_mod.make_train
 
     def make_train(cfg, env):
         trainer = real(cfg, env)
@@ -275,7 +275,7 @@ def before_trainer_calls(monkeypatch, method: str, before) -> None:
 
         return dataclasses.replace(trainer, **{method: wrapped})
 
-    monkeypatch.setattr(loop_mod, "make_train", make_train)
+    monkeypatch.setattr(program_mod, "make_train", make_train)
 
 
 def interrupt_in_chunk(monkeypatch, when: int, times: int = 1) -> None:

@@ -63,17 +63,21 @@ def enumerate_runs(cfg: Config) -> list[RunInfo]:
     return runs
 
 
+class UnsupportedConfig(ValueError):
+    """A configuration the trainer cannot run on the env it is given (one line)."""
+
+
 def check_supported(cfg: Config, env) -> None:
-    """ValueError (one line) for a configuration the trainer cannot run on ``env``."""
+    """:class:`UnsupportedConfig` for a configuration the trainer cannot run on ``env``."""
     joints = ActionSlots.from_env(env).joints
     if cfg.mbvd.fa_head and joints > 1:
-        raise ValueError(
+        raise UnsupportedConfig(
             f"{cfg.env.name}: mbvd.fa_head predicts one mask per agent; it needs one "
             f"joint per agent (agents here drive up to {joints})"
         )
     if cfg.mbvd.fa_head and not env.has_action_masks:
         # Every action is always available here: the head would learn a constant mask.
-        raise ValueError(
+        raise UnsupportedConfig(
             f"{cfg.env.name}: mbvd.fa_head learns the env's action masks, and this env has "
             "none (every action is always available); leave mbvd.fa_head=false"
         )
