@@ -33,7 +33,7 @@ _import_mjx_quietly()
 
 from envs.env import EnvState, MultiAgentMujocoEnv  # noqa: E402
 from envs.physics import PROFILES, PhysicsProfile  # noqa: E402
-from envs.protocol import MultiAgentEnv, check_env  # noqa: E402
+from envs.protocol import MultiAgentEnv, RenderableEnv, check_env  # noqa: E402
 from envs.scenarios import (  # noqa: E402
     SmaxScenario,
     list_scenarios,
@@ -53,6 +53,7 @@ __all__ = [
     "MultiAgentEnv",
     "MultiAgentMujocoEnv",
     "PhysicsProfile",
+    "RenderableEnv",
     "SmaxEnv",
     "SmaxState",
     "check_env",

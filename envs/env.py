@@ -77,6 +77,7 @@ class MultiAgentMujocoEnv:
     """A scenario compiled for MJX. Build with `envs.make`."""
 
     has_action_masks = False
+    reports_wins = False
 
     def __init__(self, scenario: Scenario, options: Overrides):
         robot = ROBOTS[scenario.robot]

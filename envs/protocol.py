@@ -5,13 +5,10 @@ where a program is built, so the code that runs the env reads its members
 directly. An env of one's own (a test's toy game, another simulator) is
 trained on when it has all of them.
 
-Optional: ``reports_wins = True`` where an episode can be won (SMAX); its
-states then carry ``won`` (bool [], the step that won), and the trainer logs
-win rates. ``ends_early = True`` where episodes can terminate before
-``episode_limit`` (the trainer may then compile shorter updates for short
-batches, ``train.length_buckets``). States always carry ``obs_state``,
-``avail_actions``, ``reward``, ``terminated`` and ``truncated``, read after every
-step.
+States always carry ``obs_state``, ``avail_actions``, ``reward``, ``terminated``
+and ``truncated``, read after every step; where ``reports_wins``, ``won`` too.
+An env that can be rendered (the MuJoCo tasks: evaluate's ``--video``) is also a
+:class:`RenderableEnv`.
 
 Shapes: n agents, K actions (bins) per joint, O padded observation size, S
 state size, J joints per agent. Replay stores the observed state [S] alone; the
@@ -40,6 +37,11 @@ class MultiAgentEnv(Protocol):
       has_action_masks: whether ``avail_actions`` can hold zeros.
       state_is_selectable: whether ``jnp.where(done, a, b)`` merges two batched
         states leaf by leaf (False on MJX's Warp backend).
+      ends_early: whether an episode can terminate before ``episode_limit`` (the
+        trainer may then compile shorter updates for short batches,
+        ``train.length_buckets``).
+      reports_wins: whether an episode can be won (SMAX); its states then carry
+        ``won`` (bool [], the step that won), and the trainer logs win rates.
     """
 
     num_agents: int
@@ -51,6 +53,8 @@ class MultiAgentEnv(Protocol):
     agent_actuators: np.ndarray
     has_action_masks: bool
     state_is_selectable: bool
+    ends_early: bool
+    reports_wins: bool
 
     def reset(self, key, forward: bool = True) -> Any:
         """A fresh state; ``forward=False`` may skip work nothing reads (collection's)."""
@@ -65,6 +69,19 @@ class MultiAgentEnv(Protocol):
     def global_from_state(self, obs_state):
         """Global states [..., S] of observed states [..., S]; jittable. Where the two
         are the same it returns its input itself (the learner then normalises once)."""
+
+
+@runtime_checkable
+class RenderableEnv(Protocol):
+    """What rendering a policy's episode reads beside :class:`MultiAgentEnv`.
+
+    Attributes:
+      mj_model: the MuJoCo model (``mujoco.MjModel``) that the frames are drawn from.
+      dt: seconds of simulated time per env step (the video's frame interval).
+    """
+
+    mj_model: Any
+    dt: float
 
 
 MEMBERS = (

@@ -153,8 +153,10 @@ def render_video(result: Evaluation, index: int, path: str, size, eval_seed: int
     from mbvd_jax import video
 
     env, trainer, ts = result.env, result.trainer, result.state
-    if getattr(env, "mj_model", None) is None:
-        raise UsageError("--video: this env has no MuJoCo model to render")
+    from envs import RenderableEnv
+
+    if not isinstance(env, RenderableEnv):
+        raise UsageError("--video: this env has no MuJoCo model to render (the MuJoCo tasks have)")
     run = jax.tree.map(lambda x: x[index], (ts.params["agent"], ts.norm))
     key = jax.random.fold_in(jax.random.key(eval_seed), index)
     episode = jax.jit(lambda p, n, k: video.greedy_episode(env, trainer.learner.agent, p, n, k))
@@ -163,7 +165,7 @@ def render_video(result: Evaluation, index: int, path: str, size, eval_seed: int
     images = video.render_frames(
         env.mj_model, trace.qpos[:frames], trace.qvel[:frames], height=size[0], width=size[1]
     )
-    fps = 1.0 / env.dt if getattr(env, "dt", None) else video.DEFAULT_FPS
+    fps = 1.0 / env.dt
     written = video.write_video(images, path, fps=fps)
     print(
         f"video: {written} ({frames} frames, {fps:.1f} fps, return "

@@ -25,7 +25,6 @@ from mbvd_jax import build
 from mbvd_jax import checkpoint as ckpt
 from mbvd_jax import config as C
 from mbvd_jax.cli import STEP_NEEDS_RESUME, UsageError
-from mbvd_jax.core.collect import reports_wins
 from mbvd_jax.logging import MetricsWriter, Progress, summarize_chunk, trim_metrics
 from mbvd_jax.sharding import ShardingError, choose_device_count, shard_runs
 
@@ -216,7 +215,7 @@ def train(
         # compiles a program for each, so commit both alike (one compile, one cache entry).
         ts = jax.tree.map(lambda x: x if x.committed else jax.device_put(x, x.sharding), ts)
 
-        wins = reports_wins(env)
+        wins = env.reports_wins
         writer = MetricsWriter(
             run_dir,
             list(runs[0].point),

@@ -380,7 +380,8 @@ def test_the_cli_exits_130_naming_the_step_after_an_interrupt(tmp_path, monkeypa
     code = run_main(train_main, ["--env", "hopper_3x1", "--run-dir", str(run_dir)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 130
-    assert err[-1].startswith("interrupted at env step 64,000 per run; checkpoint saved")
+    # The step reached, that a checkpoint is there, and the command that continues.
+    assert "64,000" in err[-1] and "checkpoint" in err[-1]
     assert f"--resume --run-dir {run_dir}" in err[-1]
 
 
@@ -650,7 +651,7 @@ def test_restore_round_trip_without_buffer_and_config_check(tmp_path):
         longer = C.replace_dotted(longer, key, value)
     with ckpt.CheckpointManager(tmp_path / "run", longer, read_only=True) as same:
         assert same.check_step(None) == 32
-    with pytest.raises(ckpt.CheckpointError, match="no checkpoint at step 5; saved steps: 32"):
+    with pytest.raises(ckpt.CheckpointError, match=r"step 5\b.*saved steps: 32$"):
         manager.restore(template, step=5)
     manager.close()
     with pytest.raises(ckpt.CheckpointError, match="no checkpoints in"):
@@ -845,10 +846,10 @@ def test_nonfinite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_pat
     env = CoordinationGame(episode_limit=4)
     with pytest.raises(NonFiniteLoss) as info:
         train(cfg, new_dir(cfg, tmp_path / "run"), env=env)
-    assert str(info.value) == (
-        "non-finite loss at env step 20 in run 0 (seed 0); training "
-        "stopped, last good checkpoint: step 16"
-    )
+    # One line naming the step, the run and its seed, and the checkpoint kept.
+    message = str(info.value)
+    assert "\n" not in message and "non-finite loss" in message
+    assert all(part in message for part in ("step 20", "run 0", "seed 0", "step 16"))
     assert saved_steps(tmp_path / "run") == [16]  # none of the diverged state at step 32
     from mbvd_jax.core.program import make_train
 

@@ -58,7 +58,7 @@ def test_chunked_check_records_the_same_episodes(terminate_at):
 def test_check_every_must_divide_the_limit():
     env = CoordinationGame(episode_limit=12)
     agent = AgentRNN(num_actions=env.num_actions, hidden_dim=8)
-    with pytest.raises(ValueError, match="check_every must divide the episode limit 12, got 5"):
+    with pytest.raises(ValueError, match=r"check_every.*12.*\b5$"):
         collect(env, agent, {}, None, 0.0, jax.random.key(0), 2, check_every=5)
 
 

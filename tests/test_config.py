@@ -34,9 +34,28 @@ def test_default_yaml_is_in_sync_and_documents_every_field():
     assert "# algorithm (see `mbvd_jax.core.algos.ALGOS`)\nalgo: mbvd\n" in text
 
 
-def test_every_preset_file_loads():
+def _leaves(data: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, dict) and key != "sweep":
+            out.update(_leaves(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def test_every_preset_sets_what_it_says_and_changes_the_defaults():
+    """Each config file loads (no stale key), every value it writes is the loaded
+    config's (none dropped or rewritten, numbers up to type), and each preset changes
+    at least one default: a preset that repeats the defaults carries no information."""
+    defaults = _leaves(C.to_dict(C.Config()))
     for path in sorted(CONFIG_DIR.rglob("*.yaml")):
-        C.from_dict(C.load_yaml(path))
+        written = _leaves(C.load_yaml(path))
+        loaded = _leaves(C.to_dict(C.from_dict(C.load_yaml(path))))
+        for key, value in written.items():
+            assert loaded[key] == value, (path.name, key)
+        if path.parent.name == "presets":
+            assert any(defaults[k] != v for k, v in written.items()), path.name
 
 
 @pytest.mark.parametrize(

@@ -410,4 +410,4 @@ def test_video_needs_a_mujoco_env(run_dir, monkeypatch, capsys, tmp_path):
         build_mod, "make_env", lambda cfg: CoordinationGame(episode_limit=cfg.env.episode_limit)
     )
     code, _, err = run(["--run", str(run_dir), "--video", str(tmp_path / "v.mp4")], capsys)
-    assert code == 2 and err == ["error: --video: this env has no MuJoCo model to render"]
+    assert code == 2 and len(err) == 1 and "--video" in err[0] and "MuJoCo" in err[0]

@@ -41,6 +41,7 @@ class ToyState:
 class CoordinationGame:
     has_action_masks = False
     state_is_selectable = True
+    reports_wins = False
 
     def __init__(
         self,
@@ -67,6 +68,7 @@ class CoordinationGame:
         self.state_clip = np.full(num_actions, bound, np.float32)
         # Terminate (not truncate) after this many steps when > 0.
         self.terminate_at = terminate_at
+        self.ends_early = terminate_at > 0
 
     def obs_from_state(self, s):
         return s[..., self.obs_index] * self.obs_mask
@@ -128,6 +130,7 @@ class MaskedDuel:
     has_action_masks = True
     state_is_selectable = True
     reports_wins = True
+    ends_early = True  # a win ends the episode
 
     def __init__(self, num_actions: int = 4, episode_limit: int = 6, win_hits: int = 3):
         self.num_agents = 2

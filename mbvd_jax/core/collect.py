@@ -65,12 +65,6 @@ class EpisodeStats:
     won: jnp.ndarray | None = None
 
 
-def reports_wins(env) -> bool:
-    """Whether the env's states say when an episode is won (``state.won``): an optional
-    member of the env contract (envs.MultiAgentEnv)."""
-    return bool(getattr(env, "reports_wins", False))
-
-
 def action_magnitude(ep: Episode, valid, num_actions: int) -> jnp.ndarray:
     """Mean squared action of each episode, [...]: the bin's place in its range,
     u = 2 b / (K - 1) - 1 in [-1, 1], squared and averaged over the valid slots
@@ -308,7 +302,7 @@ def collect_groups(
         raise ValueError(f"every group acts for the same runs; got run counts {runs}")
     shapes = [(R, g.num_envs) for g in groups]
     env_bounds = np.cumsum([0] + [g.num_envs for g in groups])
-    wins = reports_wins(env)
+    wins = env.reports_wins
     m = ActionSlots.from_env(env).num_slots
 
     def parts(x):  # [R * sum E_g, ...] -> one [R, E_g, ...] per group

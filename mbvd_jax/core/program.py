@@ -153,10 +153,9 @@ AUTO_BUCKETS_MIN_LIMIT = 200
 
 def resolve_length_buckets(env) -> int:
     """train.length_buckets = 0: 3 versions where the env's episodes can end before its
-    limit (``env.ends_early``, an optional member of the env contract) and the limit is
-    at least :data:`AUTO_BUCKETS_MIN_LIMIT`, else 1."""
-    early = getattr(env, "ends_early", False)
-    return 3 if early and env.episode_limit >= AUTO_BUCKETS_MIN_LIMIT else 1
+    limit (``env.ends_early``) and the limit is at least :data:`AUTO_BUCKETS_MIN_LIMIT`,
+    else 1."""
+    return 3 if env.ends_early and env.episode_limit >= AUTO_BUCKETS_MIN_LIMIT else 1
 
 
 def length_buckets(count: int, limit: int) -> tuple[int, ...]:

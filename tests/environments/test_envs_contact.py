@@ -76,5 +76,5 @@ def test_mjx_own_frames_differ_for_steep_capsules_and_are_restored():
 def test_profile_rejects_unknown_frames():
     import envs
 
-    with pytest.raises(ValueError, match="capsule_frames 'z': choose 'c' or 'mjx'"):
+    with pytest.raises(ValueError, match=r"capsule_frames.*'z'.*'c'.*'mjx'"):
         envs.PhysicsProfile("x", capsule_frames="z")

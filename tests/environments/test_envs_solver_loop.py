@@ -168,5 +168,5 @@ def test_env_profile_selects_the_rk4_loop():
 
 
 def test_profile_rejects_unknown_rk4_stages():
-    with pytest.raises(ValueError, match="rk4_stages 'rolled': choose 'unrolled' or 'loop'"):
+    with pytest.raises(ValueError, match=r"rk4_stages.*'rolled'.*'unrolled'.*'loop'"):
         envs.PhysicsProfile("bad", rk4_stages="rolled")

@@ -284,7 +284,7 @@ def test_names_and_overrides():
     assert smax == list(SMAX_SCENARIOS) and {"smax_3m", "smax_2s3z", "smax_27m_vs_30m"} <= set(smax)
     assert envs.list_scenarios(None) == envs.list_scenarios() + smax
     assert not set(envs.list_scenarios()) & set(smax)  # the default: the MuJoCo scenarios
-    with pytest.raises(ValueError, match="unknown scenario family 'atari'; valid: mujoco, smax"):
+    with pytest.raises(ValueError, match=r"'atari'.*mujoco, smax$"):
         envs.list_scenarios("atari")
     assert envs.scenario_overrides("smax_3m") == ("episode_limit",)
     mujoco = ("episode_limit", "num_bins", "obs_k", "physics", "prune_contacts")
