@@ -20,7 +20,7 @@ import jax
 from _args import check_profiles, check_scenarios, positive_int
 from profiles import add_extra_profile_arg, register_extra_profiles
 
-import envs
+from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main
 from mbvd_jax.core.collect import collect
@@ -28,9 +28,12 @@ from mbvd_jax.core.program import build_learner, init_params
 
 
 def bench(scenario, physics, batch, check_every, repeats):
-    env = envs.make(scenario, **({"physics": physics} if physics else {}))
+    cfg = C.from_dict(
+        {"algo": "qmix", "env": {"name": scenario, **({"physics": physics} if physics else {})}}
+    )
+    env = build.make_env(cfg)
     # The trainer's own agent network and initialisation (qmix: no world model).
-    learner = build_learner(C.from_dict({"algo": "qmix", "env": {"name": scenario}}), env)
+    learner = build_learner(cfg, env)
     agent = learner.agent
     params = init_params(learner, env, jax.random.key(0))["agent"]
     fn = jax.jit(

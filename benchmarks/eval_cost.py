@@ -18,17 +18,15 @@ import jax
 from _args import check_scenarios, device_header, positive_int, write_json
 from _timing import timed
 
+from mbvd_jax import build
 from mbvd_jax import config as C
-from mbvd_jax.build import make_env
 from mbvd_jax.cli import OneLineParser, assemble_config, run_main
 from mbvd_jax.core.algos import ALGOS
-from mbvd_jax.core.program import make_train
 from mbvd_jax.loop import setup_compile_cache
 
 
 def measure(cfg: C.Config, repeats: int) -> dict:
-    env = make_env(cfg)
-    trainer = make_train(cfg, env)
+    _, trainer = build.build(cfg)
     R = len(trainer.runs)
     key = jax.random.key(0)
     keys = jax.random.split(key, R)

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from _args import check_choices, check_scenarios, positive_int
 from _timing import timed
 
-import envs
+from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main
 from mbvd_jax.config import TARGET_SCANS
@@ -71,10 +71,10 @@ def _total_loss(learner, hp, params, target, batch):
     return loss_fn(params, target, batch, None, hp, jax.random.key(2), learner)[0]
 
 
-def config_of(algo: str, overrides: dict, env_name: str, train: dict) -> C.Config:
-    """The timed configuration: ``algo`` on ``env_name`` with ``train`` fields, then ``overrides``
-    (dotted keys, as ``--set``)."""
-    data = {"algo": algo, "env": {"name": env_name}, "train": train}
+def config_of(algo: str, overrides: dict, env_name: str, limit: int, train: dict) -> C.Config:
+    """The timed configuration: ``algo`` on ``env_name`` (episodes of ``limit`` steps) with
+    ``train`` fields, then ``overrides`` (dotted keys, as ``--set``)."""
+    data = {"algo": algo, "env": {"name": env_name, "episode_limit": limit}, "train": train}
     for key, value in overrides.items():
         data = C.set_dotted(data, key, value)
     return C.from_dict(data)
@@ -121,8 +121,8 @@ def main(argv=None):
     algos = [("qmix", "qmix", {}), ("mbvd", "mbvd", {})]
     if overrides:
         algos.append(("mbvd_set", "mbvd", overrides))
-        config_of("mbvd", overrides, args.env, {})
-    env = envs.make(args.env, episode_limit=args.episode_limit)
+        config_of("mbvd", overrides, args.env, args.episode_limit, {})
+    env = build.make_env(config_of("qmix", {}, args.env, args.episode_limit, {}))
     batch = time_major(random_batch(env, args.batch, jax.random.key(0)))
     rows = {
         "device": jax.devices()[0].device_kind,
@@ -139,7 +139,7 @@ def main(argv=None):
         sfx += "" if target_scan == "stacked" else f"_{target_scan}"
         for name, algo, sets in algos:
             train = {"scan_unroll": u, "remat": remat, "target_scan": target_scan}
-            cfg = config_of(algo, sets, args.env, train)
+            cfg = config_of(algo, sets, args.env, args.episode_limit, train)
             learner = build_learner(cfg, env)
             params = init_params(learner, env, jax.random.key(1))
             target = jax.tree.map(lambda x: 0.9 * x, params)

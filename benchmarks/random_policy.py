@@ -26,10 +26,30 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import linen as nn
 
 import envs
+from mbvd_jax.core.collect import collect
+from mbvd_jax.core.slots import ActionSlots
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+class FixedBinAgent(nn.Module):
+    """An agent network whose Q prefers bin ``favourite`` of every joint, whatever it
+    sees: collection's greedy policy (epsilon 0) then plays that bin at every step,
+    and its epsilon 1 draws every joint's bin uniformly. Both policies are thus run
+    by the trainer's own rollout (mbvd_jax.core.collect), episode ends included."""
+
+    num_actions: int
+    joints: int
+    favourite: int
+    hidden_dim: int = 1
+
+    @nn.compact
+    def __call__(self, h, x):
+        q = jnp.tile(jax.nn.one_hot(self.favourite, self.num_actions), self.joints)
+        return h, jnp.broadcast_to(q, (*x.shape[:-1], q.shape[-1]))
 
 
 def policy_returns(
@@ -37,31 +57,12 @@ def policy_returns(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Returns and lengths float32 [episodes] of uniformly random episodes (or, with
     ``zero``, of the middle bin everywhere), run as one batch."""
-
-    def one(key):
-        k_reset, k_act = jax.random.split(key)
-        state = env.reset(k_reset)
-
-        def step(carry, k):
-            state, ret, length, live = carry
-            if zero:
-                actions = jnp.full(env.action_shape, env.num_actions // 2, jnp.int32)
-            else:
-                actions = jax.random.randint(k, env.action_shape, 0, env.num_actions)
-            nxt = env.step(state, actions)
-            ret = ret + jnp.where(live, nxt.reward, 0.0)
-            length = length + live.astype(jnp.int32)
-            live = live & ~(nxt.terminated | nxt.truncated)
-            return (nxt, ret, length, live), None
-
-        carry = (state, jnp.float32(0.0), jnp.int32(0), jnp.bool_(True))
-        keys = jax.random.split(k_act, env.episode_limit)
-        (_, ret, length, _), _ = jax.lax.scan(step, carry, keys)
-        return ret, length
-
-    keys = jax.random.split(jax.random.key(seed), episodes)
-    ret, length = jax.jit(jax.vmap(one))(keys)
-    return np.asarray(ret), np.asarray(length)
+    joints = ActionSlots.from_env(env).joints
+    agent = FixedBinAgent(env.num_actions, joints, favourite=env.num_actions // 2)
+    epsilon = 0.0 if zero else 1.0
+    run = jax.jit(lambda key: collect(env, agent, {}, None, epsilon, key, episodes)[1])
+    stats = run(jax.random.key(seed))
+    return np.asarray(stats.ret), np.asarray(stats.length)
 
 
 def summary(ret: np.ndarray, length: np.ndarray) -> dict[str, float]:

@@ -31,12 +31,12 @@ from _args import check_choices, check_profiles, check_scenarios, positive_int
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
+from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main
 from mbvd_jax.config import TARGET_SCANS
 from mbvd_jax.core.algos import ALGOS
 from mbvd_jax.core.learner import update_step_groups
-from mbvd_jax.core.program import make_train
 from mbvd_jax.core.replay import bytes_per_step
 from mbvd_jax.loop import setup_compile_cache
 from mbvd_jax.sharding import shard_runs
@@ -48,6 +48,21 @@ def device_bytes_in_use() -> int | None:
     except Exception:
         return None
     return None if not stats else int(stats.get("bytes_in_use", 0))
+
+
+def identity(env, algo, seeds, E, devices, physics, target_scan, update_group, buckets) -> dict:
+    """The columns that say which configuration a row measured."""
+    return {
+        "env": env,
+        "algo": algo,
+        "seeds": seeds,
+        "envs_per_seed": E,
+        "devices": devices,
+        "physics": physics,
+        "target_scan": target_scan,
+        "update_group": update_group,
+        "length_buckets": buckets,
+    }
 
 
 def bench(
@@ -68,12 +83,11 @@ def bench(
     first_only=False,
     length_buckets=1,
 ):
-    env = envs.make(env_name, **({"physics": physics} if physics else {}))
-    T = env.episode_limit
+    T = envs.scenario_defaults(env_name)["episode_limit"]
     cfg = C.from_dict(
         {
             "algo": algo,
-            "env": {"name": env_name},
+            "env": {"name": env_name, **({"physics": physics} if physics else {})},
             "train": {
                 "seeds": seeds,
                 "envs_per_seed": E,
@@ -89,7 +103,7 @@ def bench(
         }
     )
     mem0 = device_bytes_in_use()
-    trainer = make_train(cfg, env)
+    env, trainer = build.build(cfg)
     ts = shard_runs(trainer.init(), devices)
     jax.block_until_ready(ts)
     mem1 = device_bytes_in_use()
@@ -110,16 +124,18 @@ def bench(
     stages = dict(zip(names, np.diff(marks).tolist(), strict=True))
     compile_s = marks[-1] - marks[0]
     row = {
-        "env": env_name,
-        "algo": algo,
-        "seeds": seeds,
-        "envs_per_seed": E,
-        "devices": devices,
-        "physics": env.physics.name,
+        **identity(
+            env_name,
+            algo,
+            seeds,
+            E,
+            devices,
+            env.physics.name,
+            trainer.learner.target_scan,  # "auto" resolved
+            update_group,
+            length_buckets,
+        ),
         "remat": remat,
-        "target_scan": trainer.learner.target_scan,  # "auto" resolved
-        "update_group": update_group,
-        "length_buckets": length_buckets,
         "compile_first_chunk_s": compile_s,
         **{f"first_chunk_{k}": v for k, v in stages.items()},
         "replay_bytes_per_step": bytes_per_step(jax.tree.map(lambda x: x[0], ts.buffer), T),
@@ -347,15 +363,17 @@ def main(argv=None):
                         if "RESOURCE_EXHAUSTED" not in str(e):
                             raise
                         row = {
-                            "env": env_name,
-                            "algo": algo,
-                            "seeds": seeds,
-                            "envs_per_seed": E,
-                            "devices": devices,
-                            "physics": physics,
-                            "target_scan": target_scan,
-                            "update_group": group,
-                            "length_buckets": buckets,
+                            **identity(
+                                env_name,
+                                algo,
+                                seeds,
+                                E,
+                                devices,
+                                physics,
+                                target_scan,
+                                group,
+                                buckets,
+                            ),
                             "error": str(e).splitlines()[0][:400],
                         }
                     rows.append(row)
