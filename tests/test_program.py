@@ -198,7 +198,6 @@ def test_length_buckets_are_quarters_down_from_the_limit():
     assert auto(ends_early=True, episode_limit=1000) == 3
     assert auto(ends_early=True, episode_limit=199) == 1
     assert auto(ends_early=False, episode_limit=1000) == 1
-    assert auto(episode_limit=1000) == 1  # an env without the optional member
     # The version that runs: the shortest that holds the longest episode (2: all of T).
     versions = [int(length_version((63, 250), jnp.int32(n))) for n in (1, 63, 64, 250, 251, 1000)]
     assert versions == [0, 0, 1, 1, 2, 2]

@@ -18,12 +18,14 @@ def test_the_mujoco_envs_keep_the_contract(name):
     env = envs.make(name, episode_limit=10)  # an AutoReset around the MJX env
     envs.check_env(env)
     assert isinstance(env, envs.MultiAgentEnv)
+    assert isinstance(env, envs.RenderableEnv) and env.dt > 0  # evaluate's --video
     assert len(env.action_shape) == (1 if name.endswith("x1") else 2)
 
 
 def test_the_toy_env_keeps_the_contract():
     envs.check_env(CoordinationGame())
     assert isinstance(CoordinationGame(), envs.MultiAgentEnv)
+    assert not isinstance(CoordinationGame(), envs.RenderableEnv)
 
 
 def test_a_missing_member_is_named():
