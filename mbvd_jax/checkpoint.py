@@ -74,19 +74,27 @@ def _steps_text(steps) -> str:
     return ", ".join(str(s) for s in steps)
 
 
+def _reasons_text(unreadable, limit: int = 160) -> str:
+    """Why each step could not be read, in one line: the reason once where all share it,
+    else ``step: reason`` for each (each shortened, so the line stays short)."""
+    reasons = [reason for _, reason in unreadable]
+    if len(set(reasons)) == 1:
+        return shorten(reasons[0], limit)
+    each = max(40, limit // len(reasons))
+    return "; ".join(f"{step}: {shorten(reason, each)}" for step, reason in unreadable)
+
+
 def fallback_note(directory: Path, unreadable, used: int, moved=()) -> str:
     """The one line saying which newer checkpoints were skipped, why, and what was used.
 
     ``unreadable``: (step, reason) pairs, newest first; ``moved``: where a resume put them.
     """
     steps = [s for s, _ in unreadable]
-    reason = shorten(unreadable[0][1], 160)
+    reasons = _reasons_text(unreadable)
     if len(steps) == 1:
-        what = f"checkpoint {steps[0]} in {directory} cannot be read ({reason})"
+        what = f"checkpoint {steps[0]} in {directory} cannot be read ({reasons})"
     else:
-        what = (
-            f"checkpoints {_steps_text(steps)} in {directory} cannot be read ({steps[0]}: {reason})"
-        )
+        what = f"checkpoints {_steps_text(steps)} in {directory} cannot be read ({reasons})"
     note = f"note: {what}; using {used}"
     if moved:
         names = ", ".join(Path(m).name for m in moved)
@@ -100,10 +108,9 @@ def none_readable_message(directory: Path, unreadable) -> str:
         step, reason = unreadable[0]
         return f"cannot restore checkpoint {step} in {directory} (corrupt or incomplete): {reason}"
     steps = _steps_text(s for s, _ in unreadable)
-    step, reason = unreadable[0]
     return (
         f"none of the {len(unreadable)} checkpoints in {directory} can be read "
-        f"(steps {steps}: corrupt or incomplete); at {step}: {reason}"
+        f"(steps {steps}: corrupt or incomplete): {_reasons_text(unreadable)}"
     )
 
 

@@ -506,8 +506,16 @@ def test_fallback_note_and_error_name_every_step(tmp_path):
     assert note.startswith("note: checkpoint 400 ") and "using 200" in note
     note = ckpt.fallback_note(where, [(400, "a"), (300, "b")], 200, [where / "unreadable-400"])
     assert "400, 300" in note and "using 200" in note and "unreadable-400" in note
+    assert "400: a; 300: b" in note  # each step's own reason
+    # A reason shared by every step is said once; long ones are cut to keep one short line.
+    same = ckpt.fallback_note(where, [(400, "truncated"), (300, "truncated")], 200)
+    assert same.count("truncated") == 1
+    long = ckpt.fallback_note(where, [(400, "y" * 500), (300, "z" * 500)], 200)
+    assert "\n" not in long and len(long) < len(str(where)) + 250
+    assert "400: y" in long and "300: z" in long
     error = ckpt.none_readable_message(where, [(400, "a"), (300, "b"), (200, "c")])
     assert "none of the 3 checkpoints" in error and "400, 300, 200" in error
+    assert "400: a; 300: b; 200: c" in error
     # One checkpoint: the error of that one.
     assert ckpt.none_readable_message(where, [(400, "a")]).startswith(
         "cannot restore checkpoint 400"
