@@ -121,25 +121,26 @@ def read_curves(run_dir: Path, metric: str = "test_return") -> list[Curve]:
     return curves
 
 
-def plot_curves(
-    curves: list[Curve],
-    out: Path,
+def draw_curves(
+    ax,
+    curves: Sequence[Curve],
     title: str | None = None,
     references: Sequence[tuple[str, float]] = (),
     metric: str = "test_return",
-) -> Path:
-    """Draw the curves on one axes into ``out``; ``references`` are (label, return)
-    pairs drawn as horizontal dashed lines (e.g. the random policy's return)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=FIG_SIZE, dpi=DPI)
+    colors: dict[str, str] | None = None,
+) -> None:
+    """Draw the curves (median line, 25-75% band) and the reference lines on ``ax``;
+    ``colors``: a colour per curve label, so panels of one figure agree."""
     for c in curves:
+        color = (colors or {}).get(c.label)
         # A marker, else a curve of one evaluation would draw nothing.
         (line,) = ax.plot(
-            c.steps, c.median, marker="o", markersize=3, label=f"{c.label} [{c.seeds} seeds]"
+            c.steps,
+            c.median,
+            marker="o",
+            markersize=3,
+            color=color,
+            label=f"{c.label} [{c.seeds} seeds]",
         )
         ax.fill_between(c.steps, c.low, c.high, color=line.get_color(), alpha=0.2, linewidth=0)
     # One dash pattern per reference, so two lines at similar returns stay apart.
@@ -151,13 +152,64 @@ def plot_curves(
         ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
+
+
+def _save(fig, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    # No bbox_inches="tight": the image keeps exactly FIG_SIZE * DPI pixels.
+    # No bbox_inches="tight": the image keeps exactly its figure size times DPI pixels.
     fig.savefig(out, dpi=DPI)
     plt.close(fig)
     return out
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(
+    curves: list[Curve],
+    out: Path,
+    title: str | None = None,
+    references: Sequence[tuple[str, float]] = (),
+    metric: str = "test_return",
+) -> Path:
+    """Draw the curves on one axes into ``out``; ``references`` are (label, return)
+    pairs drawn as horizontal dashed lines (e.g. the random policy's return)."""
+    fig, ax = _pyplot().subplots(figsize=FIG_SIZE, dpi=DPI)
+    draw_curves(ax, curves, title, references, metric)
+    return _save(fig, out)
+
+
+def plot_panels(
+    panels: Sequence[tuple[list[Curve], str, Sequence[tuple[str, float]]]],
+    out: Path,
+    metric: str = "test_return",
+) -> Path:
+    """One figure of several tasks: a panel per ``(curves, title, references)``, at most
+    two a row, each curve label in the same colour in every panel."""
+    plt = _pyplot()
+    cols = min(2, len(panels))
+    rows = math.ceil(len(panels) / cols)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(FIG_SIZE[0] * cols, FIG_SIZE[1] * rows), dpi=DPI, squeeze=False
+    )
+    labels = sorted({c.label for curves, _, _ in panels for c in curves})
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colors = {label: palette[i % len(palette)] for i, label in enumerate(labels)}
+    for ax, (curves, title, references) in zip(axes.flat, panels, strict=False):
+        draw_curves(ax, curves, title, references, metric, colors)
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.set_visible(False)
+    return _save(fig, out)
 
 
 def build_parser() -> OneLineParser:

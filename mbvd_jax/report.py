@@ -68,13 +68,15 @@ from mbvd_jax.cli import (
     prepare_output_folder,
     run_main,
 )
-from mbvd_jax.plot import METRICS, Curve, plot_curves, quartiles, read_test_returns
+from mbvd_jax.plot import METRICS, Curve, plot_curves, plot_panels, quartiles, read_test_returns
 
 # The evaluations averaged into a seed's final return: one evaluation is a few
 # episodes of one policy, noisy; the last few smooth that out.
 FINAL_EVALS = 3
 # marl-eval's top-level key: the environment family these tasks belong to.
 ENV_NAME = "MaMuJoCo-MJX"
+# Every task of a report in one figure, beside the figure of each.
+TASKS_FIGURE = "tasks.png"
 RANDOM_FILE = "random_policy.json"
 DEFAULT_CANDIDATE = "mbvd"
 DEFAULT_BASELINE = "qmix"
@@ -700,6 +702,7 @@ def main(argv=None) -> int:
         for task, groups in tasks.items()
     ]
     out.mkdir(parents=True, exist_ok=True)
+    panels = []
     for summary, groups in zip(summaries, tasks.values(), strict=True):
         ref = summary.random
         refs = [(f"random policy ({_random_text(ref)})", float(ref["mean"]))] if ref else []
@@ -708,6 +711,9 @@ def main(argv=None) -> int:
             refs.append((f"zero action ({_random_text(zero)})", float(zero["mean"])))
         figure = out / f"{safe_name(summary.task)}.png"
         plot_curves(task_curves(groups), figure, summary.task, refs, metric=args.metric)
+        panels.append((task_curves(groups), summary.task, refs))
+    # Every task in one figure (the README's), in the order the tasks were found.
+    plot_panels(panels, out / TASKS_FIGURE, metric=args.metric)
     sources = f"{len(run_dirs)} run directories" + (
         f", random policy from {random_path}" if random_path else ""
     )
@@ -730,7 +736,7 @@ def main(argv=None) -> int:
         )
     seeds = sum(len(g.steps) for g in all_groups)
     print(
-        f"wrote {out}: {len(tasks)} task figure(s) and summary.md, and {json_path} "
+        f"wrote {out}: {len(tasks)} task figure(s), {TASKS_FIGURE} and summary.md, and {json_path} "
         f"({len(all_groups)} algorithm-task pair(s), {seeds} seeds)",
         file=sys.stderr,
     )

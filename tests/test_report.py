@@ -272,9 +272,10 @@ def test_command_writes_figure_summary_and_json(tmp_path, capsys):
     argv = [str(results), str(user), "--out", str(out), "--reps", "200"]
     assert run_main(report.main, argv) == 0
     assert "1 task figure(s)" in capsys.readouterr().err
-    with Image.open(out / "hopper_3x1.png") as img:
-        assert img.format == "PNG"
-        assert img.size == (round(plot.FIG_SIZE[0] * plot.DPI), round(plot.FIG_SIZE[1] * plot.DPI))
+    width, height = round(plot.FIG_SIZE[0] * plot.DPI), round(plot.FIG_SIZE[1] * plot.DPI)
+    for name in ("hopper_3x1.png", report.TASKS_FIGURE):  # one task: one panel in both
+        with Image.open(out / name) as img:
+            assert img.format == "PNG" and img.size == (width, height)
     text = (out / "summary.md").read_text()
     # The VDN run ends at 2000: finals and AUCs are over the task grid's 2 points, up to
     # 2003. MBVD's finals (110 + s + 120 + s) / 2 = 115..118 (median 116.5, quartiles
@@ -367,3 +368,30 @@ def test_bad_input_is_one_line_exit_2(case, needle, tmp_path, capsys, monkeypatc
     # A refused command makes no folder and writes nothing.
     assert not (tmp_path / "new").exists()
     assert (tmp_path / "afile").read_text() == "precious\n"
+
+
+def test_the_tasks_figure_has_a_panel_per_task_in_shared_colours(tmp_path, monkeypatch):
+    """Two tasks: one figure of two panels side by side; an algorithm keeps its colour
+    across panels although the second task lacks one of the first's algorithms."""
+    results = results_tree(tmp_path / "results")
+    cheetah = {"0": [(1000, 1), (2000, 2)]}
+    write_run(results / "halfcheetah_6x1" / "qmix", cheetah, algo="qmix", task="halfcheetah_6x1")
+    drawn = []
+    real = plot.draw_curves
+
+    def record(ax, curves, title=None, references=(), metric="test_return", colors=None):
+        drawn.append((title, {c.label: (colors or {}).get(c.label) for c in curves}))
+        return real(ax, curves, title, references, metric, colors)
+
+    monkeypatch.setattr(plot, "draw_curves", record)
+    out = tmp_path / "report"
+    assert run_main(report.main, [str(results), "--out", str(out), "--reps", "50"]) == 0
+    with Image.open(out / report.TASKS_FIGURE) as img:
+        assert img.size == (
+            2 * round(plot.FIG_SIZE[0] * plot.DPI),
+            round(plot.FIG_SIZE[1] * plot.DPI),
+        )
+    panels = dict(drawn[-2:])  # the tasks figure's two panels, after the per-task figures
+    assert set(panels) == {"hopper_3x1", "halfcheetah_6x1"}
+    assert panels["halfcheetah_6x1"]["qmix"] == panels["hopper_3x1"]["qmix"] is not None
+    assert panels["hopper_3x1"]["mbvd"] != panels["hopper_3x1"]["qmix"]
