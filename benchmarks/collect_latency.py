@@ -22,15 +22,14 @@ from profiles import add_extra_profile_arg, register_extra_profiles
 
 from mbvd_jax import build
 from mbvd_jax import config as C
-from mbvd_jax.cli import OneLineParser, run_main
+from mbvd_jax.cli import OneLineParser, run_main, with_scenario_defaults
 from mbvd_jax.core.collect import collect
 from mbvd_jax.core.program import build_learner, init_params
 
 
 def bench(scenario, physics, batch, check_every, repeats):
-    cfg = C.from_dict(
-        {"algo": "qmix", "env": {"name": scenario, **({"physics": physics} if physics else {})}}
-    )
+    env_fields = {"name": scenario, **({"physics": physics} if physics else {})}
+    cfg = C.from_dict(with_scenario_defaults({"algo": "qmix", "env": env_fields}, scenario))
     env = build.make_env(cfg)
     # The trainer's own agent network and initialisation (qmix: no world model).
     learner = build_learner(cfg, env)

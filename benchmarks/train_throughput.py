@@ -33,7 +33,7 @@ from profiles import add_extra_profile_arg, register_extra_profiles
 import envs
 from mbvd_jax import build
 from mbvd_jax import config as C
-from mbvd_jax.cli import OneLineParser, run_main
+from mbvd_jax.cli import OneLineParser, run_main, with_scenario_defaults
 from mbvd_jax.config import TARGET_SCANS
 from mbvd_jax.core.algos import ALGOS
 from mbvd_jax.core.learner import update_step_groups
@@ -84,7 +84,7 @@ def bench(
     length_buckets=1,
 ):
     T = envs.scenario_defaults(env_name)["episode_limit"]
-    cfg = C.from_dict(
+    data = with_scenario_defaults(
         {
             "algo": algo,
             "env": {"name": env_name, **({"physics": physics} if physics else {})},
@@ -100,8 +100,10 @@ def bench(
             },
             # eval_episodes = E: `evaluate` is then one iteration's collection alone.
             "run": {"log_every": iters * E * T, "devices": devices, "eval_episodes": E},
-        }
+        },
+        env_name,
     )
+    cfg = C.from_dict(data)
     mem0 = device_bytes_in_use()
     env, trainer = build.build(cfg)
     ts = shard_runs(trainer.init(), devices)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import sys
 import traceback
 from pathlib import Path
@@ -78,7 +79,10 @@ def _reasons_text(unreadable, limit: int = 160) -> str:
     """Why each step could not be read, in one line: the reason once where all share it,
     else ``step: reason`` for each (each shortened, so the line stays short)."""
     reasons = [reason for _, reason in unreadable]
-    if len(set(reasons)) == 1:
+    # A reason names its own step's files (".../400/state/..."): the same failure at
+    # every step differs only there, and is said once.
+    same = {re.sub(rf"(?<!\d){step}(?!\d)", "<step>", reason) for step, reason in unreadable}
+    if len(same) == 1:
         return shorten(reasons[0], limit)
     each = max(40, limit // len(reasons))
     return "; ".join(f"{step}: {shorten(reason, each)}" for step, reason in unreadable)
@@ -103,7 +107,7 @@ def fallback_note(directory: Path, unreadable, used: int, moved=()) -> str:
 
 
 def none_readable_message(directory: Path, unreadable) -> str:
-    """The error when no checkpoint restores: every step named, the newest one's reason."""
+    """The error when no checkpoint restores: every step named, with its reason."""
     if len(unreadable) == 1:
         step, reason = unreadable[0]
         return f"cannot restore checkpoint {step} in {directory} (corrupt or incomplete): {reason}"

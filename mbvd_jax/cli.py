@@ -142,6 +142,15 @@ def scenario_config(name: str) -> dict:
     return {"env.episode_limit": limit, **({"mbvd.fa_head": True} if masked else {})}
 
 
+def with_scenario_defaults(data: dict, env_name: str) -> dict:
+    """``data`` (a nested config mapping) with the scenario's own defaults
+    (:func:`scenario_config`) where it sets none: below everything the user gave."""
+    for key, value in scenario_config(env_name).items():
+        if C.get_dotted(data, key) is None:
+            data = C.set_dotted(data, key, value)
+    return data
+
+
 def _first_given(*values):
     return next(v for v in values if v is not None)
 
@@ -185,10 +194,7 @@ def assemble_config(
         key, value = C.parse_assignment(text)
         data = C.set_dotted(data, key, value)
         by_flag.pop(key, None)  # --set, later, gave this field its value
-    # The scenario's own defaults (the registry's), below everything the user gave.
-    for key, value in scenario_config(env_name).items():
-        if C.get_dotted(data, key) is None:
-            data = C.set_dotted(data, key, value)
+    data = with_scenario_defaults(data, env_name)
     if sweeps:
         sweep = data.get("sweep") or {}
         if not isinstance(sweep, dict):

@@ -177,6 +177,8 @@ def train(
             raise UsageError(STEP_NEEDS_RESUME)
         if trainer is None:
             env, trainer = build.build(cfg, env)
+        elif env is None:
+            raise TypeError("train(trainer=...) needs the env it was built on (env=...)")
         run_dir = Path(run_dir)
         if not resume:
             # First, so that even a run that fails to compile is one --overwrite may replace.

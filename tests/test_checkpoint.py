@@ -510,6 +510,11 @@ def test_fallback_note_and_error_name_every_step(tmp_path):
     # A reason shared by every step is said once; long ones are cut to keep one short line.
     same = ckpt.fallback_note(where, [(400, "truncated"), (300, "truncated")], 200)
     assert same.count("truncated") == 1
+    # The same failure naming each step's own files is the same reason.
+    paths = [
+        (s, f'OUT_OF_RANGE: Error reading "x" at local file "{s}/state/d/0"') for s in (400, 300)
+    ]
+    assert ckpt.fallback_note(where, paths, 200).count("OUT_OF_RANGE") == 1
     long = ckpt.fallback_note(where, [(400, "y" * 500), (300, "z" * 500)], 200)
     assert "\n" not in long and len(long) < len(str(where)) + 250
     assert "400: y" in long and "300: z" in long

@@ -65,6 +65,8 @@ def test_check_every_must_divide_the_limit():
 class MissEndsGame(CoordinationGame):
     """Terminates when the first agent picks action 0 after step 2: lengths follow the policy."""
 
+    ends_early = True
+
     def step(self, state, actions):
         nxt = super().step(state, actions)
         end = (actions[0] == 0) & (nxt.step > 2)
