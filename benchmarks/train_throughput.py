@@ -30,7 +30,6 @@ import numpy as np
 from _args import check_choices, check_profiles, check_scenarios, positive_int
 from profiles import add_extra_profile_arg, register_extra_profiles
 
-import envs
 from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main, with_scenario_defaults
@@ -83,7 +82,6 @@ def bench(
     first_only=False,
     length_buckets=1,
 ):
-    T = envs.scenario_defaults(env_name)["episode_limit"]
     data = with_scenario_defaults(
         {
             "algo": algo,
@@ -98,11 +96,12 @@ def bench(
                 "update_group": update_group,
                 "length_buckets": length_buckets,
             },
-            # eval_episodes = E: `evaluate` is then one iteration's collection alone.
-            "run": {"log_every": iters * E * T, "devices": devices, "eval_episodes": E},
         },
         env_name,
     )
+    T = data["env"]["episode_limit"]  # the scenario's own (SMAX's 100)
+    # eval_episodes = E: `evaluate` is then one iteration's collection alone.
+    data["run"] = {"log_every": iters * E * T, "devices": devices, "eval_episodes": E}
     cfg = C.from_dict(data)
     mem0 = device_bytes_in_use()
     env, trainer = build.build(cfg)
@@ -132,7 +131,7 @@ def bench(
             seeds,
             E,
             devices,
-            env.physics.name,
+            env.physics.name if hasattr(env, "physics") else "-",  # SMAX has no profile
             trainer.learner.target_scan,  # "auto" resolved
             update_group,
             length_buckets,

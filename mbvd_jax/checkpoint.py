@@ -78,13 +78,12 @@ def _steps_text(steps) -> str:
 def _reasons_text(unreadable, limit: int = 160) -> str:
     """Why each step could not be read, in one line: the reason once where all share it,
     else ``step: reason`` for each (each shortened, so the line stays short)."""
-    reasons = [reason for _, reason in unreadable]
     # A reason names its own step's files (".../400/state/..."): the same failure at
     # every step differs only there, and is said once.
     same = {re.sub(rf"(?<!\d){step}(?!\d)", "<step>", reason) for step, reason in unreadable}
     if len(same) == 1:
-        return shorten(reasons[0], limit)
-    each = max(40, limit // len(reasons))
+        return shorten(unreadable[0][1], limit)
+    each = max(40, limit // len(unreadable))
     return "; ".join(f"{step}: {shorten(reason, each)}" for step, reason in unreadable)
 
 

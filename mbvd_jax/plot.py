@@ -154,18 +154,6 @@ def draw_curves(
     ax.legend(fontsize="small")
 
 
-def _save(fig, out: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    # No bbox_inches="tight": the image keeps exactly its figure size times DPI pixels.
-    fig.savefig(out, dpi=DPI)
-    plt.close(fig)
-    return out
-
-
 def _pyplot():
     import matplotlib
 
@@ -173,6 +161,16 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(fig, out: Path) -> Path:
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # No bbox_inches="tight": the image keeps exactly its figure size times DPI pixels.
+    fig.savefig(out, dpi=DPI)
+    _pyplot().close(fig)
+    return out
 
 
 def plot_curves(

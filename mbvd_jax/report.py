@@ -709,9 +709,10 @@ def main(argv=None) -> int:
         zero = zero_reference(ref)
         if zero is not None:
             refs.append((f"zero action ({_random_text(zero)})", float(zero["mean"])))
+        curves = task_curves(groups)
         figure = out / f"{safe_name(summary.task)}.png"
-        plot_curves(task_curves(groups), figure, summary.task, refs, metric=args.metric)
-        panels.append((task_curves(groups), summary.task, refs))
+        plot_curves(curves, figure, summary.task, refs, metric=args.metric)
+        panels.append((curves, summary.task, refs))
     # Every task in one figure (the README's), in the order the tasks were found.
     plot_panels(panels, out / TASKS_FIGURE, metric=args.metric)
     sources = f"{len(run_dirs)} run directories" + (

@@ -148,6 +148,9 @@ def test_bad_input_is_one_line_exit_2(mbvd_run, toy_make_env, tmp_path, capsys):
     (tmp_path / "afile").write_text("precious\n")
     check(["--run", str(run_dir), "--out", str(tmp_path / "afile" / "x.png")], "cannot make folder")
     check(["--run", str(run_dir), "--out", out, "--episode-seed", "-1"], "a seed must be in")
+    check(["--run", str(run_dir), "--out", out, "--step", "-1"], "--step must be >= 0")
+    steps = ["--run", str(run_dir), "--out", out, "--episode-steps", "0"]
+    check(steps, "--episode-steps (env.episode_limit): must be >= 1")
 
     empty = tmp_path / "empty"
     empty.mkdir()
