@@ -6,13 +6,13 @@
 # and config.yaml land in
 # $OUT/TASK/<algo>/ as they train (the layout of results/, two folders down so they come
 # back), with reproduce.json and the log; copy $OUT/TASK into results/ and commit it.
-# Planned phases (docs/results.md, "GPU plan"), one algorithm per call: processes
-# sharing a card time-share it, so one program per call is the fastest layout.
-#   bash benchmarks/gpu_reproduce.sh halfcheetah_6x1 --algos mbvd   # then qmix, vdn
-#   bash benchmarks/gpu_reproduce.sh hopper_3x1 --algos mbvd        # as far as the deadline allows
-#   bash benchmarks/gpu_reproduce.sh halfcheetah_6x1 --algos qmix --envs-per-seed 1 \
-#     --total-steps 100000 --tag e1                                # the faithful protocol, then
-#   bash benchmarks/gpu_reproduce.sh halfcheetah_6x1 --algos qmix --total-steps 100000 --tag e32
+# One call per program: two reproduce.py in one call would each take 0.9 of the card's
+# memory (one ran out on 2026-12-21); variants side by side go in one reproduce.py, e.g.
+#   bash benchmarks/gpu_reproduce.sh halfcheetah_6x1 --algos qmix --envs-per-seed 1 32 \
+#     --total-steps 100000 --eval-every 5000                         # folders qmix_e1, qmix_e32
+# A run longer than one call: the next call on the same held machine (it goes back
+# after 30 s idle) with the same arguments and --resume continues it from its
+# checkpoint and replay buffer, e.g. with a larger --total-steps.
 set -uo pipefail
 task=${1:?usage: gpu_reproduce.sh TASK [reproduce.py args...]}; shift
 if [ -d .whl ]; then

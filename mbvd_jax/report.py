@@ -50,6 +50,7 @@ extra) is imported only where they need it.
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import math
 import re
@@ -200,7 +201,8 @@ class Seeds:
 
     ``steps[s]`` [E_s] are seed s's evaluation env steps (increasing) and
     ``returns[s]`` [E_s] its greedy test returns there; ``episode_limits``
-    holds the ``env.episode_limit`` of each run directory they came from.
+    holds the ``env.episode_limit`` of each run directory they came from, and
+    ``origins[s]`` (its run directory, its config seed) where known.
     """
 
     task: str
@@ -208,6 +210,7 @@ class Seeds:
     steps: tuple[np.ndarray, ...]
     returns: tuple[np.ndarray, ...]
     episode_limits: frozenset[int | None] = frozenset()
+    origins: tuple[tuple[str, int | None], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -529,6 +532,7 @@ def read_seeds(
     sweep_keys = list(sweep) if isinstance(sweep, dict) else []
     base = run_dir.name if labels == "folder" else algo
     out = []
+    seed_of = run_seeds(run_dir / "metrics.csv")
     for point, runs in read_test_returns(run_dir / "metrics.csv", sweep_keys, metric).items():
         values = dict(zip(sweep_keys, point, strict=True))
         if not all(
@@ -544,21 +548,66 @@ def read_seeds(
                 steps=tuple(series[:, 0] for series in runs.values()),
                 returns=tuple(series[:, 1] for series in runs.values()),
                 episode_limits=frozenset([env.get("episode_limit")]),
+                origins=tuple((str(run_dir), seed_of.get(run)) for run in runs),
             )
         )
     return out
 
 
+def run_seeds(metrics: Path) -> dict[str, int | None]:
+    """{run id: its config seed} of a ``metrics.csv`` (None where no ``seed`` column)."""
+    with metrics.open(newline="") as f:
+        reader = csv.DictReader(f)
+        if "seed" not in (reader.fieldnames or []):
+            return {}
+        seeds: dict[str, int | None] = {}
+        for row in reader:
+            if row["run"] not in seeds:
+                try:
+                    seeds[row["run"]] = int(float(row["seed"]))
+                except ValueError:
+                    seeds[row["run"]] = None
+        return seeds
+
+
+def shared_seed(a: Seeds, b: Seeds) -> tuple[str, str, int] | None:
+    """(a's directory, b's directory, seed) of a seed number both hold, else None."""
+    there = {seed: where for where, seed in a.origins if seed is not None}
+    for where, seed in b.origins:
+        if seed is not None and seed in there:
+            return there[seed], where, seed
+    return None
+
+
 def group_seeds(sets: Sequence[Seeds]) -> dict[str, list[Seeds]]:
     """{task: its algorithms}, tasks and labels sorted; the seeds of one
-    (task, label) from several run directories joined."""
+    (task, label) from several run directories joined.
+
+    UsageError where two of those directories hold the same seed number: a run's
+    seed fixes its initial networks and random streams, so two runs of one seed
+    are not independent samples and the statistics would count one twice.
+    """
     joined: dict[tuple[str, str], Seeds] = {}
     for s in sets:
         key = (s.task, s.label)
         if key in joined:
             j = joined[key]
-            limits = j.episode_limits | s.episode_limits
-            s = Seeds(s.task, s.label, j.steps + s.steps, j.returns + s.returns, limits)
+            clash = shared_seed(j, s)
+            if clash is not None:
+                first, second, seed = clash
+                raise UsageError(
+                    f"{s.label} on {s.task}: seed {seed} is in both {first} and {second}; "
+                    "runs of one seed are not independent samples: name the directories "
+                    "to keep one, or label them apart (--labels folder)"
+                )
+            s = Seeds(
+                s.task,
+                s.label,
+                j.steps + s.steps,
+                j.returns + s.returns,
+                j.episode_limits | s.episode_limits,
+                j.origins + s.origins,
+            )
         joined[key] = s
     tasks: dict[str, list[Seeds]] = {}
     for task, label in sorted(joined):

@@ -90,32 +90,86 @@ def test_quickest_profile_skips_rows_without_a_suite_time(tmp_path):
         assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], proc.stderr
 
 
-def test_reproduce_counts_every_run_of_a_sweep(tmp_path):
-    """reproduce.json's sustained env steps/s counts each run, seeds x sweep points."""
+def _reproduce():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("reproduce", BENCHMARKS / "reproduce.py")
     reproduce = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(reproduce)
+    return reproduce
+
+
+def test_reproduce_counts_every_run_of_a_sweep(tmp_path):
+    """reproduce.json's sustained env steps/s counts each run, seeds x sweep points, at
+    its own last step (the hopper's runs of one program reach different steps), and
+    only the steps made in this command (a resumed run's earlier ones are not)."""
+    reproduce = _reproduce()
     metrics = tmp_path / "metrics.csv"
-    assert reproduce.last_steps(metrics) == (0, 0)
+    assert reproduce.run_steps(metrics) == {}
     rows = ["run,seed,train.td_lambda,env_steps"]
-    rows += [f"{r},{r % 2},{0.8 * (r // 2)},{s}" for s in (32000, 64000) for r in range(4)]
+    rows += [
+        f"{r},{r % 2},{0.8 * (r // 2)},{s + 100 * r}" for s in (32000, 64000) for r in range(4)
+    ]
     metrics.write_text("\n".join(rows) + "\n")
-    assert reproduce.last_steps(metrics) == (64000, 4)
+    after = reproduce.run_steps(metrics)
+    assert after == {"0": 64000, "1": 64100, "2": 64200, "3": 64300}
+    fresh = reproduce.throughput({}, after, wall=100.0)
+    assert fresh == {
+        "runs": 4,
+        "env_steps_per_run": [64000, 64300],
+        "env_steps": 256600,
+        "sustained_env_steps_per_s": 2566.0,
+    }
+    resumed = reproduce.throughput({"0": 32000, "1": 32100, "2": 32200, "3": 32300}, after, 64.0)
+    assert resumed["env_steps"] == 128000 and resumed["sustained_env_steps_per_s"] == 2000.0
+
+
+def test_reproduce_variants_and_resume_checks(tmp_path):
+    """Several --envs-per-seed values are one process each, in <algo>_e<N> folders;
+    --resume continues only runs whose checkpoint holds the replay buffer."""
+    reproduce = _reproduce()
+    args = reproduce.parse_args(
+        ["--env", "halfcheetah_6x1", "--algos", "qmix", "mbvd", "--envs-per-seed", "1", "32"]
+    )
+    names = [(j.name, j.algo, j.envs_per_seed) for j in reproduce.jobs(args)]
+    assert names == [
+        ("qmix_e1", "qmix", 1),
+        ("qmix_e32", "qmix", 32),
+        ("mbvd_e1", "mbvd", 1),
+        ("mbvd_e32", "mbvd", 32),
+    ]
+    one = reproduce.parse_args(["--env", "hopper_3x1", "--algos", "vdn", "--tag", "l08"])
+    (job,) = reproduce.jobs(one)
+    assert (job.name, job.envs_per_seed) == ("vdn_l08", 32)
+    cmd = reproduce.train_command(one, job, tmp_path / "vdn_l08")
+    assert "--overwrite" in cmd and "--resume" not in cmd
+    assert "train.envs_per_seed=32" in cmd and "run.log_every=32" in cmd
+    assert not any("save_buffer" in c for c in cmd)  # the buffer is kept, for --resume
+    again = reproduce.parse_args(["--env", "hopper_3x1", "--algos", "vdn", "--resume"])
+    assert "--resume" in reproduce.train_command(again, job, tmp_path / "vdn_l08")
+
+    run = tmp_path / "vdn"
+    assert "holds no run" in reproduce.resumable(run)
+    run.mkdir()
+    (run / "config.yaml").write_text("algo: vdn\n")
+    (run / "checkpoints" / "64000" / "state").mkdir(parents=True)
+    assert "no checkpoint with its replay buffer" in reproduce.resumable(run)
+    (run / "checkpoints" / "64000" / "buffer").mkdir()
+    assert reproduce.resumable(run) is None
+    # A resume with nothing to continue stops before starting any process.
+    argv = ["--env", "hopper_3x1", "--algos", "vdn", "--resume", "--work", str(tmp_path / "w")]
+    assert reproduce.main([*argv, "--results", str(tmp_path / "r")]) == 2
+    assert not (tmp_path / "r").exists()
 
 
 def test_reproduce_stops_every_run_at_once(tmp_path):
     """At the deadline every training process gets its SIGINT at once, not after the
     one before it has finished stopping (here the first takes 2 s to stop)."""
-    import importlib.util
     import subprocess
     import sys
     import time
 
-    spec = importlib.util.spec_from_file_location("reproduce", BENCHMARKS / "reproduce.py")
-    reproduce = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(reproduce)
+    reproduce = _reproduce()
     script = (
         "import signal, sys, time\n"
         "def stop(*_):\n"

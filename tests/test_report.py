@@ -11,7 +11,7 @@ import yaml
 from PIL import Image
 
 from mbvd_jax import plot, report
-from mbvd_jax.cli import run_main
+from mbvd_jax.cli import UsageError, run_main
 
 
 def write_run(path, evaluations, algo="qmix", task="hopper_3x1"):
@@ -170,9 +170,29 @@ def test_where_keeps_the_points_and_runs_of_a_field_value(tmp_path):
     assert code == 2
 
 
+def test_one_seed_in_two_directories_is_not_pooled(tmp_path, capsys):
+    # Two programs of seeds 0-4 each start from the same networks and random
+    # streams: pooling them under one label would count each seed twice.
+    a = write_run(tmp_path / "qmix_lambda", {"0": [(100, 1)], "1": [(100, 2)]})
+    b = write_run(tmp_path / "qmix_l08", {"1": [(100, 3)], "2": [(100, 4)]})
+    sets = [*report.read_seeds(a, "algo"), *report.read_seeds(b, "algo")]
+    assert [o[1] for s in sets for o in s.origins] == [0, 1, 1, 2]
+    with pytest.raises(UsageError, match=r"seed 1 is in both .*qmix_lambda and .*qmix_l08"):
+        report.group_seeds(sets)
+    # Labelled by folder they are two algorithms; the command says it in one line.
+    by_folder = report.group_seeds([*report.read_seeds(a), *report.read_seeds(b)])
+    assert [g.label for g in by_folder["hopper_3x1"]] == ["qmix_l08", "qmix_lambda"]
+    out = tmp_path / "o"
+    args = [str(a), str(b), "--out", str(out), "--labels", "algo", "--reps", "10"]
+    assert run_main(report.main, args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "seed 1" in err and "--labels folder" in err
+    assert not (out / "summary.md").exists()
+
+
 def test_labels_folders_sweep_points_and_algos(tmp_path):
     a = write_run(tmp_path / "qmix_e1", {"0": [(100, 1)]})
-    b = write_run(tmp_path / "runs" / "h-qmix-1", {"0": [(100, 2)], "1": [(100, 3)]})
+    b = write_run(tmp_path / "runs" / "h-qmix-1", {"1": [(100, 2)], "2": [(100, 3)]})
     by_folder = report.group_seeds([*report.read_seeds(a), *report.read_seeds(b)])
     assert [g.label for g in by_folder["hopper_3x1"]] == ["h-qmix-1", "qmix_e1"]
     sets = [*report.read_seeds(a, "algo"), *report.read_seeds(b, "algo")]
