@@ -22,19 +22,23 @@ appended. Definitions, per seed, before any aggregate over seeds:
 
 - curve alignment: a seed's value at env step g is its last evaluation at or
   before g (a step function, no interpolation: every value drawn is one that
-  was logged). The grid of a set of seeds has one point per evaluation index e,
-  up to the fewest evaluations any of them made: the step by which every seed
-  had made its e-th evaluation (the largest of their e-th evaluation steps).
-  Seeds are evaluated at the same ``run.eval_every`` marks, but where episodes
-  end early each lands on its own chunk boundary past the mark; on this grid
-  point e then holds every seed's e-th evaluation.
+  was logged). The grid of one algorithm's curve has one point per evaluation
+  index e, up to the fewest evaluations any of its seeds made: the step by
+  which every seed had made its e-th evaluation (the largest of their e-th
+  evaluation steps).
+- evaluation marks: an evaluation runs at the first chunk boundary at or past
+  a multiple of ``run.eval_every``, its mark; where episodes end early each
+  seed lands on its own boundary past the mark. The statistics compare seeds
+  on their marks, so runs evaluated on other intervals (one env per seed
+  every 5,000 steps against 32 every 32,000) meet at the same env steps.
 - final return: the mean of the seed's last :data:`FINAL_EVALS` evaluations
-  up to the task's last grid step, the last step every seed of the task
-  reached (all of them where it has fewer): runs of unequal length are
-  compared at the same env steps.
+  with marks up to the task's last grid mark, the earliest last evaluation of
+  any seed of the task: runs of unequal length are compared at the same env
+  steps.
 - AUC: the normalised area under the curve, the seed's mean test return over
-  the task's grid (every algorithm's seeds together): the mean over its
-  evaluations up to the last step that every seed of the task reached, so
+  the task's comparison grid (every algorithm's seeds together): every mark
+  any seed was evaluated at, from the latest first evaluation to the earliest
+  last one, a seed's value at a mark its last evaluation at or before it, so
   that the algorithms of a task are compared over the same steps.
 - IQM: the interquartile mean (25% trimmed mean) of the seeds' final returns,
   with a 95% CI from rliable's stratified bootstrap; one task is one stratum,
@@ -95,6 +99,36 @@ def evaluation_grid(steps: Sequence[np.ndarray]) -> np.ndarray:
     """
     count = min(len(s) for s in steps)
     return np.max([np.asarray(s[:count], dtype=np.float64) for s in steps], axis=0)
+
+
+def evaluation_marks(steps: np.ndarray, every: float | None) -> np.ndarray:
+    """The ``run.eval_every`` mark [E] each evaluation at env ``steps`` [E] was made for.
+
+    An evaluation runs at the first chunk boundary at or past its mark, so its mark
+    is the last multiple of ``every`` at or before it: seeds whose episodes end
+    early (each on its own boundary) and runs of other chunk sizes line up on the
+    marks. ``every`` None (not known): the steps themselves.
+    """
+    steps = np.asarray(steps, np.float64)
+    if every is None or every <= 0:
+        return steps
+    return np.floor(steps / every) * every
+
+
+def comparison_grid(marks: Sequence[np.ndarray]) -> np.ndarray:
+    """The grid [G] on which a task's seeds are compared, from each seed's marks [E_s].
+
+    From the latest first evaluation to the earliest last one, every mark any seed
+    was evaluated at: every seed has been evaluated at or before each point, and
+    none past its last evaluation. Seeds evaluated on other intervals (one env per
+    seed every 5,000 steps, 32 every 32,000) meet on one span of env steps. Where
+    the spans do not overlap, the one point is the earliest last evaluation.
+    """
+    start = max(float(m[0]) for m in marks)
+    until = min(float(m[-1]) for m in marks)
+    points = np.unique(np.concatenate([np.asarray(m, np.float64) for m in marks]))
+    grid = points[(points >= start) & (points <= until)]
+    return grid if len(grid) else np.array([until])
 
 
 def align(steps: np.ndarray, returns: np.ndarray, grid: np.ndarray) -> np.ndarray:
@@ -201,8 +235,10 @@ class Seeds:
 
     ``steps[s]`` [E_s] are seed s's evaluation env steps (increasing) and
     ``returns[s]`` [E_s] its greedy test returns there; ``episode_limits``
-    holds the ``env.episode_limit`` of each run directory they came from, and
-    ``origins[s]`` (its run directory, its config seed) where known.
+    holds the ``env.episode_limit`` of each run directory they came from,
+    ``origins[s]`` (its run directory, its config seed) where known, and
+    ``marks[s]`` [E_s] the ``run.eval_every`` mark each evaluation was made for
+    (:func:`evaluation_marks`; the steps themselves where it is not known).
     """
 
     task: str
@@ -211,6 +247,11 @@ class Seeds:
     returns: tuple[np.ndarray, ...]
     episode_limits: frozenset[int | None] = frozenset()
     origins: tuple[tuple[str, int | None], ...] = ()
+    marks: tuple[np.ndarray, ...] = ()
+
+    def nominal(self) -> tuple[np.ndarray, ...]:
+        """Each seed's evaluation marks [E_s], its steps where the marks are not known."""
+        return self.marks or self.steps
 
 
 @dataclass(frozen=True)
@@ -241,13 +282,14 @@ class TaskSummary:
     """What summary.md says of one task."""
 
     task: str
-    auc_until: int  # the AUC's last grid step, reached by every seed of the task
+    auc_until: int  # the comparison grid's last mark, reached by every seed of the task
     auc_points: int  # its grid points
     algos: list[AlgoSummary]
     comparisons: list[Comparison]
     note: str  # why there is no comparison, else ""
     random: dict | None = None  # the random policy's entry, where it applies
     random_note: str = ""  # why an entry that does not apply is left out
+    auc_from: int = 0  # the grid's first mark, by which every seed had been evaluated
 
 
 def task_curves(groups: Sequence[Seeds]) -> list[Curve]:
@@ -293,17 +335,17 @@ def summarize_task(
 ) -> TaskSummary:
     """The summary of one task's algorithms (``groups``), as the module docstring defines
     it; ``random`` is the random policy's entry for the task, if there is one."""
-    task_grid = evaluation_grid([s for g in groups for s in g.steps])
+    task_grid = comparison_grid([m for g in groups for m in g.nominal()])
     algos = []
     for g in groups:
         final = np.array(
             [
-                final_return(r, steps=st, until=task_grid[-1])
-                for st, r in zip(g.steps, g.returns, strict=True)
+                final_return(r, steps=m, until=task_grid[-1])
+                for m, r in zip(g.nominal(), g.returns, strict=True)
             ]
         )
         auc = np.array(
-            [normalised_auc(s, r, task_grid) for s, r in zip(g.steps, g.returns, strict=True)]
+            [normalised_auc(m, r, task_grid) for m, r in zip(g.nominal(), g.returns, strict=True)]
         )
         last = [int(s[-1]) for s in g.steps]
         algos.append(
@@ -331,6 +373,7 @@ def summarize_task(
         task=groups[0].task,
         auc_until=int(task_grid[-1]),
         auc_points=len(task_grid),
+        auc_from=int(task_grid[0]),
         algos=algos,
         comparisons=comparisons,
         note=note,
@@ -384,8 +427,8 @@ def render_summary(
         if t.random_note:
             lines += [t.random_note + ".", ""]
         lines += [
-            f"Final returns and AUC (over {t.auc_points} evaluations) up to env step "
-            f"{t.auc_until:,}.",
+            f"Final returns up to the evaluation mark at env step {t.auc_until:,}; AUC over "
+            f"{t.auc_points} mark(s) from {t.auc_from:,} to {t.auc_until:,}.",
             "",
             "| algorithm | seeds | last evaluation (env steps) | final | AUC "
             "| IQM final [95% CI] |",
@@ -533,6 +576,8 @@ def read_seeds(
     base = run_dir.name if labels == "folder" else algo
     out = []
     seed_of = run_seeds(run_dir / "metrics.csv")
+    run = cfg.get("run") if isinstance(cfg.get("run"), dict) else {}
+    every = run.get("eval_every") if _finite(run.get("eval_every")) else None
     for point, runs in read_test_returns(run_dir / "metrics.csv", sweep_keys, metric).items():
         values = dict(zip(sweep_keys, point, strict=True))
         if not all(
@@ -549,6 +594,7 @@ def read_seeds(
                 returns=tuple(series[:, 1] for series in runs.values()),
                 episode_limits=frozenset([env.get("episode_limit")]),
                 origins=tuple((str(run_dir), seed_of.get(run)) for run in runs),
+                marks=tuple(evaluation_marks(series[:, 0], every) for series in runs.values()),
             )
         )
     return out
@@ -607,6 +653,7 @@ def group_seeds(sets: Sequence[Seeds]) -> dict[str, list[Seeds]]:
                 j.returns + s.returns,
                 j.episode_limits | s.episode_limits,
                 j.origins + s.origins,
+                j.nominal() + s.nominal(),
             )
         joined[key] = s
     tasks: dict[str, list[Seeds]] = {}
@@ -650,6 +697,15 @@ def default_random_file(paths: Sequence[Path]) -> Path | None:
             if candidate.is_file():
                 return candidate
     return None
+
+
+def shown_path(path: Path) -> str:
+    """``path`` as the summary names it: relative to the working folder when inside it,
+    so a committed summary does not carry one machine's absolute paths."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 
 
 def require_rliable() -> None:
@@ -765,7 +821,7 @@ def main(argv=None) -> int:
     # Every task in one figure (the README's), in the order the tasks were found.
     plot_panels(panels, out / TASKS_FIGURE, metric=args.metric)
     sources = f"{len(run_dirs)} run directories" + (
-        f", random policy from {random_path}" if random_path else ""
+        f", random policy from {shown_path(random_path)}" if random_path else ""
     )
     summary_path.write_text(render_summary(summaries, args.reps, sources, METRICS[args.metric]))
     all_groups = [g for groups in tasks.values() for g in groups]

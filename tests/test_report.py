@@ -14,14 +14,20 @@ from mbvd_jax import plot, report
 from mbvd_jax.cli import UsageError, run_main
 
 
-def write_run(path, evaluations, algo="qmix", task="hopper_3x1"):
-    """A run directory as train() leaves it, from {run id: [(env steps, test return), ...]}.
+def write_run(path, evaluations, algo="qmix", task="hopper_3x1", eval_every=1000):
+    """A run directory as train() leaves it, from {run id: [(env steps, test return), ...]},
+    evaluated every ``eval_every`` env steps.
 
     Each evaluation row is preceded by a log row without a test return, as
     between two evaluations of a real run.
     """
     path.mkdir(parents=True)
-    cfg = {"algo": algo, "env": {"name": task, "episode_limit": 1000}, "train": {"seeds": 1}}
+    cfg = {
+        "algo": algo,
+        "env": {"name": task, "episode_limit": 1000},
+        "train": {"seeds": 1},
+        "run": {"eval_every": eval_every},
+    }
     (path / "config.yaml").write_text(yaml.safe_dump(cfg))
     with (path / "metrics.csv").open("w", newline="") as f:
         w = csv.writer(f)
@@ -95,6 +101,40 @@ def test_grid_takes_each_seeds_last_evaluation_at_or_before_a_point():
     )
 
 
+def test_runs_evaluated_on_other_intervals_meet_at_the_same_steps(tmp_path):
+    # One env per seed, evaluated every 5,000 steps to 55,000; 32 envs per seed every
+    # 25,000, on 32,000-step chunks (32k, 64k, ...): marks 25,000, 50,000, ...
+    e1 = write_run(
+        tmp_path / "qmix_e1",
+        {"0": [(5000 * e, float(e)) for e in range(1, 12)]},
+        eval_every=5000,
+    )
+    e32 = write_run(
+        tmp_path / "qmix_e32",
+        {"0": [(32000 * e, 100.0 * e) for e in range(1, 27)]},
+        eval_every=25000,
+    )
+    groups = report.group_seeds([*report.read_seeds(e1), *report.read_seeds(e32)])
+    summary = report.summarize_task(groups["hopper_3x1"], "qmix_e1", "qmix_e32", reps=50)
+    # The span both were evaluated in: from e32's first mark (25,000) to e1's last
+    # evaluation (55,000); e32's evaluation at 64,000 (mark 50,000) is inside it.
+    assert (summary.auc_from, summary.auc_until) == (25000, 55000)
+    finals = {a.label: a.final[0] for a in summary.algos}
+    # e1: its evaluations at 45k, 50k, 55k; e32: at 32k and 64k (marks 25k and 50k).
+    assert finals == {"qmix_e1": pytest.approx(10.0), "qmix_e32": pytest.approx(150.0)}
+    # AUC on the marks 25k, 30k, ..., 55k: e1 has 5, ..., 11; e32 100 until 50k, then 200.
+    aucs = {a.label: a.auc[0] for a in summary.algos}
+    assert aucs["qmix_e1"] == pytest.approx(8.0)
+    assert aucs["qmix_e32"] == pytest.approx((5 * 100 + 2 * 200) / 7)
+    # Spans that do not overlap: one point, the earliest last evaluation.
+    grid = report.comparison_grid([np.array([1000.0, 2000]), np.array([5000.0, 6000])])
+    np.testing.assert_array_equal(grid, [2000])
+    np.testing.assert_array_equal(
+        report.evaluation_marks(np.array([26328.0, 63503]), 25000), [25000, 50000]
+    )
+    np.testing.assert_array_equal(report.evaluation_marks(np.array([7.0]), None), [7])
+
+
 def test_curves_are_median_and_quartiles_on_the_grid():
     seeds = report.Seeds(
         task="t",
@@ -125,13 +165,16 @@ def test_final_and_auc_from_a_metrics_csv(tmp_path):
     np.testing.assert_array_equal(seeds.returns[0], [10, 20, 30, 40])
     summary = report.summarize_task([seeds], "qmix", "vdn", reps=200)
     (algo,) = summary.algos
-    # Final: the mean of the last 3 evaluations up to the last step both seeds reached
-    # (3001): (10 + 20 + 30) / 3, seed 0's 40 at 4000 left out, and (1 + 2 + 3) / 3.
+    # Evaluated every 1000 steps: seed 1's evaluations at 1001, 2001, 3001 are those of
+    # the marks 1000, 2000, 3000, as seed 0's at 1000, 2000, 3000.
+    np.testing.assert_array_equal(seeds.marks[1], [1000, 2000, 3000])
+    # Final: the mean of the last 3 evaluations up to the last mark both seeds reached
+    # (3000): (10 + 20 + 30) / 3, seed 0's 40 at 4000 left out, and (1 + 2 + 3) / 3.
     np.testing.assert_allclose(algo.final, [20, 2])
-    # AUC over the task grid [1001, 2001, 3001]: seed 0 has 10, 20, 30 there (its
-    # evaluation at 4000 is past the last common step), seed 1 has 1, 2, 3.
+    # AUC over the task grid [1000, 2000, 3000]: seed 0 has 10, 20, 30 there (its
+    # evaluation at 4000 is past the last common mark), seed 1 has 1, 2, 3.
     np.testing.assert_allclose(algo.auc, [20, 2])
-    assert (summary.auc_until, summary.auc_points) == (3001, 3)
+    assert (summary.auc_from, summary.auc_until, summary.auc_points) == (1000, 3000, 3)
     assert algo.steps_reached == (3001, 4000)
     assert summary.note == "no comparison: qmix is the only algorithm on this task"
     absent = report.summarize_task([seeds], "mbvd", "qmix", reps=200)
@@ -261,7 +304,7 @@ def results_tree(root):
 
     QMIX seed s returns 10 * e + s at evaluation e = 1..4 (steps 1000 e + s), MBVD
     100 more. Final (evaluations 2, 3, 4): QMIX 30 + s, MBVD 130 + s; AUC over all
-    4 (the grid is [1003, 2003, 3003, 4003]): QMIX 25 + s, MBVD 125 + s.
+    4 (the grid is the marks [1000, 2000, 3000, 4000]): QMIX 25 + s, MBVD 125 + s.
     """
     for algo, offset in (("qmix", 0), ("mbvd", 100)):
         write_run(
@@ -303,7 +346,7 @@ def test_command_writes_figure_summary_and_json(tmp_path, capsys):
     assert "| mbvd | 4 | 4,000-4,003 | 116.50 [115.75, 117.25] |" in text
     assert "| qmix | 4 | 4,000-4,003 | 16.50 [15.75, 17.25] |" in text
     assert "| my_vdn | 1 | 2,000 | 5.50 [5.50, 5.50] | 5.50 [5.50, 5.50] |" in text
-    assert "Final returns and AUC (over 2 evaluations) up to env step 2,003." in text
+    assert "Final returns up to the evaluation mark at env step 2,000; AUC over 2 mark(s) " in text
     assert "| mbvd > qmix | 1.00 [1.00, 1.00] |" in text
     assert "| mbvd > my_vdn | 1.00 [1.00, 1.00] |" in text
     assert text.index("mbvd > qmix") < text.index("mbvd > my_vdn")  # the baseline first
@@ -322,7 +365,7 @@ def test_summary_numbers_for_auc_over_the_whole_grid(tmp_path):
     argv = [str(results), "--out", str(out), "--reps", "200", "--json", str(json_out)]
     assert run_main(report.main, argv) == 0
     text = (out / "summary.md").read_text()
-    assert "Final returns and AUC (over 4 evaluations) up to env step 4,003." in text
+    assert "AUC over 4 mark(s) from 1,000 to 4,000." in text
     assert "| 131.50 [130.75, 132.25] | 126.50 [125.75, 127.25] | 131.50 [" in text
     assert json_out.is_file() and not (out / "marl_eval.json").exists()
 
