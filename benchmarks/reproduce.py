@@ -8,7 +8,8 @@ one GPU, which is faster than one after the other because collection waits on
 the latency of a physics step and leaves the card idle between steps. Each
 run's ``metrics.csv`` and ``config.yaml`` are copied into
 ``RESULTS/<env>/<algo>[_<tag>]/`` while it trains (a run stopped by a deadline
-keeps the rows it logged), and ``RESULTS/<env>/reproduce[_<tag>].json`` records
+keeps the rows it logged), and ``RESULTS/<env>/reproduce[_<tag>].json``
+(``..._resumed_<UTC time>.json`` for a resumed call) records
 the card, the date, the commit, the command, each run's wall time and its
 sustained env steps/s (evaluations included).
 
@@ -324,7 +325,9 @@ def main(argv=None) -> int:
             pending.clear()
     record["wall_s"] = round(time.time() - start, 1)
     results.mkdir(parents=True, exist_ok=True)
-    (results / f"reproduce{variant}.json").write_text(json.dumps(record, indent=1) + "\n")
+    # A resumed call's record beside the first one's, not over it.
+    stamp = time.strftime("_resumed_%Y%m%d-%H%M", time.gmtime(start)) if args.resume else ""
+    (results / f"reproduce{variant}{stamp}.json").write_text(json.dumps(record, indent=1) + "\n")
     print(json.dumps(record, indent=1))
     return 0 if all(r["returncode"] == 0 for r in record["runs"].values()) else 1
 

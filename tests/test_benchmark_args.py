@@ -194,3 +194,38 @@ def test_reproduce_stops_every_run_at_once(tmp_path):
     assert [p.returncode for p in procs] == [130, 130]
     got = [float((tmp_path / f"{i}.t").read_text()) for i in range(2)]
     assert abs(got[1] - got[0]) < 1.0 and time.time() - t0 < 10
+
+
+@pytest.mark.slow  # two short trainings of two algorithms: minutes on a 2-core CPU
+def test_reproduce_resume_continues_every_run(tmp_path):
+    """A second command with --resume continues each run from its checkpoint (with its
+    replay buffer): the evidence holds both calls' rows, the second record only its own
+    steps, and the first record is kept."""
+    argv = [
+        sys.executable,
+        str(BENCHMARKS / "reproduce.py"),
+        "--env", "hopper_3x1", "--algos", "qmix", "vdn", "--seeds", "2",
+        "--envs-per-seed", "2", "--eval-every", "300", "--eval-episodes", "2",
+        "--set", "env.episode_limit=50", "--set", "train.batch_size=4",
+        "--set", "train.buffer_size=20", "--work", str(tmp_path / "w"),
+        "--results", str(tmp_path / "r"), "--poll", "1",
+    ]  # fmt: skip
+    first = subprocess.run([*argv, "--total-steps", "400"], capture_output=True, text=True)
+    assert first.returncode == 0, first.stdout[-2000:]
+    results = tmp_path / "r" / "hopper_3x1"
+    steps_before = _reproduce().run_steps(results / "qmix" / "metrics.csv")
+    assert min(steps_before.values()) >= 400
+    second = subprocess.run(
+        [*argv, "--total-steps", "800", "--resume"], capture_output=True, text=True
+    )
+    assert second.returncode == 0, second.stdout[-2000:]
+    assert (
+        "resuming from the checkpoint" in (tmp_path / "w" / "hopper_3x1" / "qmix.log").read_text()
+    )
+    reproduce_steps = _reproduce().run_steps(results / "qmix" / "metrics.csv")
+    assert min(reproduce_steps.values()) >= 800
+    (resumed,) = results.glob("reproduce_resumed_*.json")
+    record = json.loads(resumed.read_text())
+    assert record["resumed"] and (results / "reproduce.json").is_file()
+    made = record["runs"]["qmix"]["env_steps"]
+    assert made == sum(reproduce_steps.values()) - sum(steps_before.values())
