@@ -402,13 +402,17 @@ def render_summary(
         f"Runs: {sources}.",
         "",
         *([] if metric == "test return" else [f"Every figure below is of the {metric}.", ""]),
-        f"- **final**: the mean of a seed's last {FINAL_EVALS} greedy test returns up to "
-        "the last step every seed of the task reached (all of them where it has fewer), so "
-        "that runs of unequal length are compared at the same env steps; median [25%, 75%] "
-        "over seeds.",
-        "- **AUC**: normalised area under the curve, a seed's mean test return over its "
-        "evaluations up to the last step every seed of the task reached (a seed's value at "
-        "a step is its last evaluation at or before it); median [25%, 75%] over seeds.",
+        "- **marks**: an evaluation's mark is the multiple of `run.eval_every` it was made "
+        "for (it runs at the first chunk boundary past it); seeds are compared on their "
+        "marks, so runs evaluated on other intervals meet at the same env steps.",
+        f"- **final**: the mean of a seed's last {FINAL_EVALS} greedy test returns with marks "
+        "up to the last one every seed of the task reached (all of them where it has fewer), "
+        "so that runs of unequal length are compared at the same env steps; median "
+        "[25%, 75%] over seeds.",
+        "- **AUC**: normalised area under the curve, a seed's mean test return over the "
+        "task's marks from the latest first evaluation to the earliest last one (a seed's "
+        "value at a mark is its last evaluation at or before it); median [25%, 75%] over "
+        "seeds.",
         "- **IQM final**: interquartile mean (25% trimmed mean) of the seeds' final returns, "
         f"95% CI from rliable's stratified bootstrap ({reps} resamples; one task is one "
         "stratum, so it resamples seeds).",
