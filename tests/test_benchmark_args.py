@@ -210,13 +210,17 @@ def test_reproduce_resume_continues_every_run(tmp_path):
         "--set", "train.buffer_size=20", "--work", str(tmp_path / "w"),
         "--results", str(tmp_path / "r"), "--poll", "1",
     ]  # fmt: skip
-    first = subprocess.run([*argv, "--total-steps", "400"], capture_output=True, text=True)
+    # XLA's own optimisation level: the suite's level 0 (conftest) makes each chunk of
+    # these runs a hundred times slower, where compiling is not what is tested.
+    flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
+    env = {**os.environ, "XLA_FLAGS": flags.strip()}
+    first = subprocess.run([*argv, "--total-steps", "400"], capture_output=True, text=True, env=env)
     assert first.returncode == 0, first.stdout[-2000:]
     results = tmp_path / "r" / "hopper_3x1"
     steps_before = _reproduce().run_steps(results / "qmix" / "metrics.csv")
     assert min(steps_before.values()) >= 400
     second = subprocess.run(
-        [*argv, "--total-steps", "800", "--resume"], capture_output=True, text=True
+        [*argv, "--total-steps", "800", "--resume"], capture_output=True, text=True, env=env
     )
     assert second.returncode == 0, second.stdout[-2000:]
     assert (
