@@ -141,6 +141,8 @@ run:  # logging and saving
   compile_cache: auto
   # devices to shard the run axis over (0 = all local devices)
   devices: 0
+  # store the training chunk as a serialized program beside the compile cache, so a later process with the same program skips tracing and lowering it (single-device runs; mbvd_jax/program_store.py)
+  program_store: false
 
 # dotted sweepable field -> list of values, trained in one program, e.g.
 #   sweep: {train.lr: [1.0e-4, 5.0e-4]}

@@ -58,9 +58,25 @@ def build(cfg: C.Config, env=None):
 
     env = env if env is not None else make_env(cfg)
     try:
-        return env, make_train(cfg, env)
+        trainer = make_train(cfg, env)
     except UnsupportedConfig as err:
         raise UsageError(str(err)) from None
+    return env, stored(cfg, trainer)
+
+
+def stored(cfg: C.Config, trainer):
+    """``trainer`` with its chunks from stored programs where ``run.program_store`` asks
+    for them and the run is on one device; else ``trainer`` itself."""
+    from mbvd_jax import program_store
+
+    folder = program_store.store_folder(cfg.run.compile_cache)
+    if not cfg.run.program_store or folder is None:
+        return trainer
+    import jax
+
+    if (cfg.run.devices or jax.local_device_count()) != 1:
+        return trainer
+    return program_store.with_stored_programs(trainer, C.config_record(cfg), folder)
 
 
 def run_labels(runs) -> list[str]:

@@ -280,6 +280,12 @@ class RunConfig:
         "auto", "JAX persistent compilation cache: auto (user cache), none, or a directory"
     )
     devices: int = _f(0, "devices to shard the run axis over (0 = all local devices)", low=0)
+    program_store: bool = _f(
+        False,
+        "store the training chunk as a serialized program beside the compile cache, so a "
+        "later process with the same program skips tracing and lowering it (single-device "
+        "runs; mbvd_jax/program_store.py)",
+    )
 
 
 @dataclass(frozen=True)

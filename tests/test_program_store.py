@@ -1,0 +1,112 @@
+"""Stored programs (``run.program_store``): the same numbers as the traced chunk, found
+again by a later trainer, and exported afresh whenever anything that shapes them changes."""
+
+import jax
+import numpy as np
+from toy_env import CoordinationGame
+
+from mbvd_jax import build, program_store
+from mbvd_jax import config as C
+from mbvd_jax.checkpoint import to_saveable
+
+
+def toy_config(folder, **train):
+    return C.from_dict(
+        {
+            "algo": "qmix",  # the store is the same for every algorithm; QMIX compiles quickest
+            "env": {"episode_limit": 4},
+            "train": {"seeds": 2, "buffer_size": 16, "batch_size": 4, **train},
+            "run": {
+                "log_every": 8,
+                "eval_episodes": 2,
+                "compile_cache": str(folder),
+                "program_store": True,
+                "devices": 1,
+            },
+        }
+    )
+
+
+def trainer_of(cfg):
+    _, trainer = build.build(cfg, env=CoordinationGame(episode_limit=4))
+    return trainer
+
+
+def flat(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(to_saveable(tree)))]
+
+
+def two_chunks(trainer):
+    """The state and metrics after a chunk and a chunk with an evaluation beside it."""
+    ts = trainer.init()
+    ts, m1 = trainer.chunk(ts)
+    keys = jax.random.split(jax.random.key(5), len(trainer.runs))
+    ts, m2, played = trainer.chunk_eval(ts, keys, np.bool_(True))
+    return flat(ts) + flat((m1, m2, played))
+
+
+def test_stored_programs_give_the_traced_numbers_and_are_found_again(tmp_path):
+    cfg = toy_config(tmp_path)
+    traced = trainer_of(C.with_values(cfg, {"run.program_store": False}))
+    assert not isinstance(traced.chunk, program_store.StoredProgram)
+    expected = two_chunks(traced)
+
+    first = trainer_of(cfg)  # exports both programs
+    got = two_chunks(first)
+    assert (first.chunk.load, first.chunk_eval.load) == ("exported", "exported")
+    stored = sorted(p.name.split("-")[0] for p in (tmp_path / "programs").glob("*.bin"))
+    assert stored == ["chunk", "chunk_eval"]
+    again = trainer_of(cfg)  # a later trainer (a later process): no trace, same numbers
+    got_again = two_chunks(again)
+    assert (again.chunk.load, again.chunk_eval.load) == ("loaded", "loaded")
+    for a, b, c in zip(expected, got, got_again, strict=True):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+
+
+def test_a_changed_program_is_exported_afresh(tmp_path, monkeypatch):
+    cfg = toy_config(tmp_path)
+    ts = jax.eval_shape(trainer_of(cfg).init)
+    record = C.config_record(cfg)
+    key = program_store.program_key("chunk", record, (ts,))
+    assert key == program_store.program_key("chunk", record, (ts,))
+    # Another config, other argument shapes, other sources: another program.
+    other = C.config_record(toy_config(tmp_path, lr=1e-3))
+    assert program_store.program_key("chunk", other, (ts,)) != key
+    fewer = jax.eval_shape(trainer_of(toy_config(tmp_path, seeds=1)).init)
+    assert program_store.program_key("chunk", record, (fewer,)) != key
+    monkeypatch.setattr(program_store, "source_digest", lambda: "edited sources")
+    assert program_store.program_key("chunk", record, (ts,)) != key
+
+
+def test_an_unreadable_store_is_exported_again_and_a_failed_export_traces(tmp_path, capsys):
+    cfg = toy_config(tmp_path)
+    trainer = trainer_of(cfg)
+    ts = trainer.init()
+    trainer.chunk(ts)
+    (path,) = (tmp_path / "programs").glob("chunk-*.bin")
+    path.write_bytes(b"torn")
+    again = trainer_of(cfg)
+    again.chunk(again.init())
+    assert again.chunk.load == "exported" and path.read_bytes() != b"torn"
+
+    # A function that cannot be exported runs traced, with a one-line note.
+    unexportable = program_store.StoredProgram(
+        jax.jit(lambda s: jax.pure_callback(lambda v: v, s, s)), "callback", tmp_path, {}
+    )
+    assert float(unexportable(np.float32(2.0))) == 2.0
+    assert unexportable.load == "traced"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("note: run.program_store: callback not stored")
+
+
+def test_store_folder_follows_the_compile_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert program_store.store_folder("none") is None
+    assert program_store.store_folder("auto") == tmp_path / "mbvd_jax" / "programs"
+    assert program_store.store_folder("/x/cache") == program_store.Path("/x/cache/programs")
+    # Off by default, and off where the cache is off.
+    plain = trainer_of(C.from_dict({"env": {"episode_limit": 4}}))
+    assert not isinstance(plain.chunk, program_store.StoredProgram)
+    cfg = toy_config("none")
+    assert not isinstance(trainer_of(cfg).chunk, program_store.StoredProgram)
