@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|g32|g32-16|target|target-short|rk4|others|eval|buckets|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|g32|g32-16|target|target-short|rk4|others|eval|store|buckets|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
@@ -212,6 +212,22 @@ case "${1:-env}" in
     hopper32 190
     bench train_humanoid 380 train_throughput --envs humanoid_17x1 --algos mbvd qmix \
       --seeds 8 --envs-per-seed 32 $T --buffer-size 1000 --remat
+    ;;
+  store)
+    # About 4 minutes: run.program_store on the GPU. The same MBVD configuration (8 seeds x
+    # 32 envs, 2 iterations) trained twice; the second run's first chunk loads the program
+    # the first stored, and its first row's wall_time is that chunk's. Needs flatbuffers
+    # among the wheels (pip download --no-deps flatbuffers -d .whl) where the machine lacks it.
+    for i in 1 2; do
+      timeout 270 python3 -m mbvd_jax.train --env halfcheetah_6x1 --seeds 8 \
+        --config configs/presets/gpu.yaml --total-steps 64000 --run-dir /tmp/store_run \
+        --overwrite --set run.program_store=true --set run.eval_every=1000000 \
+        --set run.progress=false --set run.tensorboard=false --set run.save_buffer=false \
+        2>&1 | tail -n 3 | tee -a "$OUT/store.log"
+      python3 -c "import csv; r = next(csv.DictReader(open('/tmp/store_run/metrics.csv')))
+print('store run $i: first row wall_time', r['wall_time'], 's')" | tee -a "$OUT/store.log"
+    done
+    ls -la ~/.cache/mbvd_jax/programs | tee -a "$OUT/store.log"
     ;;
   eval)
     # About 6 minutes: an evaluation (8 greedy episodes per seed) on its own after a chunk
