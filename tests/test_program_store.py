@@ -110,3 +110,57 @@ def test_store_folder_follows_the_compile_cache(tmp_path, monkeypatch):
     assert not isinstance(plain.chunk, program_store.StoredProgram)
     cfg = toy_config("none")
     assert not isinstance(trainer_of(cfg).chunk, program_store.StoredProgram)
+
+
+def test_training_with_stored_programs_logs_what_traced_training_logs(tmp_path):
+    """Through the loop: fused evaluations, chunks fed their own outputs, and a resume
+    from a checkpoint (restored leaves into the stored program) log the same rows."""
+    import csv
+
+    from mbvd_jax.loop import train
+    from mbvd_jax.train import prepare_run_dir
+
+    def run_dir(cfg, name):
+        return prepare_run_dir(cfg, str(tmp_path / name), resume=False, overwrite=False)
+
+    def rows(run_dir):
+        with (run_dir / "metrics.csv").open() as f:
+            return [
+                {k: v for k, v in r.items() if k not in ("sps", "wall_time")}
+                for r in csv.DictReader(f)
+            ]
+
+    def config(store, folder):
+        cfg = toy_config(folder)
+        values = {
+            "run.program_store": store,
+            "run.fused_eval": True,
+            "run.eval_every": 16,
+            "run.save_every": 16,
+            "run.progress": False,
+            "run.tensorboard": False,
+            "train.total_steps": 48,
+        }
+        return C.with_values(cfg, values)
+
+    env = CoordinationGame(episode_limit=4)
+    plain = config(False, tmp_path / "a")
+    traced = train(plain, run_dir(plain, "traced"), env=env)
+    cfg = config(True, tmp_path / "b")
+    stored = train(cfg, run_dir(cfg, "stored"), env=env)
+    assert rows(tmp_path / "stored") == rows(tmp_path / "traced")
+    # The loop ran the stored program (with fused evaluations it calls chunk_eval only).
+    assert [p.name.split("-")[0] for p in (tmp_path / "b" / "programs").glob("*.bin")] == [
+        "chunk_eval"
+    ]
+    assert len(rows(tmp_path / "traced")) >= 6
+    for a, b in zip(flat(traced.state), flat(stored.state), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # Half the run, then a resume in a "later process": the stored programs are loaded
+    # and run on the checkpoint's leaves.
+    train(cfg, run_dir(cfg, "halves"), env=env, max_chunks=2)
+    trainer = trainer_of(cfg)
+    resumed = train(cfg, tmp_path / "halves", env=env, trainer=trainer, resume=True)
+    assert trainer.chunk_eval.load == "loaded"
+    for a, b in zip(flat(traced.state), flat(resumed.state), strict=True):
+        np.testing.assert_array_equal(a, b)
