@@ -10,9 +10,13 @@ program deserializes them instead: tracing and lowering are skipped, and the
 compilation cache serves the rest.
 
 A stored program is found by a key over everything that shapes it: the
-resolved config, the shapes and dtypes of the arguments and their tree, the
-sources of ``mbvd_jax``, ``envs`` and MuJoCo MJX, the versions of the
-libraries that lower it, and the device kind. Any change to those gives a
+resolved config (less the host loop's fields: ``train.total_steps`` and the
+``run`` fields other than :data:`RUN_FIELDS`), the shapes and dtypes of the
+arguments and their tree, every file of ``mbvd_jax``, ``envs`` (the MuJoCo
+models too) and MuJoCo MJX, the versions of the libraries that lower it, the
+JAX settings that change what a program computes, and the device kind. An env
+from outside those packages (``build(cfg, env=...)``) is keyed by its config
+name only: keep the store off for one under development. Any change to those gives a
 new key and a fresh export; a stored file that cannot be read is exported
 again. Single-device runs only: a sharded run (``run.devices`` > 1) keeps the
 traced path.
@@ -39,10 +43,23 @@ SOURCE_PACKAGES = ("mbvd_jax", "envs", "mujoco.mjx")
 VERSIONED = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "numpy")
 
 
+# The run fields that shape the compiled chunk (its iterations, its evaluation's
+# episodes, the devices); the rest of ``run`` and ``train.total_steps`` are the host
+# loop's, so a resumed run with more steps finds its stored program.
+RUN_FIELDS = ("log_every", "eval_episodes", "devices")
+# JAX settings that change what a traced program computes.
+JAX_FLAGS = (
+    "jax_enable_x64",
+    "jax_threefry_partitionable",
+    "jax_default_matmul_precision",
+    "jax_default_prng_impl",
+)
+
+
 @functools.cache
 def source_digest() -> str:
-    """sha256 over the Python sources of :data:`SOURCE_PACKAGES` and the versions of
-    :data:`VERSIONED`: the code a stored program was traced from."""
+    """sha256 over every file of :data:`SOURCE_PACKAGES` (sources and the MuJoCo models
+    the envs load) and the versions of :data:`VERSIONED`: what a program was traced from."""
     h = hashlib.sha256()
     for name in SOURCE_PACKAGES:
         spec = importlib.util.find_spec(name)
@@ -50,9 +67,10 @@ def source_digest() -> str:
             h.update(f"{name}: absent\n".encode())
             continue
         root = Path(next(iter(spec.submodule_search_locations)))
-        for path in sorted(root.rglob("*.py")):
-            h.update(f"{name}/{path.relative_to(root).as_posix()}\n".encode())
-            h.update(path.read_bytes())
+        for path in sorted(root.rglob("*")):
+            if path.is_file() and "__pycache__" not in path.parts:
+                h.update(f"{name}/{path.relative_to(root).as_posix()}\n".encode())
+                h.update(path.read_bytes())
     for dist in VERSIONED:
         try:
             version = importlib.metadata.version(dist)
@@ -62,21 +80,34 @@ def source_digest() -> str:
     return h.hexdigest()
 
 
-def _aval(x) -> list:
-    x = jax.numpy.asarray(x) if not hasattr(x, "dtype") else x
-    return [list(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))]
+def program_config(config: dict) -> dict:
+    """The part of a config record that shapes the chunk (see :data:`RUN_FIELDS`)."""
+    out = {k: v for k, v in config.items() if k != "run"}
+    out["train"] = {k: v for k, v in config.get("train", {}).items() if k != "total_steps"}
+    out["run"] = {k: v for k, v in config.get("run", {}).items() if k in RUN_FIELDS}
+    return out
+
+
+def _avals(args: tuple) -> tuple[str, list]:
+    leaves, tree = jax.tree.flatten(args)
+    avals = []
+    for x in leaves:
+        x = x if hasattr(x, "dtype") else jax.numpy.asarray(x)
+        avals.append([list(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))])
+    return str(tree), avals
 
 
 def program_key(name: str, config: dict, args: tuple) -> str:
     """The key of program ``name`` of ``config`` (its resolved record) called on ``args``."""
-    leaves, tree = jax.tree.flatten(args)
+    tree, avals = _avals(args)
     record = {
         "format": STORE_FORMAT,
         "name": name,
-        "config": config,
-        "tree": str(tree),
-        "avals": [_aval(x) for x in leaves],
+        "config": program_config(config),
+        "tree": tree,
+        "avals": avals,
         "sources": source_digest(),
+        "jax": {flag: str(getattr(jax.config, flag, None)) for flag in JAX_FLAGS},
         "device": jax.devices()[0].device_kind,
         "platform": jax.default_backend(),
     }
@@ -86,20 +117,24 @@ def program_key(name: str, config: dict, args: tuple) -> str:
 class StoredProgram:
     """``fn`` (a jitted function whose first argument is donated) behind a stored export.
 
-    The first call finds or makes the stored program for its arguments and uses it
-    from then on: ``load`` is "loaded" or "exported" once it has, "traced" where
-    exporting failed (the call then runs ``fn`` itself; a note says why, once).
+    A call finds or makes the stored program for its arguments' tree and shapes
+    (one per distinct set, as ``jax.jit`` keeps one trace per set) and runs it:
+    ``load`` says how the last one prepared came, "loaded" or "exported", or
+    "traced" where exporting failed (those arguments then run ``fn`` itself; a
+    note says why, once).
     """
 
     def __init__(self, fn, name: str, folder: Path, config: dict):
         self.fn, self.name, self.folder, self.config = fn, name, Path(folder), config
         self.load: str | None = None
-        self._call = None
+        self._calls: dict[str, Any] = {}
 
     def __call__(self, *args):
-        if self._call is None:
-            self._call = self._prepare(args)
-        return self._call(*args)
+        signature = json.dumps(_avals(args))
+        call = self._calls.get(signature)
+        if call is None:
+            call = self._calls[signature] = self._prepare(args)
+        return call(*args)
 
     def _prepare(self, args: tuple):
         from jax import export
@@ -116,24 +151,29 @@ class StoredProgram:
             except Exception:  # a stale or torn file: export it again
                 exported = None
         if exported is None:
+            fn = self.fn
+
+            def flat(*flat_args):
+                return jax.tree.leaves(fn(*jax.tree.unflatten(in_tree, list(flat_args))))
+
             try:
-                fn = self.fn
-
-                def flat(*flat_args):
-                    return jax.tree.leaves(fn(*jax.tree.unflatten(in_tree, list(flat_args))))
-
-                out_tree = jax.tree.structure(jax.eval_shape(fn, *args))
                 exported = export.export(jax.jit(flat))(*leaves)
-                self.folder.mkdir(parents=True, exist_ok=True)
-                part = path.with_suffix(f".{os.getpid()}.part")
-                part.write_bytes(pickle.dumps((bytes(exported.serialize()), out_tree)))
-                part.replace(path)  # whole or absent: a reader never sees half a file
-                self.load = "exported"
-            except Exception as err:
+                blob = exported.serialize()
+            except Exception as err:  # e.g. a primitive export cannot serialize
                 first = str(err).splitlines()[0] if str(err) else type(err).__name__
                 print(f"note: run.program_store: {self.name} not stored ({first})", file=sys.stderr)
                 self.load = "traced"
                 return self.fn
+            out_tree = jax.tree.structure(jax.eval_shape(fn, *args))
+            self.load = "exported"
+            part = path.with_suffix(f".{os.getpid()}.part")
+            try:
+                self.folder.mkdir(parents=True, exist_ok=True)
+                part.write_bytes(pickle.dumps((bytes(blob), out_tree)))
+                part.replace(path)  # whole or absent: a reader never sees half a file
+            except OSError as err:  # the program still runs; a later process exports again
+                part.unlink(missing_ok=True)
+                print(f"note: run.program_store: {path} not written ({err})", file=sys.stderr)
         call = jax.jit(exported.call, donate_argnums=tuple(range(donated)))
 
         def run(*call_args):

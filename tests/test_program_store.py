@@ -57,6 +57,11 @@ def test_stored_programs_give_the_traced_numbers_and_are_found_again(tmp_path):
     stored = sorted(p.name.split("-")[0] for p in (tmp_path / "programs").glob("*.bin"))
     assert stored == ["chunk", "chunk_eval"]
     again = trainer_of(cfg)  # a later trainer (a later process): no trace, same numbers
+
+    def untraceable(*args):
+        raise AssertionError("a loaded program traces nothing")
+
+    again.chunk.fn = again.chunk_eval.fn = untraceable
     got_again = two_chunks(again)
     assert (again.chunk.load, again.chunk_eval.load) == ("loaded", "loaded")
     for a, b, c in zip(expected, got, got_again, strict=True):
@@ -75,8 +80,21 @@ def test_a_changed_program_is_exported_afresh(tmp_path, monkeypatch):
     assert program_store.program_key("chunk", other, (ts,)) != key
     fewer = jax.eval_shape(trainer_of(toy_config(tmp_path, seeds=1)).init)
     assert program_store.program_key("chunk", record, (fewer,)) != key
+    longer = C.config_record(C.with_values(cfg, {"run.log_every": 16}))
+    assert program_store.program_key("chunk", longer, (ts,)) != key
+    # The host loop's fields shape no program: a resume with more steps finds it.
+    host = C.with_values(cfg, {"train.total_steps": 10**7, "run.tensorboard": False})
+    assert program_store.program_key("chunk", C.config_record(host), (ts,)) == key
     monkeypatch.setattr(program_store, "source_digest", lambda: "edited sources")
     assert program_store.program_key("chunk", record, (ts,)) != key
+
+
+def test_each_argument_shape_gets_its_own_program(tmp_path):
+    double = program_store.StoredProgram(jax.jit(lambda x: {"y": 2 * x}), "double", tmp_path, {})
+    assert float(double(np.float32(3.0))["y"]) == 6.0
+    np.testing.assert_array_equal(double(np.arange(3, dtype=np.float32))["y"], [0, 2, 4])
+    assert float(double(np.float32(4.0))["y"]) == 8.0
+    assert len(list(tmp_path.glob("double-*.bin"))) == 2
 
 
 def test_an_unreadable_store_is_exported_again_and_a_failed_export_traces(tmp_path, capsys):
