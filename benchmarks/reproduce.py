@@ -326,7 +326,7 @@ def main(argv=None) -> int:
     record["wall_s"] = round(time.time() - start, 1)
     results.mkdir(parents=True, exist_ok=True)
     # A resumed call's record beside the first one's, not over it.
-    stamp = time.strftime("_resumed_%Y%m%d-%H%M", time.gmtime(start)) if args.resume else ""
+    stamp = time.strftime("_resumed_%Y%m%d-%H%M%S", time.gmtime(start)) if args.resume else ""
     (results / f"reproduce{variant}{stamp}.json").write_text(json.dumps(record, indent=1) + "\n")
     print(json.dumps(record, indent=1))
     return 0 if all(r["returncode"] == 0 for r in record["runs"].values()) else 1

@@ -28,9 +28,11 @@ appended. Definitions, per seed, before any aggregate over seeds:
   evaluation steps).
 - evaluation marks: an evaluation runs at the first chunk boundary at or past
   a multiple of ``run.eval_every``, its mark; where episodes end early each
-  seed lands on its own boundary past the mark. The statistics compare seeds
-  on their marks, so runs evaluated on other intervals (one env per seed
-  every 5,000 steps against 32 every 32,000) meet at the same env steps.
+  seed lands on its own boundary past the mark, and a program evaluates all
+  its runs once the slowest has passed it. The statistics compare seeds on
+  their marks (each evaluation up to one chunk past its mark), so runs
+  evaluated on other intervals (one env per seed every 5,000 steps against 32
+  every 32,000) meet at the same marks.
 - final return: the mean of the seed's last :data:`FINAL_EVALS` evaluations
   with marks up to the task's last grid mark, the earliest last evaluation of
   any seed of the task: runs of unequal length are compared at the same env
@@ -115,6 +117,21 @@ def evaluation_marks(steps: np.ndarray, every: float | None) -> np.ndarray:
     return np.floor(steps / every) * every
 
 
+def program_marks(steps: Sequence[np.ndarray], every: float | None) -> tuple[np.ndarray, ...]:
+    """The marks of one program's runs, evaluated at env steps ``steps[r]`` [E_r].
+
+    A program evaluates every run in the same chunk, once its slowest run has passed
+    the mark (the runs of a task whose episodes end early reach different steps):
+    the e-th evaluation's mark is that of the fewest steps any run had made there.
+    """
+    count = max((len(s) for s in steps), default=0)
+    slowest = np.array(
+        [min(float(s[e]) for s in steps if len(s) > e) for e in range(count)], np.float64
+    )
+    marks = evaluation_marks(slowest, every)
+    return tuple(marks[: len(s)] for s in steps)
+
+
 def comparison_grid(marks: Sequence[np.ndarray]) -> np.ndarray:
     """The grid [G] on which a task's seeds are compared, from each seed's marks [E_s].
 
@@ -150,7 +167,8 @@ def final_return(
     returns = np.asarray(returns, np.float64)
     if until is not None:
         returns = returns[np.asarray(steps, np.float64) <= until]
-    return float(np.mean(returns[-last:]))
+    # No evaluation by then (spans that do not overlap): no final return.
+    return float(np.mean(returns[-last:])) if len(returns) else math.nan
 
 
 def normalised_auc(steps: np.ndarray, returns: np.ndarray, grid: np.ndarray) -> float:
@@ -360,7 +378,12 @@ def summarize_task(
         )
     finals = {a.label: a.final for a in algos}
     comparisons, note = [], ""
-    if candidate not in finals:
+    if max(float(m[0]) for g in groups for m in g.nominal()) > task_grid[-1]:
+        note = (
+            "no comparison: the seeds were evaluated over spans of env steps that do not "
+            f"overlap (a seed's first evaluation comes after another's last, {task_grid[-1]:,.0f})"
+        )
+    elif candidate not in finals:
         note = f"no comparison: the candidate {candidate} has no runs on this task"
     elif len(finals) == 1:
         note = f"no comparison: {candidate} is the only algorithm on this task"
@@ -403,8 +426,9 @@ def render_summary(
         "",
         *([] if metric == "test return" else [f"Every figure below is of the {metric}.", ""]),
         "- **marks**: an evaluation's mark is the multiple of `run.eval_every` it was made "
-        "for (it runs at the first chunk boundary past it); seeds are compared on their "
-        "marks, so runs evaluated on other intervals meet at the same env steps.",
+        "for (it runs at the first chunk boundary past it, up to a chunk later); seeds are "
+        "compared on their marks, so runs evaluated on other intervals meet at the same "
+        "marks.",
         f"- **final**: the mean of a seed's last {FINAL_EVALS} greedy test returns with marks "
         "up to the last one every seed of the task reached (all of them where it has fewer), "
         "so that runs of unequal length are compared at the same env steps; median "
@@ -598,7 +622,7 @@ def read_seeds(
                 returns=tuple(series[:, 1] for series in runs.values()),
                 episode_limits=frozenset([env.get("episode_limit")]),
                 origins=tuple((str(run_dir), seed_of.get(run)) for run in runs),
-                marks=tuple(evaluation_marks(series[:, 0], every) for series in runs.values()),
+                marks=program_marks([series[:, 0] for series in runs.values()], every),
             )
         )
     return out

@@ -133,6 +133,18 @@ def test_runs_evaluated_on_other_intervals_meet_at_the_same_steps(tmp_path):
         report.evaluation_marks(np.array([26328.0, 63503]), 25000), [25000, 50000]
     )
     np.testing.assert_array_equal(report.evaluation_marks(np.array([7.0]), None), [7])
+    # One program evaluates all its runs once the slowest passed the mark: a run at
+    # 83,546 when the slowest was at 56,950 was evaluated for the mark 50,000.
+    fast, slow = np.array([35475.0, 83546]), np.array([26449.0, 56950])
+    marks = report.program_marks([fast, slow], 25000)
+    for m in marks:
+        np.testing.assert_array_equal(m, [25000, 50000])
+    # Spans that do not overlap: no comparison, and the summary says why.
+    late = write_run(tmp_path / "late", {"0": [(60000.0, 5.0)]}, eval_every=5000)
+    early = write_run(tmp_path / "mbvd", {"0": [(5000.0, 1.0)]}, algo="mbvd", eval_every=5000)
+    groups = report.group_seeds([*report.read_seeds(early), *report.read_seeds(late)])
+    summary = report.summarize_task(groups["hopper_3x1"], "mbvd", "late", reps=20)
+    assert summary.comparisons == [] and "do not overlap" in summary.note
 
 
 def test_curves_are_median_and_quartiles_on_the_grid():
