@@ -297,13 +297,13 @@ def main(argv=None) -> int:
             stop_all([proc for proc, _, _ in running.values()])
         for name, (proc, t0, before) in list(running.items()):
             run_dir = work / name
+            ended = proc.poll() is not None  # before the copy, so an ended run's is its last
             copy_evidence(run_dir, results / name)
-            if proc.poll() is not None:
+            if ended:
                 # Until its last rows: a stopped run's checkpoint after them is not training.
                 csv_path = run_dir / "metrics.csv"
-                ended = csv_path.stat().st_mtime if csv_path.is_file() else time.time()
-                wall = max(ended - t0, 1e-9)
-                copy_evidence(run_dir, results / name)
+                last_row = csv_path.stat().st_mtime if csv_path.is_file() else time.time()
+                wall = max(last_row - t0, 1e-9)
                 made = throughput(before, run_steps(csv_path), wall)
                 record["runs"][name] = {
                     "returncode": proc.returncode,

@@ -227,7 +227,7 @@ case "${1:-env}" in
       python3 -c "import csv; r = next(csv.DictReader(open('/tmp/store_run/metrics.csv')))
 print('store run $i: first row wall_time', r['wall_time'], 's')" | tee -a "$OUT/store.log"
     done
-    ls -la ~/.cache/mbvd_jax/programs | tee -a "$OUT/store.log"
+    ls -la ~/.cache/mbvd_jax/jax_cache/programs | tee -a "$OUT/store.log"
     ;;
   eval)
     # About 6 minutes: an evaluation (8 greedy episodes per seed) on its own after a chunk

@@ -141,7 +141,7 @@ run:  # logging and saving
   compile_cache: auto
   # devices to shard the run axis over (0 = all local devices)
   devices: 0
-  # store the training chunk as a serialized program beside the compile cache, so a later process with the same program skips tracing and lowering it (single-device runs; mbvd_jax/program_store.py)
+  # store the training chunk as a serialized program in the compile cache folder, so a later process with the same program skips tracing and lowering it (single-device runs; mbvd_jax/program_store.py)
   program_store: false
 
 # dotted sweepable field -> list of values, trained in one program, e.g.

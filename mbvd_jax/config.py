@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import typing
 from pathlib import Path
 from typing import Any
@@ -410,6 +411,17 @@ def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def compile_cache_dir(where: str) -> Path | None:
+    """The folder ``run.compile_cache`` names: None for "none", the user cache's
+    ``mbvd_jax/jax_cache`` for "auto" (``$XDG_CACHE_HOME``, else ``~/.cache``), else itself."""
+    if where == "none":
+        return None
+    if where == "auto":
+        base = os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache"))
+        return Path(base) / "mbvd_jax" / "jax_cache"
+    return Path(where)
 
 
 def config_record(cfg: Config) -> dict:

@@ -282,7 +282,7 @@ class RunConfig:
     devices: int = _f(0, "devices to shard the run axis over (0 = all local devices)", low=0)
     program_store: bool = _f(
         False,
-        "store the training chunk as a serialized program beside the compile cache, so a "
+        "store the training chunk as a serialized program in the compile cache folder, so a "
         "later process with the same program skips tracing and lowering it (single-device "
         "runs; mbvd_jax/program_store.py)",
     )

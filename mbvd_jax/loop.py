@@ -43,12 +43,10 @@ def setup_compile_cache(where: str) -> None:
 
     ``where``: ``run.compile_cache``, a directory, "auto" (a user cache) or "none".
     """
-    if where == "none":
+    folder = C.compile_cache_dir(where)
+    if folder is None:
         return
-    if where == "auto":
-        base = os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache"))
-        where = os.path.join(base, "mbvd_jax", "jax_cache")
-    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 

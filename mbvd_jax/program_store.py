@@ -5,7 +5,7 @@ executables, but a process must trace and lower the chunk before the cache can
 serve it: about 9 of a cached first chunk's 11 s on the 2-core CPU
 (docs/benchmarks.md). With ``run.program_store`` the chunk and the fused
 chunk-with-evaluation are serialized with ``jax.export`` the first time they
-run, into ``<compile cache>/programs/``, and a later process with the same
+run, into the compile cache folder's ``programs/``, and a later process with the same
 program deserializes them instead: tracing and lowering are skipped, and the
 compilation cache serves the rest.
 
@@ -88,7 +88,8 @@ def program_config(config: dict) -> dict:
     return out
 
 
-def _avals(args: tuple) -> tuple[str, list]:
+def signature(args: tuple) -> tuple[str, list]:
+    """``(tree, avals)`` of call arguments: what a program is specialised to."""
     leaves, tree = jax.tree.flatten(args)
     avals = []
     for x in leaves:
@@ -97,9 +98,10 @@ def _avals(args: tuple) -> tuple[str, list]:
     return str(tree), avals
 
 
-def program_key(name: str, config: dict, args: tuple) -> str:
-    """The key of program ``name`` of ``config`` (its resolved record) called on ``args``."""
-    tree, avals = _avals(args)
+def program_key(name: str, config: dict, sig: tuple[str, list]) -> str:
+    """The key of program ``name`` of ``config`` (its resolved record) called with
+    arguments of signature ``sig`` (:func:`signature`)."""
+    tree, avals = sig
     record = {
         "format": STORE_FORMAT,
         "name": name,
@@ -130,18 +132,19 @@ class StoredProgram:
         self._calls: dict[str, Any] = {}
 
     def __call__(self, *args):
-        signature = json.dumps(_avals(args))
-        call = self._calls.get(signature)
+        sig = signature(args)
+        seen = json.dumps(sig)
+        call = self._calls.get(seen)
         if call is None:
-            call = self._calls[signature] = self._prepare(args)
+            call = self._calls[seen] = self._prepare(args, sig)
         return call(*args)
 
-    def _prepare(self, args: tuple):
+    def _prepare(self, args: tuple, sig: tuple[str, list]):
         from jax import export
 
         leaves, in_tree = jax.tree.flatten(args)
         donated = len(jax.tree.leaves(args[0]))
-        path = self.folder / f"{self.name}-{program_key(self.name, self.config, args)[:40]}.bin"
+        path = self.folder / f"{self.name}-{program_key(self.name, self.config, sig)[:40]}.bin"
         exported = out_tree = None
         if path.is_file():
             try:
@@ -151,10 +154,14 @@ class StoredProgram:
             except Exception:  # a stale or torn file: export it again
                 exported = None
         if exported is None:
-            fn = self.fn
+            fn, traced = self.fn, {}
 
             def flat(*flat_args):
-                return jax.tree.leaves(fn(*jax.tree.unflatten(in_tree, list(flat_args))))
+                # The output's tree, read off the one trace export makes.
+                out, traced["tree"] = jax.tree.flatten(
+                    fn(*jax.tree.unflatten(in_tree, list(flat_args)))
+                )
+                return out
 
             try:
                 exported = export.export(jax.jit(flat))(*leaves)
@@ -164,7 +171,7 @@ class StoredProgram:
                 print(f"note: run.program_store: {self.name} not stored ({first})", file=sys.stderr)
                 self.load = "traced"
                 return self.fn
-            out_tree = jax.tree.structure(jax.eval_shape(fn, *args))
+            out_tree = traced["tree"]
             self.load = "exported"
             part = path.with_suffix(f".{os.getpid()}.part")
             try:
@@ -183,13 +190,12 @@ class StoredProgram:
 
 
 def store_folder(compile_cache: str) -> Path | None:
-    """Where stored programs live for ``run.compile_cache`` (None: "none", no store)."""
-    if compile_cache == "none":
-        return None
-    if compile_cache == "auto":
-        base = os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache"))
-        return Path(base) / "mbvd_jax" / "programs"
-    return Path(compile_cache) / "programs"
+    """Where stored programs live for ``run.compile_cache``: its folder's ``programs/``
+    (None for "none": no store)."""
+    from mbvd_jax.config import compile_cache_dir
+
+    folder = compile_cache_dir(compile_cache)
+    return None if folder is None else folder / "programs"
 
 
 def with_stored_programs(trainer: Any, config: dict, folder: Path):

@@ -72,29 +72,36 @@ def test_stored_programs_give_the_traced_numbers_and_are_found_again(tmp_path):
 def test_a_changed_program_is_exported_afresh(tmp_path, monkeypatch):
     cfg = toy_config(tmp_path)
     ts = jax.eval_shape(trainer_of(cfg).init)
-    record = C.config_record(cfg)
-    key = program_store.program_key("chunk", record, (ts,))
-    assert key == program_store.program_key("chunk", record, (ts,))
+    record, sig = C.config_record(cfg), program_store.signature((ts,))
+    key = program_store.program_key("chunk", record, sig)
+    assert key == program_store.program_key("chunk", record, sig)
     # Another config, other argument shapes, other sources: another program.
     other = C.config_record(toy_config(tmp_path, lr=1e-3))
-    assert program_store.program_key("chunk", other, (ts,)) != key
+    assert program_store.program_key("chunk", other, sig) != key
     fewer = jax.eval_shape(trainer_of(toy_config(tmp_path, seeds=1)).init)
-    assert program_store.program_key("chunk", record, (fewer,)) != key
+    assert program_store.program_key("chunk", record, program_store.signature((fewer,))) != key
     longer = C.config_record(C.with_values(cfg, {"run.log_every": 16}))
-    assert program_store.program_key("chunk", longer, (ts,)) != key
+    assert program_store.program_key("chunk", longer, sig) != key
     # The host loop's fields shape no program: a resume with more steps finds it.
     host = C.with_values(cfg, {"train.total_steps": 10**7, "run.tensorboard": False})
-    assert program_store.program_key("chunk", C.config_record(host), (ts,)) == key
+    assert program_store.program_key("chunk", C.config_record(host), sig) == key
     monkeypatch.setattr(program_store, "source_digest", lambda: "edited sources")
-    assert program_store.program_key("chunk", record, (ts,)) != key
+    assert program_store.program_key("chunk", record, sig) != key
 
 
 def test_each_argument_shape_gets_its_own_program(tmp_path):
-    double = program_store.StoredProgram(jax.jit(lambda x: {"y": 2 * x}), "double", tmp_path, {})
+    traces = []
+
+    def twice(x):
+        traces.append(x.shape)
+        return {"y": 2 * x}
+
+    double = program_store.StoredProgram(twice, "double", tmp_path, {})
     assert float(double(np.float32(3.0))["y"]) == 6.0
+    assert traces == [()]  # exporting traces it once, its output's tree included
     np.testing.assert_array_equal(double(np.arange(3, dtype=np.float32))["y"], [0, 2, 4])
     assert float(double(np.float32(4.0))["y"]) == 8.0
-    assert len(list(tmp_path.glob("double-*.bin"))) == 2
+    assert len(list(tmp_path.glob("double-*.bin"))) == 2 and traces == [(), (3,)]
 
 
 def test_an_unreadable_store_is_exported_again_and_a_failed_export_traces(tmp_path, capsys):
@@ -121,7 +128,7 @@ def test_an_unreadable_store_is_exported_again_and_a_failed_export_traces(tmp_pa
 def test_store_folder_follows_the_compile_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert program_store.store_folder("none") is None
-    assert program_store.store_folder("auto") == tmp_path / "mbvd_jax" / "programs"
+    assert program_store.store_folder("auto") == tmp_path / "mbvd_jax" / "jax_cache" / "programs"
     assert program_store.store_folder("/x/cache") == program_store.Path("/x/cache/programs")
     # Off by default, and off where the cache is off.
     plain = trainer_of(C.from_dict({"env": {"episode_limit": 4}}))
