@@ -63,9 +63,10 @@ run:
   fused_eval: true
   save_every: 1000000
   keep_checkpoints: 1
-  save_buffer: false
+  save_buffer: true
   tensorboard: false
   progress: false
   compile_cache: auto
   devices: 0
+  program_store: false
 sweep: {}
