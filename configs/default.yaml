@@ -27,7 +27,7 @@ model:  # networks
   mixer_init: pytorch
 
 mbvd:  # imagination
-  # imagined rollout horizon k (fixed mode)
+  # imagined rollout horizon k (fixed mode; swept, every run imagines the sweep's largest k and aggregates its own first k steps, as a rollout of k would) (sweepable)
   horizon: 3
   # latent size per agent z (joint latent n*z)
   latent_per_agent: 8

@@ -105,7 +105,8 @@ def restore(run_dir: Path, cfg: C.Config, trainer, step: int | None):
     from mbvd_jax import checkpoint as ckpt
 
     # An abstract template: init() would allocate every run's replay buffer for nothing.
-    template = jax.eval_shape(trainer.init).replace(buffer=None)
+    # Its hyperparameters concrete: a checkpoint of an earlier version may lack some.
+    template = jax.eval_shape(trainer.init).replace(buffer=None, hp=trainer.hypers)
     try:
         with ckpt.CheckpointManager(run_dir, cfg, read_only=True) as manager:
             if step is not None:  # named by the user: that one or an error, no fallback

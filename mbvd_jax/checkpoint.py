@@ -24,6 +24,7 @@ that restores, and a resume moves the unreadable newer ones aside (see
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import re
@@ -151,6 +152,17 @@ def from_saveable(template, tree):
         template,
         tree,
     )
+
+
+def _fields(x) -> dict:
+    """A dataclass's fields by name (not copied, unlike ``dataclasses.asdict``)."""
+    return {f.name: getattr(x, f.name) for f in dataclasses.fields(x)}
+
+
+def _hyper_filled(saved: dict, hp):
+    """``hp``'s type with the ``saved`` values, and ``hp``'s where none was saved."""
+    current = _fields(hp)
+    return type(hp)(**{name: saved.get(name, value) for name, value in current.items()})
 
 
 def key_to_json(key) -> list:
@@ -351,18 +363,25 @@ class CheckpointManager:
         """
         step = self.check_step(step)
         core = to_saveable(template.replace(buffer=None))
+        saved_hp = self._saved_hyper_names(step)
+        target = core
+        if saved_hp is not None and saved_hp != set(_fields(core.hp)):
+            target = core.replace(hp=self._hyper_target(step, template.hp, saved_hp))
         # Restored to host memory and placed on devices here: Orbax building the
         # device arrays itself (from its worker threads) intermittently left the
         # next computation on them waiting forever on the CPU backend.
         items = {
-            "state": ocp.args.StandardRestore(_host_target(core)),
+            "state": ocp.args.StandardRestore(_host_target(target)),
             "extra": ocp.args.JsonRestore(),
         }
         has_buffer = (self.directory / str(step) / "buffer").is_dir()
         if with_buffer and has_buffer and template.buffer is not None:
             items["buffer"] = ocp.args.StandardRestore(_host_target(template.buffer))
         out = self._restore_items(step, **items)
-        state = from_saveable(template.replace(buffer=None), _to_devices(core, out["state"]))
+        restored = out["state"]
+        if target is not core:
+            restored = restored.replace(hp=_hyper_filled(restored.hp, template.hp))
+        state = from_saveable(template.replace(buffer=None), _to_devices(core, restored))
         if "buffer" in items:
             state = state.replace(buffer=_to_devices(template.buffer, out["buffer"]))
         else:
@@ -371,6 +390,35 @@ class CheckpointManager:
         if extra.get("test_returns") is not None:
             extra["test_returns"] = np.asarray(extra["test_returns"])
         return step, state, extra
+
+    def _saved_hyper_names(self, step: int) -> set[str] | None:
+        """The hyperparameters checkpoint ``step`` holds (None: its metadata does not say,
+        and the restore reports what is wrong)."""
+        try:
+            # The handler's own reading of the item's metadata: the manager's needs its
+            # handlers registered, which only a first restore does.
+            metadata = ocp.StandardCheckpointHandler().metadata(
+                self.directory / str(step) / "state"
+            )
+            return set(metadata["hp"].keys())
+        except Exception:  # Orbax raises many types for unreadable metadata
+            return None
+
+    def _hyper_target(self, step: int, hp, saved: set[str]) -> dict:
+        """The restore target of a checkpoint whose hyperparameters are not this
+        version's: the saved ones as they are. Those it lacks (fields added since) are
+        functions of the configuration, which :meth:`check_step` found the same, so
+        ``hp`` (the template's, concrete) supplies them; saved ones this version no
+        longer has are read and dropped."""
+        current = _fields(hp)
+        missing = sorted(set(current) - saved)
+        if any(not isinstance(current[name], jax.Array) for name in missing):
+            raise CheckpointError(
+                f"checkpoint {step} predates the hyperparameters {', '.join(missing)}; "
+                "restore it into a template with concrete ones (Trainer.hypers)"
+            )
+        like = next(iter(current.values()))
+        return {name: current.get(name, like) for name in saved}
 
     def restore_readable(self, template, with_buffer: bool = True) -> Restored:
         """The newest checkpoint that restores (as :meth:`restore` with no step).

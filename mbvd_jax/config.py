@@ -314,6 +314,11 @@ def validate(cfg: Config) -> None:
             f"mbvd.horizon_mode=adaptive cuts imagined rollouts; algo {cfg.algo} imagines none "
             "(use algo mbvd)"
         )
+    if "mbvd.horizon" in cfg.sweep and cfg.mbvd.horizon_mode == "adaptive":
+        raise ConfigError(
+            "sweep mbvd.horizon: that is the fixed mode's horizon; adaptive rollouts imagine "
+            "mbvd.max_horizon steps (sweep mbvd.horizon_target instead)"
+        )
     if (
         cfg.mbvd.prior_residual
         and cfg.mbvd.horizon_mode == "adaptive"

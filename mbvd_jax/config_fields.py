@@ -100,7 +100,13 @@ class ModelConfig:
 class MBVDConfig:
     """The imagination module (used by mbvd, qmix_rs and qmix_ls)."""
 
-    horizon: int = _f(3, "imagined rollout horizon k (fixed mode)", low=1)
+    horizon: int = _f(
+        3,
+        "imagined rollout horizon k (fixed mode; swept, every run imagines the sweep's "
+        "largest k and aggregates its own first k steps, as a rollout of k would)",
+        sweep=True,
+        low=1,
+    )
     latent_per_agent: int = _f(8, "latent size per agent z (joint latent n*z)", low=1)
     mlp_dim: int = _f(128, "hidden width of the world-model MLPs (M)", low=1)
     kl_alpha: float = _f(0.3, "KL balancing: weight of the posterior side", sweep=True, low=0.0)

@@ -261,6 +261,9 @@ def main(argv=None) -> int:
     one = jax.tree.map(lambda x: x[args.seed_index], ts)
     fn = jax.jit(lambda s, key: episode_latents(trainer, s, env, key))
     lat = jax.device_get(fn(one, jax.random.key(args.episode_seed)))
+    if trainer.learner.per_run_horizon:
+        # A sweep of mbvd.horizon imagines its largest; this run aggregated its own k.
+        lat = lat.replace(imagined=lat.imagined[:, : int(one.hp.horizon)])
     run = trainer.runs[args.seed_index]
     errs = ", ".join(f"{e:.3g}" for e in imagination_errors(lat))
     title = (

@@ -882,3 +882,32 @@ def test_nonfinite_runs_looks_at_parameters_and_optimizer_state():
     np.testing.assert_array_equal(ckpt.nonfinite_runs(ts), [2])
     ts.opt_state = (ok, counts)
     assert len(ckpt.nonfinite_runs(ts)) == 0
+
+
+def test_a_checkpoint_without_a_newer_hyperparameter_restores_with_it(tmp_path):
+    """A checkpoint of an earlier version holds fewer hyperparameters (the carry's
+    ``hp``): the saved ones are restored as they are, the others come from the
+    configuration, which the checkpoint's own was checked to equal."""
+    from mbvd_jax.core.program import make_train
+
+    cfg = toy_config(total_steps=32, save_buffer=False)
+    trainer = make_train(cfg, CoordinationGame(episode_limit=4))
+    ts = trainer.init()
+    saved_hp = {f.name: getattr(ts.hp, f.name) for f in dataclasses.fields(ts.hp)}
+    del saved_hp["horizon"]  # a field added since the checkpoint was written
+    saved_hp["lr"] = 2 * saved_hp["lr"]  # told apart from the configuration's
+    new_dir(cfg, tmp_path / "run")
+    with ckpt.CheckpointManager(tmp_path / "run", cfg) as writer:
+        writer.save(16, ts.replace(hp=saved_hp), {"test_returns": None})
+    with ckpt.CheckpointManager(tmp_path / "run", cfg, read_only=True) as reader:
+        for template in (ts, jax.eval_shape(trainer.init).replace(hp=trainer.hypers)):
+            step, got, _ = reader.restore(template, with_buffer=False)
+            assert step == 16
+            np.testing.assert_array_equal(got.hp.lr, 2 * np.asarray(ts.hp.lr))
+            np.testing.assert_array_equal(got.hp.horizon, ts.hp.horizon)
+            np.testing.assert_array_equal(got.hp.gamma, ts.hp.gamma)
+            for x, y in zip(leaves(got.params), leaves(ts.params), strict=True):
+                np.testing.assert_array_equal(x, y)
+        # An abstract template has no values to give: a one-line error names the field.
+        with pytest.raises(ckpt.CheckpointError, match=r"predates the hyperparameters horizon;"):
+            reader.restore(jax.eval_shape(trainer.init), with_buffer=False)

@@ -27,7 +27,9 @@ def test_default_yaml_is_in_sync_and_documents_every_field():
         assert comment_of[dotted].lstrip().startswith(f"# {help_text}"), dotted
     # A hand-written excerpt: comment, choices and sweepability notes, value.
     assert (
-        "mbvd:  # imagination\n  # imagined rollout horizon k (fixed mode)\n  horizon: 3\n" in text
+        "mbvd:  # imagination\n  # imagined rollout horizon k (fixed mode; swept, every run "
+        "imagines the sweep's largest k and aggregates its own first k steps, as a rollout of "
+        "k would) (sweepable)\n  horizon: 3\n" in text
     )
     assert "  # KL balancing: weight of the posterior side (sweepable)\n  kl_alpha: 0.3\n" in text
     assert "  # hidden states the posterior encodes (one of target, online)\n" in text

@@ -46,7 +46,7 @@ class Learner:
     global_from_state: Callable
     has_action_masks: bool
     batch_size: int
-    horizon: int  # steps imagined: mbvd.horizon, or mbvd.max_horizon in adaptive mode
+    horizon: int  # steps imagined: mbvd.horizon (the sweep's largest), or mbvd.max_horizon
     posterior_input: str
     prior_action_loss: str
     prior_input: str
@@ -63,6 +63,9 @@ class Learner:
     # Step counts of the shorter versions of the gradient step, ascending, each below
     # the episode limit (train.length_buckets; :func:`update_step_groups`).
     length_buckets: tuple[int, ...] = ()
+    # Whether the runs' fixed horizons differ (a sweep of mbvd.horizon): each run then
+    # aggregates its own first ``hp.horizon`` of the ``horizon`` steps imagined.
+    per_run_horizon: bool = False
 
     def optimizer(self, decay: float, eps: float) -> optax.GradientTransformation:
         """RMSProp (PyTorch's form: eps outside the root) after global-norm clipping.
@@ -229,6 +232,7 @@ def rollout_spec(learner: Learner) -> RolloutSpec:
         prior_input=learner.prior_input,
         td_through_prior=learner.td_through_prior,
         adaptive=learner.adaptive,
+        per_run_horizon=learner.per_run_horizon,
     )
 
 
@@ -265,6 +269,7 @@ def world_model_terms(
         rollout_spec(learner),
         alpha=hp.kl_alpha,
         horizon_target=hp.horizon_target,
+        fixed_horizon=hp.horizon,
     )
 
 

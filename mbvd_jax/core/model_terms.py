@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mbvd_jax.core.horizon import AdaptiveHorizon, Rollout, cut_rollout
+from mbvd_jax.core.horizon import AdaptiveHorizon, Rollout, cut_rollout, masked_aggregate
 from mbvd_jax.core.imagination import MODES, WorldModel, future_window, imagine
 from mbvd_jax.core.world_model_losses import (
     action_reconstruction_loss,
@@ -54,6 +54,9 @@ class RolloutSpec:
       adaptive: the adaptive horizon's options (``imagine`` mode only; None: every rollout
         aggregates all ``horizon`` steps). With them each (episode, step) aggregates the
         steps before its uncertainty estimate passes the threshold (core/horizon.py).
+      per_run_horizon: without ``adaptive``, aggregate the first ``fixed_horizon`` steps
+        of the ``horizon`` imagined (a traced value, one per run of a sweep of
+        ``mbvd.horizon``): the aggregate of a rollout of that many steps.
     """
 
     mode: str = "imagine"
@@ -62,6 +65,7 @@ class RolloutSpec:
     prior_input: str = "sample"
     td_through_prior: bool = True
     adaptive: AdaptiveHorizon | None = None
+    per_run_horizon: bool = False
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -72,6 +76,8 @@ class RolloutSpec:
             raise ValueError(
                 f"an adaptive horizon cuts imagined rollouts; mode {self.mode!r} has none"
             )
+        if self.adaptive is not None and self.per_run_horizon:
+            raise ValueError("per_run_horizon is the fixed mode's; adaptive cuts per state")
 
     @property
     def ensemble(self) -> bool:
@@ -246,6 +252,7 @@ def world_model_forward(
     spec: RolloutSpec,
     alpha=0.3,
     horizon_target=3.0,
+    fixed_horizon=None,
 ):
     """World-model losses and the aggregated rollout state of a batch of episodes.
 
@@ -257,6 +264,8 @@ def world_model_forward(
       spec: the static options (:class:`RolloutSpec`).
       alpha: KL-balancing weight, may be traced.
       horizon_target: the adaptive horizon's mean chosen horizon, may be traced.
+      fixed_horizon: with ``spec.per_run_horizon``, the steps aggregated (int, may be
+        traced; 1 to ``spec.horizon``).
 
     Returns:
       ``s_roll [T+1, B, S]``; ``aux``: scalar loss terms ``rc``, ``rc_prior``,
@@ -300,8 +309,10 @@ def world_model_forward(
         "kl_balance": prior_loss["kl_balance"],
         "fa": post_terms["fa"],
     }
-    if spec.adaptive is None:
+    if spec.adaptive is None and not spec.per_run_horizon:
         return apply(seq, method=WorldModel.aggregate), aux, metrics
+    if spec.adaptive is None:
+        return first_steps_aggregate(wm_module, wm_params, seq, fixed_horizon), aux, metrics
     err, pair, _ = errors
     rollout = Rollout(
         seq=seq,
@@ -317,3 +328,12 @@ def world_model_forward(
         wm_module, wm_params, rollout, spec.adaptive, horizon_target
     )
     return s_roll, aux, {**metrics, **cut_metrics}
+
+
+def first_steps_aggregate(wm_module: WorldModel, wm_params, seq, steps):
+    """The aggregate ``[..., S]`` of ``seq [K+1, ..., D]``'s first ``steps`` + 1 latents
+    (s_hat_t and imagined steps 1..steps): that of a rollout of ``steps`` steps, the
+    later ones read by no gradient (:func:`horizon.masked_aggregate`)."""
+    index = jnp.arange(seq.shape[0]).reshape((-1,) + (1,) * (seq.ndim - 2))
+    keep = jnp.broadcast_to(index <= steps, seq.shape[:-1])
+    return masked_aggregate(wm_params["params"]["aggregator"], wm_module.state_dim, seq, keep)

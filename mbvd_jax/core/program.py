@@ -40,7 +40,7 @@ from mbvd_jax.core.networks import AgentRNN, make_mixer
 from mbvd_jax.core.normalize import norm_init, norm_update
 from mbvd_jax.core.replay import buffer_add, buffer_init
 from mbvd_jax.core.slots import ActionSlots
-from mbvd_jax.core.state import TrainState, epsilon_at, hyper_from_config
+from mbvd_jax.core.state import HyperParams, TrainState, epsilon_at, hyper_from_config
 
 STATE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
@@ -91,6 +91,8 @@ def build_learner(cfg: Config, env) -> Learner:
     algo = get_algo(cfg.algo)
     slots = ActionSlots.from_env(env)
     world_model, adaptive, estimator_fields = None, None, {}
+    # A swept fixed horizon: every run imagines the largest and aggregates its own.
+    horizons = [point_config(cfg, p).mbvd.rollout_steps for p in sweep_points(cfg)]
     if cfg.mbvd.horizon_mode == "adaptive":
         adaptive = AdaptiveHorizon(cfg.mbvd.horizon_estimate)
         estimator_fields = adaptive.estimator.world_model_fields(cfg.mbvd)
@@ -129,7 +131,8 @@ def build_learner(cfg: Config, env) -> Learner:
         global_from_state=env.global_from_state,
         has_action_masks=bool(env.has_action_masks),
         batch_size=cfg.train.batch_size,
-        horizon=cfg.mbvd.rollout_steps,
+        horizon=max(horizons),
+        per_run_horizon=len(set(horizons)) > 1,
         posterior_input=cfg.mbvd.posterior_input,
         prior_action_loss=cfg.mbvd.prior_action_loss,
         prior_input=cfg.mbvd.prior_input,
@@ -186,6 +189,8 @@ class Trainer:
       iterations_per_chunk: iterations (each E episodes) per chunk call.
       update_group: runs whose gradient steps run side by side (resolved
         ``train.update_group``).
+      hypers: the runs' ``HyperParams`` (leaves [R]), those ``init`` gives them: what a
+        checkpoint of an earlier version lacks of them is read from here.
     """
 
     init: Any
@@ -197,6 +202,7 @@ class Trainer:
     iterations_per_chunk: int
     learner: Learner
     update_group: int
+    hypers: HyperParams
 
 
 def init_params(learner: Learner, env, key):
@@ -388,6 +394,7 @@ def make_train(cfg: Config, env) -> Trainer:
         iterations_per_chunk=iters,
         learner=learner,
         update_group=group,
+        hypers=hypers,
     )
 
 

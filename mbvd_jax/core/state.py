@@ -35,6 +35,7 @@ class HyperParams:
     w_fa: jnp.ndarray
     horizon_target: jnp.ndarray
     w_horizon: jnp.ndarray
+    horizon: jnp.ndarray  # int32: the steps a fixed-horizon run aggregates
 
 
 # Config section of each HyperParams field (its dotted name is SECTION.field).
@@ -55,6 +56,7 @@ HYPER_SECTIONS = {
     "w_fa": "mbvd",
     "horizon_target": "mbvd",
     "w_horizon": "mbvd",
+    "horizon": "mbvd",
 }
 
 
