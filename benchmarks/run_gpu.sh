@@ -239,7 +239,7 @@ print('store run $i: first row wall_time', r['wall_time'], 's')" | tee -a "$OUT/
   buckets)
     # About 9 minutes (four first chunks of 60-120 s each): hopper_3x1's updates at the
     # start of a run (episodes of ~22 of 1000 steps) on the whole T against
-    # train.length_buckets=3 (63, 250 or 1000 steps), MBVD and QMIX at 8 seeds x 32 envs.
+    # train.length_buckets=3 (250, 500 or 1000 steps), MBVD and QMIX at 8 seeds x 32 envs.
     bench buckets 520 train_throughput --envs hopper_3x1 --algos mbvd qmix --seeds 8 \
       --envs-per-seed 32 --chunks 1 --iters 1 --buffer-size 1000 --length-buckets 1 3
     ;;

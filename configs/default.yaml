@@ -87,7 +87,7 @@ train:  # training
   scan_unroll: 1
   # how the learner unrolls the target agent beside the online one: stacked (one vmapped scan of both parameter sets, one kernel chain) or paired (one scan, two carries: the target half keeps no activations and gets no backward pass); same results. auto: paired on a CPU, where it is faster, stacked on other backends (one of auto, stacked, paired)
   target_scan: auto
-  # versions b of the gradient step, on the first ceil(T / 4^i) steps of a batch (i = b-1 .. 0); an update runs the shortest that holds every episode of every run's batch: the same losses (the rest is padding), less work where episodes end early; each version adds a gradient step's compile. 1: the whole T only; 0: 3 where episodes can end early (all robots but halfcheetah) and T >= 200, else 1
+  # versions b of the gradient step, on the first ceil(T / 2^i) steps of a batch (i = b-1 .. 0); an update runs the shortest that holds every episode of every run's batch: the same losses (the rest is padding), less work where episodes end early; each version adds a gradient step's compile. 1: the whole T only; 0: 3 where episodes can end early (all robots but halfcheetah) and T >= 200, else 1
   length_buckets: 0
   # runs (sweep points x seeds) whose gradient steps run side by side, the rest waiting in a loop; must divide the runs. 0: all at once. Same results; the update's scratch memory grows with this, not with the runs (for many seeds on one card)
   update_group: 0

@@ -213,7 +213,7 @@ class TrainConfig:
     )
     length_buckets: int = _f(
         0,
-        "versions b of the gradient step, on the first ceil(T / 4^i) steps of a batch "
+        "versions b of the gradient step, on the first ceil(T / 2^i) steps of a batch "
         "(i = b-1 .. 0); an update runs the shortest that holds every episode of every "
         "run's batch: the same losses (the rest is padding), less work where episodes "
         "end early; each version adds a gradient step's compile. 1: the whole T only; "

@@ -60,15 +60,15 @@ def main(devices: int, out: str) -> None:
                 "buffer_size": 64,
                 "batch_size": 8,
                 "normalize": False,
-                # Episodes of 2 of 8 steps: every update takes the 2-step version, its
-                # choice made over the runs of every device.
-                "length_buckets": 2,
+                # Episodes of 2 of 8 steps: every update takes the 2-step version (of
+                # 2, 4 and 8), its choice made over the runs of every device.
+                "length_buckets": 3,
             },
             "run": {"log_every": 80, "devices": devices},
         }
     )
     trainer = make_train(cfg, CoordinationGame(episode_limit=8, terminate_at=2))
-    assert trainer.learner.length_buckets == (2,)
+    assert trainer.learner.length_buckets == (2, 4)
     ts = shard_runs(trainer.init(), devices)
     placed = devices_of(ts)
     for _ in range(2):

@@ -96,6 +96,10 @@ def test_sweep_runs_every_value_in_one_program():
     ts = trainer.init()
     lr = np.asarray(ts.opt_state.hyperparams["learning_rate"])
     np.testing.assert_allclose(lr, [1e-4, 1e-4, 1e-3, 1e-3])
+    # Trainer.hypers are the runs' hyperparameters as init gives them.
+    for got, want in zip(jax.tree.leaves(ts.hp), jax.tree.leaves(trainer.hypers), strict=True):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_allclose(np.asarray(trainer.hypers.lr), [1e-4, 1e-4, 1e-3, 1e-3])
     ts, m = trainer.chunk(ts)
     assert np.asarray(m["env_steps"]).shape == (4, trainer.iterations_per_chunk)
 
@@ -164,17 +168,18 @@ def test_update_groups_take_the_same_step():
     ],
 )
 def test_length_buckets_take_the_step_of_the_whole_batch(algo, env, td_lambda, steps):
-    """train.length_buckets=2 (versions of 1/4 and all of T): the update runs the
+    """train.length_buckets=3 (versions of 1/4, 1/2 and all of T): the update runs the
     shortest that holds every episode of every run's batch, and its step is the step
     on the whole padded batch, to float32 rounding."""
-    cfgs = [small_config(algo, batch_size=8, td_lambda=td_lambda, length_buckets=b) for b in (2, 1)]
+    cfgs = [small_config(algo, batch_size=8, td_lambda=td_lambda, length_buckets=b) for b in (3, 1)]
     cut, full = (make_train(cfg, env) for cfg in cfgs)
-    assert cut.learner.length_buckets == (-(-env.episode_limit // 4),)
+    T = env.episode_limit
+    assert cut.learner.length_buckets == (-(-T // 4), -(-T // 2))
     assert full.learner.length_buckets == ()
     ts = replay_of_random_play(cut, env)
     _, batch, _ = jax.vmap(sample_step, in_axes=(0, None))(ts, cut.learner)
     longest = int(np.asarray(batch.filled).sum(axis=1).max())
-    assert longest <= steps and (steps == env.episode_limit or longest > steps // 4)
+    assert steps == min(n for n in (*cut.learner.length_buckets, T) if n >= longest)
     tx = cut.learner.optimizer(cfgs[0].train.rms_decay, cfgs[0].train.rms_eps)
     step = lambda learner: jax.jit(lambda s: update_step_groups(s, tx, learner, 2))
     ts_cut, m_cut = step(cut.learner)(ts)
@@ -188,18 +193,20 @@ def test_length_buckets_take_the_step_of_the_whole_batch(algo, env, td_lambda, s
         np.testing.assert_allclose(m_cut[k], m_full[k], rtol=1e-4, atol=1e-6, err_msg=k)
 
 
-def test_length_buckets_are_quarters_down_from_the_limit():
+def test_length_buckets_are_halves_down_from_the_limit():
     assert length_buckets(1, 1000) == ()
-    assert length_buckets(3, 1000) == (63, 250)
-    assert length_buckets(4, 100) == (2, 7, 25)
-    assert length_buckets(6, 16) == (1, 4)  # no repeats, nothing as long as T
+    assert length_buckets(2, 1000) == (500,)
+    assert length_buckets(3, 1000) == (250, 500)
+    assert length_buckets(4, 100) == (13, 25, 50)
+    assert length_buckets(6, 4) == (1, 2)  # no repeats, nothing as long as T
     # train.length_buckets = 0: 3 where episodes end early and are long enough to pay.
     auto = lambda **env: resolve_length_buckets(SimpleNamespace(**env))
     assert auto(ends_early=True, episode_limit=1000) == 3
     assert auto(ends_early=True, episode_limit=199) == 1
     assert auto(ends_early=False, episode_limit=1000) == 1
     # The version that runs: the shortest that holds the longest episode (2: all of T).
-    versions = [int(length_version((63, 250), jnp.int32(n))) for n in (1, 63, 64, 250, 251, 1000)]
+    longest = (1, 250, 251, 500, 501, 1000)
+    versions = [int(length_version((250, 500), jnp.int32(n))) for n in longest]
     assert versions == [0, 0, 1, 1, 2, 2]
 
 
