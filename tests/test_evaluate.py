@@ -257,9 +257,16 @@ EVAL_SCRIPT = textwrap.dedent("""
         ("ok", ["--step", "7"], "error: no checkpoint at step 7"),
         # One array unreadable: Orbax's other reads, still in flight, must not each
         # print a traceback after the error line (LATE_READ_FIRST: see test_checkpoint).
-        ("no_data", ["--step", "32"], "error: cannot restore checkpoint 32"),
+        # The reads in their natural order are slow-marked: the forced order is the
+        # case that used to fail, and each case is a process of its own (~10 s).
+        pytest.param(
+            "no_data",
+            ["--step", "32"],
+            "error: cannot restore checkpoint 32",
+            marks=pytest.mark.slow,
+        ),
         ("no_data_late_read_first", ["--step", "32"], "error: cannot restore checkpoint 32"),
-        ("no_data_all", [], "error: none of the 2 checkpoints"),
+        pytest.param("no_data_all", [], "error: none of the 2 checkpoints", marks=pytest.mark.slow),
         ("no_data_all_late_read_first", [], "error: none of the 2 checkpoints"),
         ("ok", ["--video", "episode.txt"], "error: --video: episode.txt: a video file must end"),
     ],
@@ -294,7 +301,14 @@ def run_eval_cli(argv, cwd, cache, case=""):
     )
 
 
-@pytest.mark.parametrize("case", ["truncated", "truncated_late_read_first", "no_data"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        pytest.param("truncated", marks=pytest.mark.slow),  # the forced order's case below
+        "truncated_late_read_first",
+        "no_data",
+    ],
+)
 def test_fallback_of_the_real_process_is_one_note(
     case,
     run_dir,

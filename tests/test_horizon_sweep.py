@@ -59,7 +59,7 @@ def test_a_swept_run_aggregates_as_the_fixed_rollout_of_its_k(mode):
             assert f"imagine_err_{K}" in m_got and f"imagine_err_{k + 1}" not in m_want
 
 
-@pytest.mark.parametrize("mode", ["imagine", "real_latents"])
+@pytest.mark.parametrize("mode", ["imagine", pytest.param("real_latents", marks=pytest.mark.slow)])
 def test_a_swept_run_has_the_gradient_of_the_fixed_rollout(mode):
     """The TD side's gradient through s_roll (the prior's weights included, in imagine
     mode) and the world-model losses' gradient match the fixed k rollout's."""

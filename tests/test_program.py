@@ -154,27 +154,28 @@ def test_update_groups_take_the_same_step():
 @pytest.mark.parametrize(
     "algo, env, td_lambda, steps",
     [
-        # Episodes of random lengths (a win ends one) and action masks, cut to 16 of 64.
-        ("qmix", MaskedDuel(episode_limit=64, win_hits=1), 0.8, 16),
-        # Every episode 4 steps: the 4-step version, at its boundary; the world model's
+        # Episodes of random lengths (a win ends one) and action masks, cut to 32 of 64.
+        ("qmix", MaskedDuel(episode_limit=64, win_hits=1), 0.8, 32),
+        # Every episode 8 steps: the 8-step version, at its boundary; the world model's
         # terms too (a minute of compiling: -m slow).
         pytest.param(
             "mbvd",
-            CoordinationGame(episode_limit=16, terminate_at=4),
+            CoordinationGame(episode_limit=16, terminate_at=8),
             0.8,
-            4,
+            8,
             marks=pytest.mark.slow,
         ),
     ],
 )
 def test_length_buckets_take_the_step_of_the_whole_batch(algo, env, td_lambda, steps):
-    """train.length_buckets=3 (versions of 1/4, 1/2 and all of T): the update runs the
-    shortest that holds every episode of every run's batch, and its step is the step
-    on the whole padded batch, to float32 rounding."""
-    cfgs = [small_config(algo, batch_size=8, td_lambda=td_lambda, length_buckets=b) for b in (3, 1)]
+    """train.length_buckets=2 (versions of 1/2 and all of T; a version is a compile, and
+    test_length_buckets_are_halves_down_from_the_limit picks among more): the update
+    runs the shortest that holds every episode of every run's batch, and its step is
+    the step on the whole padded batch, to float32 rounding."""
+    cfgs = [small_config(algo, batch_size=8, td_lambda=td_lambda, length_buckets=b) for b in (2, 1)]
     cut, full = (make_train(cfg, env) for cfg in cfgs)
     T = env.episode_limit
-    assert cut.learner.length_buckets == (-(-T // 4), -(-T // 2))
+    assert cut.learner.length_buckets == (-(-T // 2),)
     assert full.learner.length_buckets == ()
     ts = replay_of_random_play(cut, env)
     _, batch, _ = jax.vmap(sample_step, in_axes=(0, None))(ts, cut.learner)

@@ -3,6 +3,7 @@ again by a later trainer, and exported afresh whenever anything that shapes them
 
 import jax
 import numpy as np
+import pytest
 from toy_env import CoordinationGame
 
 from mbvd_jax import build, program_store
@@ -137,6 +138,7 @@ def test_store_folder_follows_the_compile_cache(tmp_path, monkeypatch):
     assert not isinstance(trainer_of(cfg).chunk, program_store.StoredProgram)
 
 
+@pytest.mark.slow  # through the loop with a resume, ~25 s on 2 cores: run with -m slow
 def test_training_with_stored_programs_logs_what_traced_training_logs(tmp_path):
     """Through the loop: fused evaluations, chunks fed their own outputs, and a resume
     from a checkpoint (restored leaves into the stored program) log the same rows."""
