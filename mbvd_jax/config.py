@@ -314,6 +314,12 @@ def validate(cfg: Config) -> None:
             f"mbvd.horizon_mode=adaptive cuts imagined rollouts; algo {cfg.algo} imagines none "
             "(use algo mbvd)"
         )
+    swept_mbvd = sorted(k for k in cfg.sweep if k.startswith("mbvd."))
+    if swept_mbvd and ALGOS[cfg.algo].aggregate is None:
+        raise ConfigError(
+            f"sweep {swept_mbvd[0]}: algo {cfg.algo} has no imagination module, so its runs "
+            "would differ only by label (use algo mbvd, qmix_ls or qmix_rs)"
+        )
     if "mbvd.horizon" in cfg.sweep and cfg.mbvd.horizon_mode == "adaptive":
         raise ConfigError(
             "sweep mbvd.horizon: that is the fixed mode's horizon; adaptive rollouts imagine "

@@ -6,11 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_imagination import S, call_forward, make_batch, make_wm, rand
+from test_imagination import S, Z, call_forward, make_batch, make_wm, rand
 from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
-from mbvd_jax.core.model_terms import RolloutSpec
+from mbvd_jax.core.model_terms import RolloutSpec, first_steps_aggregate
 from mbvd_jax.core.program import make_train
 
 K = 4  # the sweep's largest horizon: every run imagines this many steps
@@ -45,7 +45,8 @@ def test_a_swept_run_aggregates_as_the_fixed_rollout_of_its_k(mode):
     fixed k rollout: the steps past k change nothing the run trains on."""
     wm, p = wm_for(mode)
     batch = make_batch()
-    for k in (1, K):  # the shortest, and every step kept (the plain aggregator)
+    # The shortest, one between, and every step kept (the plain aggregator).
+    for k in (1, 2, K) if mode == "imagine" else (1, K):
         s_want, aux_want, m_want = fixed(wm, p, batch, mode, k)
         s_got, aux_got, m_got = swept(wm, p, batch, mode, k)
         np.testing.assert_allclose(s_got, s_want, rtol=1e-6, atol=1e-7, err_msg=f"k={k}")
@@ -129,6 +130,26 @@ def test_adaptive_mode_refuses_a_sweep_of_the_fixed_horizon():
         C.ConfigError, match=r"^sweep mbvd\.horizon: .*\(sweep mbvd\.horizon_target instead\)$"
     ):
         C.validate(sweep_config([1, 3], horizon_mode="adaptive"))
+    # Without an imagination module the runs would differ only by label.
+    qmix = C.replace_dotted(sweep_config([1, 3]), "algo", "qmix")
+    with pytest.raises(C.ConfigError, match=r"^sweep mbvd\.horizon: algo qmix has no imagination"):
+        C.validate(qmix)
+    C.validate(C.replace_dotted(sweep_config([1, 3]), "algo", "qmix_rs"))  # it aggregates states
+
+
+def test_an_infinite_step_past_k_leaves_the_gradient_finite():
+    """A rollout that blows up past a run's k (nothing trains those steps for it) gives
+    the finite gradient of the fixed k rollout, which never computes them."""
+    wm, p = wm_for("imagine")
+    seq = rand(K + 1, 3, 2, Z).at[K].set(jnp.inf)
+    w = rand(S)
+
+    def objective(params, x):
+        return jnp.sum(jnp.tanh(first_steps_aggregate(wm, params, x, jnp.int32(1))) @ w)
+
+    g_params, g_seq = jax.jit(jax.grad(objective, argnums=(0, 1)))(p, seq)
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(g_params))
+    assert np.isfinite(g_seq).all() and (np.asarray(g_seq[2:]) == 0).all()
 
 
 @pytest.mark.slow  # minutes of compiling on a 2-core CPU: run with -m slow

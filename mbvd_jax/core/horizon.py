@@ -220,8 +220,11 @@ def masked_aggregate(cell_params, state_dim: int, seq, keep):
     seq[0] last, from zeros, and holds its state where a step is not kept. The
     kept steps are 0..j, so the held ones come first: the state stays zeros until
     seq[j], and the result is the fixed k = j aggregate. Steps not kept get no
-    gradient (``where`` passes none to the branch it drops).
+    gradient (``where`` passes none to the branch it drops), and their inputs are
+    zeroed before the cell: a zero cotangent times an infinite step's Jacobian would
+    be NaN, which the fixed k = j rollout, computing no such step, cannot give.
     """
+    seq = jnp.where(keep[..., None], seq, jnp.zeros((), seq.dtype))
     cell = nn.GRUCell(features=state_dim)
     variables = {"params": cell_params}
 

@@ -44,7 +44,8 @@ class RolloutSpec:
 
     Attributes:
       mode: ``"imagine"`` (mbvd), ``"real_states"`` (qmix_rs), ``"real_latents"`` (qmix_ls).
-      horizon: k, the steps aggregated (with ``adaptive``: the steps imagined, K).
+      horizon: k, the steps aggregated (with ``adaptive`` or ``per_run_horizon``: the
+        steps imagined, K).
       action_loss: ``"ce"`` or ``"mse"`` for the prior's action decoders.
       prior_input: what the prior reads as s_hat_{t-1} in its losses: ``"sample"`` (the
         spec: a reparameterised posterior sample) or ``"mean"`` (the posterior mean, the
