@@ -316,9 +316,10 @@ def validate(cfg: Config) -> None:
         )
     swept_mbvd = sorted(k for k in cfg.sweep if k.startswith("mbvd."))
     if swept_mbvd and ALGOS[cfg.algo].aggregate is None:
+        with_module = ", ".join(sorted(a for a, spec in ALGOS.items() if spec.aggregate))
         raise ConfigError(
             f"sweep {swept_mbvd[0]}: algo {cfg.algo} has no imagination module, so its runs "
-            "would differ only by label (use algo mbvd, qmix_ls or qmix_rs)"
+            f"would differ only by label (algos with one: {with_module})"
         )
     if "mbvd.horizon" in cfg.sweep and cfg.mbvd.horizon_mode == "adaptive":
         raise ConfigError(

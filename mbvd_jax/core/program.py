@@ -165,9 +165,9 @@ def length_buckets(count: int, limit: int) -> tuple[int, ...]:
     """The step counts of train.length_buckets' shorter gradient steps: ceil(T / 2^i)
     for i = count-1 .. 1, ascending, without repeats or the full T.
 
-    Halves, not smaller steps: over a run the batches' longest episode grows past a
-    quarter of T long before the batches fill T (the hopper on an H100 and H200,
-    docs/benchmarks.md: a 1/16 version ran in the first two iterations only, and
+    Halves, not smaller steps: over a run the batches' longest episode passes a
+    quarter of T early and stays below T for long (the hopper on an H200,
+    docs/benchmarks.md: a 1/16 version ran in the first three iterations only, and
     batches between 1/4 and all of T took the whole T's step), and a version costs
     a gradient step's compile."""
     steps = {-(-limit // 2**i) for i in range(1, count)}
