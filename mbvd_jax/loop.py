@@ -113,6 +113,48 @@ def stop_on_interrupt():
         signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
 
 
+class EvaluateAhead:
+    """``trainer.evaluate_stats``, compiled in a background thread from the first chunk on.
+
+    Under ``run.fused_eval`` the evaluations play inside the training chunks, except
+    those no chunk follows (a run's last, one due at a checkpoint or at an interrupt):
+    they play on their own, in a program otherwise compiled only then. On the GPU that
+    compile took about a minute (an MJX task's episode), so at a deadline stop it could
+    outlast a scheduler's grace, and the second interrupt lost the checkpoint (MBVD on
+    walker2d_6x1, 2026-12-23). Every run that ends calls it, so the compile is never
+    wasted; the thread compiles while the card trains.
+    """
+
+    def __init__(self, trainer):
+        self._trainer = trainer
+        self._thread: threading.Thread | None = None
+        self._compiled = None
+
+    def start(self, ts) -> None:
+        """Compile for carries shaped and placed as ``ts`` (a chunk's output), once."""
+        if self._thread is not None:
+            return
+        spec = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), ts
+        )
+
+        def work():
+            try:
+                self._compiled = self._trainer.compile_evaluate(spec)
+            except Exception:  # the inline compile in __call__ then says why
+                self._compiled = None
+
+        self._thread = threading.Thread(target=work, name="compile-evaluate", daemon=True)
+        self._thread.start()
+
+    def __call__(self, ts, key):
+        if self._thread is not None:
+            self._thread.join()
+        if self._compiled is not None:
+            return self._compiled(ts, key)
+        return self._trainer.evaluate_stats(ts, key)
+
+
 def _restore_for_resume(manager, template, step: int | None):
     """``(step, state, extra)`` of the checkpoint a resume continues from; None if none is saved.
 
@@ -250,6 +292,7 @@ def train(
         # Both schedules are functions of the step alone, so a resumed run keeps them.
         next_save = (steps // cfg.run.save_every + 1) * cfg.run.save_every
         t_start, steps_start = time.perf_counter(), steps
+        evaluate_stats = EvaluateAhead(trainer)
         chunks = 0
         stopping = False
         try:
@@ -274,6 +317,7 @@ def train(
                 else:
                     ts, metrics = trainer.chunk(ts)
                 metrics = jax.device_get(metrics)
+                evaluate_stats.start(ts)
                 # Read once: a request arriving later in this iteration is the next one's.
                 stopping = stop.requested
                 chunks += 1
@@ -294,7 +338,7 @@ def train(
                     if cfg.run.fused_eval and not last and steps < next_save:
                         waiting = {"rows": rows, "keys": jax.random.split(k, len(runs))}
                     else:
-                        evaluation = jax.device_get(trainer.evaluate_stats(ts, k))
+                        evaluation = jax.device_get(evaluate_stats(ts, k))
                         last_test = test = np.asarray(evaluation["returns"])
                 # After the evaluation played on its own, as the rows' time includes it.
                 for row in rows:

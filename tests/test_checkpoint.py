@@ -341,9 +341,27 @@ def test_a_second_interrupt_stops_at_once(tmp_path, monkeypatch):
 def test_an_interrupt_between_chunks_stops_before_the_next(tmp_path, monkeypatch):
     """SIGINT during step 32's evaluation (played on its own, after that chunk's
     check): the run stops there, saved at 32, without another chunk."""
-    before_trainer_calls(
-        monkeypatch, "evaluate_stats", lambda call: signal.raise_signal(signal.SIGINT)
-    )
+    import mbvd_jax.core.program as program_mod
+
+    real = program_mod.make_train
+
+    def make_train(cfg, env):
+        # The loop plays a standalone evaluation with the program it compiled ahead
+        # (loop.EvaluateAhead): the interrupt comes as that program starts.
+        trainer = real(cfg, env)
+
+        def compile_evaluate(spec):
+            compiled = trainer.compile_evaluate(spec)
+
+            def evaluate(*args):
+                signal.raise_signal(signal.SIGINT)
+                return compiled(*args)
+
+            return evaluate
+
+        return dataclasses.replace(trainer, compile_evaluate=compile_evaluate)
+
+    monkeypatch.setattr(program_mod, "make_train", make_train)
     cfg = toy_config()
     run_dir = new_dir(cfg, tmp_path / "run")
     result = train(cfg, run_dir, env=CoordinationGame(episode_limit=4))

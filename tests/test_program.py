@@ -323,3 +323,42 @@ def test_chunk_eval_plays_the_evaluation_of_its_start_and_trains_as_chunk():
     raw = lambda t: jax.tree.leaves(jax.device_get(raw_keys(t)))
     for a, b in zip(raw((plain_ts, plain_m)), raw((fused_ts, fused_m)), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_evaluation_compiled_ahead_plays_the_same_episodes():
+    """The host loop's standalone evaluation, compiled in a thread for a chunk's
+    carry (loop.EvaluateAhead), plays evaluate_stats's episodes exactly; a trainer
+    whose ahead-of-time compile fails falls back to evaluate_stats."""
+    from mbvd_jax.loop import EvaluateAhead
+
+    env = CoordinationGame(num_actions=4, episode_limit=4)
+    cfg = C.from_dict(
+        {
+            "algo": "qmix",
+            "train": {"seeds": 2, "buffer_size": 64, "batch_size": 4, "normalize": False},
+            "run": {"log_every": 8, "eval_episodes": 5},
+        }
+    )
+    trainer = make_train(cfg, env)
+    ts, _ = trainer.chunk(trainer.init())
+    key = jax.random.key(4)
+    want = jax.device_get(trainer.evaluate_stats(ts, key))
+    ahead = EvaluateAhead(trainer)
+    ahead.start(ts)
+    ahead.start(ts)  # a second start keeps the first compile
+    assert ahead._compiled is not None or ahead._thread.is_alive()
+    got = jax.device_get(ahead(ts, key))
+    assert ahead._compiled is not None
+    assert set(got) == set(want)
+    for name in want:
+        np.testing.assert_array_equal(got[name], want[name])
+
+    def failing(spec):
+        raise RuntimeError("no compile")
+
+    broken = SimpleNamespace(compile_evaluate=failing, evaluate_stats=trainer.evaluate_stats)
+    fallback = EvaluateAhead(broken)
+    fallback.start(ts)
+    got = jax.device_get(fallback(ts, key))
+    assert fallback._compiled is None
+    np.testing.assert_array_equal(got["returns"], want["returns"])

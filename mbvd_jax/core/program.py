@@ -191,6 +191,10 @@ class Trainer:
       evaluate_stats: the same episodes' ``{"returns", "lengths", "action_sq", "won"}``,
         each [R, eval_episodes] (``action_sq``: ``collect.action_magnitude``, for envs
         without action masks; ``won``: for envs that report wins).
+      compile_evaluate: ``compile_evaluate(spec) -> evaluate_stats`` for carries shaped
+        and placed as ``spec`` (a TrainState of arrays or ``jax.ShapeDtypeStruct``s),
+        compiled now rather than at its first call, so that a caller can compile it
+        off the critical path (the host loop does, in a thread).
       runs: the R runs, in axis order.
       iterations_per_chunk: iterations (each E episodes) per chunk call.
       update_group: runs whose gradient steps run side by side (resolved
@@ -204,6 +208,7 @@ class Trainer:
     chunk_eval: Any
     evaluate: Any
     evaluate_stats: Any
+    compile_evaluate: Any
     runs: list[RunInfo]
     iterations_per_chunk: int
     learner: Learner
@@ -390,12 +395,20 @@ def make_train(cfg: Config, env) -> Trainer:
     def evaluate(ts, key):
         return evaluate_stats(ts, key)["returns"]
 
+    def compile_evaluate(ts):
+        # The executable evaluate_v compiles for such a carry (the same program, so the
+        # same episodes bit for bit), built ahead of its first call.
+        keys = jax.ShapeDtypeStruct((len(runs),), jax.random.key(0).dtype)
+        exe = evaluate_v.lower(ts, keys).compile()
+        return lambda ts, key: exe(ts, jax.random.split(key, len(runs)))
+
     return Trainer(
         init=init,
         chunk=chunk,
         chunk_eval=chunk_eval,
         evaluate=evaluate,
         evaluate_stats=evaluate_stats,
+        compile_evaluate=compile_evaluate,
         runs=runs,
         iterations_per_chunk=iters,
         learner=learner,
