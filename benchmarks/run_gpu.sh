@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|unroll|goals|short|g32|g32-16|target|target-short|rk4|others|eval|store|buckets|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|scan|unroll|goals|short|g32|g32-16|target|target-short|rk4|others|eval|store|buckets|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
@@ -172,6 +172,15 @@ case "${1:-env}" in
     XLA_FLAGS="--xla_gpu_autotune_level=0" bench first_noat 100 train_throughput $F $T \
       --first-chunk-only --physics fast_rk4loop
     ;;
+  scan)
+    # About 5 minutes: what bounds the hopper's and walker2d's runs once their batches
+    # reach the 1000-step version of the update (17-24 s per iteration on an H200,
+    # 2026-12-23): one update's parts on walker2d_6x1 at T = 1000 with the agent's time
+    # scan at 1 and 8 steps per loop trip (train.scan_unroll), under XLA's default
+    # command buffers, then with its while loops in CUDA graphs too ($G), each a process.
+    bench scan_default 200 profile_update --env walker2d_6x1 --unroll 1 8
+    XLA_FLAGS="$G" bench scan_graphs 200 profile_update --env walker2d_6x1 --unroll 1 8
+    ;;
   unroll)
     # About 4 minutes: one update's parts and its scratch memory with the agent's time
     # scan at 1 and 8 steps per loop trip (train.scan_unroll), each also recomputed in
@@ -274,7 +283,7 @@ print('store run $i: first row wall_time', r['wall_time'], 's')" | tee -a "$OUT/
       --seeds 8 --chunks 1 --iters 2 --buffer-size 1000
     ;;
   *)
-    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e unroll goals short others eval latency key env train train-more multi" >&2
+    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e scan unroll goals short others eval latency key env train train-more multi" >&2
     exit 2
     ;;
 esac
