@@ -297,11 +297,8 @@ def raw_keys(tree):
     )
 
 
-def test_chunk_eval_plays_the_evaluation_of_its_start_and_trains_as_chunk():
-    """Two iterations per chunk: the first iteration's test episodes are the
-    evaluation of the parameters the chunk starts from (evaluate_stats's, same
-    key), the training is the plain chunk's, and only the first iteration's
-    episodes come back."""
+def two_iteration_trainer():
+    """QMIX on the coordination game, two seeds, two iterations per chunk, 5 test episodes."""
     env = CoordinationGame(num_actions=4, episode_limit=4)
     cfg = C.from_dict(
         {
@@ -310,7 +307,15 @@ def test_chunk_eval_plays_the_evaluation_of_its_start_and_trains_as_chunk():
             "run": {"log_every": 8, "eval_episodes": 5},
         }
     )
-    trainer = make_train(cfg, env)
+    return make_train(cfg, env)
+
+
+def test_chunk_eval_plays_the_evaluation_of_its_start_and_trains_as_chunk():
+    """Two iterations per chunk: the first iteration's test episodes are the
+    evaluation of the parameters the chunk starts from (evaluate_stats's, same
+    key), the training is the plain chunk's, and only the first iteration's
+    episodes come back."""
+    trainer = two_iteration_trainer()
     assert trainer.iterations_per_chunk == 2
     ts, _ = trainer.chunk(trainer.init())  # a start past step 0: a filled replay, moved keys
     key = jax.random.key(4)
@@ -331,15 +336,7 @@ def test_evaluation_compiled_ahead_plays_the_same_episodes():
     whose ahead-of-time compile fails falls back to evaluate_stats."""
     from mbvd_jax.loop import EvaluateAhead
 
-    env = CoordinationGame(num_actions=4, episode_limit=4)
-    cfg = C.from_dict(
-        {
-            "algo": "qmix",
-            "train": {"seeds": 2, "buffer_size": 64, "batch_size": 4, "normalize": False},
-            "run": {"log_every": 8, "eval_episodes": 5},
-        }
-    )
-    trainer = make_train(cfg, env)
+    trainer = two_iteration_trainer()
     ts, _ = trainer.chunk(trainer.init())
     key = jax.random.key(4)
     want = jax.device_get(trainer.evaluate_stats(ts, key))
