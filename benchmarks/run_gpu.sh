@@ -174,8 +174,8 @@ case "${1:-env}" in
     ;;
   scan)
     # About 5 minutes: what bounds the hopper's and walker2d's runs once their batches
-    # reach the 1000-step version of the update (17-24 s per iteration on an H200,
-    # 2026-12-23): one update's parts on walker2d_6x1 at T = 1000 with the agent's time
+    # reach the 1000-step version of the update (walker2d's iterations 17-25 s on an
+    # H200, 2026-12-23): one update's parts on walker2d_6x1 at T = 1000 with the agent's time
     # scan at 1 and 8 steps per loop trip (train.scan_unroll), under XLA's default
     # command buffers, then with its while loops in CUDA graphs too ($G), each a process.
     bench scan_default 200 profile_update --env walker2d_6x1 --unroll 1 8

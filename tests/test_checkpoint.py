@@ -257,15 +257,25 @@ def test_a_fused_run_stopped_while_its_evaluation_waits_keeps_the_chunk_rows(
         }
 
 
-def before_trainer_calls(monkeypatch, method: str, before) -> None:
-    """Make the trainer of the next train() call run ``before(n)`` ahead of its n-th
-    call of ``method`` (n from 1)."""
+def patch_trainer(monkeypatch, replace) -> None:
+    """Make the next train() call's trainer ``dataclasses.replace(trainer,
+    **replace(trainer))``."""
     import mbvd_jax.core.program as program_mod
 
     real = program_mod.make_train
 
     def make_train(cfg, env):
         trainer = real(cfg, env)
+        return dataclasses.replace(trainer, **replace(trainer))
+
+    monkeypatch.setattr(program_mod, "make_train", make_train)
+
+
+def before_trainer_calls(monkeypatch, method: str, before) -> None:
+    """Make the trainer of the next train() call run ``before(n)`` ahead of its n-th
+    call of ``method`` (n from 1)."""
+
+    def replace(trainer):
         calls = []
 
         def wrapped(*args):
@@ -273,9 +283,9 @@ def before_trainer_calls(monkeypatch, method: str, before) -> None:
             before(len(calls))
             return getattr(trainer, method)(*args)
 
-        return dataclasses.replace(trainer, **{method: wrapped})
+        return {method: wrapped}
 
-    monkeypatch.setattr(program_mod, "make_train", make_train)
+    patch_trainer(monkeypatch, replace)
 
 
 def interrupt_in_chunk(monkeypatch, when: int, times: int = 1) -> None:
@@ -341,15 +351,10 @@ def test_a_second_interrupt_stops_at_once(tmp_path, monkeypatch):
 def test_an_interrupt_between_chunks_stops_before_the_next(tmp_path, monkeypatch):
     """SIGINT during step 32's evaluation (played on its own, after that chunk's
     check): the run stops there, saved at 32, without another chunk."""
-    import mbvd_jax.core.program as program_mod
 
-    real = program_mod.make_train
-
-    def make_train(cfg, env):
+    def replace(trainer):
         # The loop plays a standalone evaluation with the program it compiled ahead
         # (loop.EvaluateAhead): the interrupt comes as that program starts.
-        trainer = real(cfg, env)
-
         def compile_evaluate(spec):
             compiled = trainer.compile_evaluate(spec)
 
@@ -359,9 +364,9 @@ def test_an_interrupt_between_chunks_stops_before_the_next(tmp_path, monkeypatch
 
             return evaluate
 
-        return dataclasses.replace(trainer, compile_evaluate=compile_evaluate)
+        return {"compile_evaluate": compile_evaluate}
 
-    monkeypatch.setattr(program_mod, "make_train", make_train)
+    patch_trainer(monkeypatch, replace)
     cfg = toy_config()
     run_dir = new_dir(cfg, tmp_path / "run")
     result = train(cfg, run_dir, env=CoordinationGame(episode_limit=4))

@@ -340,12 +340,21 @@ def test_evaluation_compiled_ahead_plays_the_same_episodes():
     ts, _ = trainer.chunk(trainer.init())
     key = jax.random.key(4)
     want = jax.device_get(trainer.evaluate_stats(ts, key))
-    ahead = EvaluateAhead(trainer)
+    compiles = []
+
+    def counted(spec):
+        compiles.append(spec)
+        return trainer.compile_evaluate(spec)
+
+    ahead = EvaluateAhead(
+        SimpleNamespace(compile_evaluate=counted, evaluate_stats=trainer.evaluate_stats)
+    )
     ahead.start(ts)
+    thread = ahead._thread
     ahead.start(ts)  # a second start keeps the first compile
-    assert ahead._compiled is not None or ahead._thread.is_alive()
+    assert ahead._thread is thread
     got = jax.device_get(ahead(ts, key))
-    assert ahead._compiled is not None
+    assert len(compiles) == 1 and ahead._compiled is not None
     assert set(got) == set(want)
     for name in want:
         np.testing.assert_array_equal(got[name], want[name])
