@@ -7,7 +7,7 @@ from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
 from mbvd_jax.core.collect import Episode
-from mbvd_jax.core.learner import loss_fn, resolve_target_scan
+from mbvd_jax.core.learner import loss_fn, resolve_scan_unroll, resolve_target_scan
 from mbvd_jax.core.losses import (
     double_q_next_actions,
     gather_q,
@@ -158,6 +158,18 @@ def test_auto_target_scan_is_paired_on_cpu_and_stacked_elsewhere():
     env = CoordinationGame(num_actions=3, episode_limit=5)
     learner = build_learner(C.from_dict({"algo": "qmix"}), env)
     assert learner.target_scan == resolve_target_scan("auto", jax.default_backend())
+
+
+def test_auto_scan_unroll_is_one_on_cpu_and_eight_elsewhere():
+    assert resolve_scan_unroll(0, "cpu") == 1
+    assert resolve_scan_unroll(0, "gpu") == resolve_scan_unroll(0, "tpu") == 8
+    for choice in (1, 4, 8):  # an explicit choice holds on every backend
+        assert resolve_scan_unroll(choice, "cpu") == resolve_scan_unroll(choice, "gpu") == choice
+    env = CoordinationGame(num_actions=3, episode_limit=5)
+    assert C.from_dict({}).train.scan_unroll == 0
+    learner = build_learner(C.from_dict({"algo": "qmix"}), env)
+    assert learner.scan_unroll == resolve_scan_unroll(0, jax.default_backend())
+    assert build_learner(C.from_dict({"train": {"scan_unroll": 4}}), env).scan_unroll == 4
 
 
 # Each knob alone; the default suite runs only the combinations (an MBVD loss

@@ -94,6 +94,19 @@ def resolve_target_scan(choice: str, backend: str) -> str:
     return AUTO_TARGET_SCAN.get(backend, "stacked") if choice == "auto" else choice
 
 
+# train.scan_unroll = 0 per backend. On an H200 (2026-12-23, docs/benchmarks.md) 8 time
+# steps a trip made walker2d's 1000-step gradient 1.8x quicker (QMIX 81.6 -> 45.8 ms,
+# MBVD 91.1 -> 51.8 ms) for 1.7x its scratch memory, and the humanoid's 250-step one
+# 1.3x; on the 2-core CPU 4 a trip made the gradient slower (2.85 -> 3.48 s).
+AUTO_SCAN_UNROLL = {"cpu": 1}
+AUTO_SCAN_UNROLL_ELSEWHERE = 8
+
+
+def resolve_scan_unroll(choice: int, backend: str) -> int:
+    """The time steps per trip of the agent scan that ``choice`` stands for on ``backend``."""
+    return AUTO_SCAN_UNROLL.get(backend, AUTO_SCAN_UNROLL_ELSEWHERE) if choice == 0 else choice
+
+
 def time_major(batch: Episode) -> Episode:
     """[B, T, ...] -> [T, B, ...] for every field."""
     return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), batch)

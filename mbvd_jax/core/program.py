@@ -31,6 +31,7 @@ from mbvd_jax.core.collect import (
 from mbvd_jax.core.horizon import AdaptiveHorizon
 from mbvd_jax.core.learner import (
     Learner,
+    resolve_scan_unroll,
     resolve_target_scan,
     target_sync,
     update_step_groups,
@@ -138,7 +139,7 @@ def build_learner(cfg: Config, env) -> Learner:
         prior_input=cfg.mbvd.prior_input,
         td_through_prior=cfg.mbvd.td_through_prior,
         slots=slots,
-        scan_unroll=cfg.train.scan_unroll,
+        scan_unroll=resolve_scan_unroll(cfg.train.scan_unroll, jax.default_backend()),
         remat=cfg.train.remat,
         target_scan=resolve_target_scan(cfg.train.target_scan, jax.default_backend()),
         adaptive=adaptive,
