@@ -19,9 +19,11 @@ from mbvd_jax.core.networks import AgentRNN, agent_inputs
 
 
 def test_check_interval_divides_the_limit():
-    assert check_interval(1000) == 50
-    assert check_interval(12) == 12
-    assert check_interval(120) == 40
+    assert check_interval(1000) == 10
+    assert check_interval(12) == 6
+    assert check_interval(9) == 9
+    assert check_interval(1000, at_most=50) == 50
+    assert check_interval(120, at_most=50) == 40
     assert check_interval(97) == 1  # a prime limit falls back to checking every step
 
 

@@ -3,10 +3,10 @@
 One call runs ``E`` envs from reset (for each of R runs' policies, in
 :func:`collect_runs`) until every one of them has terminated or reached the
 episode limit and returns them as :class:`Episode` records ready for replay.
-The loop checks for the end every ``check_every`` steps, not every step: on a
-GPU each check of a `lax.while_loop` condition is a device-to-host sync, while
-steps taken after every env has ended are masked and cost only their compute
-(docs/benchmarks.md).
+The loop checks for the end every ``check_every`` steps (at most 10 by default),
+not every step: on a GPU each check of a `lax.while_loop` condition is a
+device-to-host sync, while steps taken after every env has ended are masked and
+cost only their compute (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -118,7 +118,16 @@ def epsilon_greedy(key, q: jnp.ndarray, avail: jnp.ndarray, epsilon) -> jnp.ndar
     return jnp.where(explore, uniform, greedy).astype(jnp.int32)
 
 
-def check_interval(episode_limit: int, at_most: int = 50) -> int:
+# Steps between end checks, at most. A check costs one device-to-host sync; the steps
+# run past the last episode's end cost half an interval on average. Where an env step
+# is slow that waste dominates: with 50-step intervals the humanoid's iterations, its
+# episodes 23-41 steps long, took either about 7 or about 14 s on an H200, in step
+# with one or two intervals of its 5 x 32 envs, as that predicts (docs/benchmarks.md), while 100 syncs
+# per 1000 steps cost milliseconds.
+CHECK_EVERY_AT_MOST = 10
+
+
+def check_interval(episode_limit: int, at_most: int = CHECK_EVERY_AT_MOST) -> int:
     """The largest divisor of ``episode_limit`` that is at most ``at_most``.
 
     A divisor, so that a whole number of fixed-length chunks ends exactly at the limit.
