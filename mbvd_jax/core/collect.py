@@ -120,10 +120,10 @@ def epsilon_greedy(key, q: jnp.ndarray, avail: jnp.ndarray, epsilon) -> jnp.ndar
 
 # Steps between end checks, at most. A check costs one device-to-host sync; the steps
 # run past the last episode's end cost half an interval on average. Where an env step
-# is slow that waste dominates: with 50-step intervals the humanoid's iterations, its
-# episodes 23-41 steps long, took either about 7 or about 14 s on an H200, in step
-# with one or two intervals of its 5 x 32 envs, as that predicts (docs/benchmarks.md), while 100 syncs
-# per 1000 steps cost milliseconds.
+# is slow that waste dominates: with 50-step intervals the humanoid's iterations (its
+# episodes 23-41 steps long) took either about 7 or about 14 s on an H200, as one or
+# two intervals of its 5 x 32 envs would (docs/benchmarks.md); 100 syncs per 1000
+# steps cost milliseconds.
 CHECK_EVERY_AT_MOST = 10
 
 
