@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|scan|unroll|goals|short|g32|g32-16|target|target-short|rk4|others|eval|store|buckets|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|scan|unroll|goals|short|g32|g32-16|target|target-short|rk4|humanoid|others|eval|store|buckets|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
@@ -181,6 +181,18 @@ case "${1:-env}" in
     bench scan_default 200 profile_update --env walker2d_6x1 --unroll 1 8
     XLA_FLAGS="$G" bench scan_graphs 200 profile_update --env walker2d_6x1 --unroll 1 8
     ;;
+  humanoid)
+    # About 6 minutes: what bounds humanoid_17x1's collection, which set its first runs'
+    # pace on an H200 (2026-12-23: iterations of about 7 or 14 s for 5 x 32 envs, whatever
+    # the algorithm). Collection of 160 envs (5 seeds x 32) on the model's solver and on
+    # faithful_ls8 (8 line-search trips, the same steps on the CPU), with the end checked
+    # every 50 steps (the former default) and every 10; then faithful_ls8 under XLA's
+    # command buffers with while loops ($G), since a solve is chains of small kernels.
+    bench hum_collect 330 collect_latency --scenario humanoid_17x1 --batches 160 \
+      --physics faithful faithful_ls8 --check-every 50 10 --repeats 2
+    XLA_FLAGS="$G" bench hum_collect_graphs 150 collect_latency --scenario humanoid_17x1 \
+      --batches 160 --physics faithful_ls8 --check-every 10 --repeats 2
+    ;;
   unroll)
     # About 4 minutes: one update's parts and its scratch memory with the agent's time
     # scan at 1 and 8 steps per loop trip (train.scan_unroll), each also recomputed in
@@ -283,7 +295,7 @@ print('store run $i: first row wall_time', r['wall_time'], 's')" | tee -a "$OUT/
       --seeds 8 --chunks 1 --iters 2 --buffer-size 1000
     ;;
   *)
-    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e scan unroll goals short others eval latency key env train train-more multi" >&2
+    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e scan humanoid unroll goals short others eval latency key env train train-more multi" >&2
     exit 2
     ;;
 esac

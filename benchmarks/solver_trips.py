@@ -1,7 +1,7 @@
 """Trips of MJX's constraint solver and line search per step, and whether lower caps change it.
 
     python benchmarks/solver_trips.py --scenario humanoid_17x1 --batch 16 --steps 60 \
-        --compare capped fast
+        --compare faithful_ls8 fast
 
 Under uniformly random bins (the trainer's first episodes, epsilon 1), ``--batch``
 envs step ``--steps`` times from resets, each ended episode starting again. On the
@@ -105,21 +105,16 @@ def percentiles(x: np.ndarray) -> dict:
 def run(scenario: str, reference: str | None, compare: list[str], batch: int, steps: int, seed):
     ref = envs.make(scenario, **({"physics": reference} if reference else {}))
     others = {name: envs.make(scenario, physics=name) for name in compare}
-    counter = TripCounter()
-    with counter:
-        step_ref = jax.jit(jax.vmap(ref.step))
-        # Traced inside the block too: the callbacks are part of the compiled step.
-        jax.block_until_ready(
-            step_ref(
-                jax.vmap(ref.reset)(jax.random.split(jax.random.key(0), batch)),
-                jnp.zeros((batch, *ref.action_shape), jnp.int32),
-            )
-        )
-    step_other = {k: jax.jit(jax.vmap(e.step)) for k, e in others.items()}
-    reset = jax.jit(jax.vmap(ref.reset))
+    reset = jax.jit(jax.vmap(ref.reset))  # traced here, outside the counter: no callbacks
     key = jax.random.key(seed)
     key, k0 = jax.random.split(key)
     state = reset(jax.random.split(k0, batch))
+    counter = TripCounter()
+    with counter:
+        # Traced inside the block: the callbacks are part of the compiled step.
+        step_ref = jax.jit(jax.vmap(ref.step))
+        jax.block_until_ready(step_ref(state, jnp.zeros((batch, *ref.action_shape), jnp.int32)))
+    step_other = {k: jax.jit(jax.vmap(e.step)) for k, e in others.items()}
     diffs = {k: [] for k in others}
     lengths = []
     for _ in range(steps):
@@ -184,7 +179,7 @@ def main(argv=None):
     p = OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="humanoid_17x1")
     p.add_argument("--reference", default=None, help="profile counted (default: the scenario's)")
-    p.add_argument("--compare", nargs="*", default=["capped", "fast"])
+    p.add_argument("--compare", nargs="*", default=["faithful_ls8", "fast"])
     p.add_argument("--batch", type=positive_int, default=16)
     p.add_argument("--steps", type=positive_int, default=60)
     p.add_argument("--seed", type=int, default=0)

@@ -74,11 +74,13 @@ PROFILES: dict[str, PhysicsProfile] = {
         # 10.9 s instead of 18.4 and stepped in 1.97 ms instead of 2.23; not yet
         # measured on a GPU, where the loop's trips may cost latency.
         PhysicsProfile("fast_rk4loop", iterations=4, ls_iterations=8, rk4_stages="loop"),
-        # Caps the humanoid's random-policy steps never reached (its solver took at most 6
-        # iterations, its line search at most 26; benchmarks/solver_trips.py): the
-        # model's results with fewer trips, since MJX's line search always runs
-        # `ls_iterations` of them, masked once converged (docs/envs.md).
-        PhysicsProfile("capped", iterations=8, ls_iterations=32),
+        # The model's solver with 8 line-search trips instead of its 50: MJX's line search
+        # runs all `ls_iterations` trips under a vmap, masked once converged, and on
+        # the humanoid's and the ant's random-policy steps the searches past 8 trips
+        # changed nothing: every step bit for bit the model's (docs/envs.md,
+        # benchmarks/solver_trips.py). Their solves need up to 7 and 8 iterations, which
+        # is where `fast` (4) departs.
+        PhysicsProfile("faithful_ls8", ls_iterations=8),
         # `fast` on MJX's MuJoCo Warp backend (opt-in: needs warp-lang; docs/envs.md).
         PhysicsProfile("warp", iterations=4, ls_iterations=8, impl="warp"),
     )

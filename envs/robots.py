@@ -116,7 +116,8 @@ ROBOTS: dict[str, Robot] = {
             reset_noise=1e-2,
             qvel_noise="uniform",
             contact_forces=True,
-            default_physics="faithful",
+            # The model's steps with 8 line-search trips (docs/envs.md, default profiles).
+            default_physics="faithful_ls8",
             feet=("right_foot", "left_foot"),
         ),
     )
