@@ -79,7 +79,7 @@ PROFILES: dict[str, PhysicsProfile] = {
         # the humanoid's and the ant's random-policy steps the searches past 8 trips
         # changed nothing: every step bit for bit the model's (docs/envs.md,
         # benchmarks/solver_trips.py). Their solves need up to 7 and 8 iterations, which
-        # is where `fast` (4) departs.
+        # is where `fast` (4) departs. The humanoid's and the ant's default.
         PhysicsProfile("faithful_ls8", ls_iterations=8),
         # `fast` on MJX's MuJoCo Warp backend (opt-in: needs warp-lang; docs/envs.md).
         PhysicsProfile("warp", iterations=4, ls_iterations=8, impl="warp"),

@@ -94,7 +94,8 @@ ROBOTS: dict[str, Robot] = {
             reset_noise=0.1,
             qvel_noise="normal",
             contact_forces=True,
-            default_physics="faithful",
+            # The model's steps with 8 line-search trips (docs/envs.md, default profiles).
+            default_physics="faithful_ls8",
         ),
         Robot(
             name="humanoid",

@@ -26,9 +26,10 @@ def test_faithful_ls8_keeps_the_model_solver_and_caps_its_line_search(scenario):
     assert model.ls_iterations == 50 and ls8.ls_iterations == 8
 
 
-def test_the_humanoid_runs_faithful_ls8_unless_asked():
-    assert envs.make("humanoid_17x1").physics.name == "faithful_ls8"
-    assert envs.make("humanoid_17x1", physics="faithful").physics.name == "faithful"
+@pytest.mark.parametrize("scenario", ["humanoid_17x1", "ant_8x1", "ant_4x2"])
+def test_the_humanoid_and_the_ant_run_faithful_ls8_unless_asked(scenario):
+    assert envs.make(scenario).physics.name == "faithful_ls8"
+    assert envs.make(scenario, physics="faithful").physics.name == "faithful"
 
 
 def _check_same_steps(scenario, batch, steps):
