@@ -68,9 +68,10 @@ class EnvConfig:
     obs_k: int = _f(1, "observation distance in the joint graph", low=0)
     physics: str = _f(
         "default",
-        "physics profile: default (the scenario's), faithful, fast, fast_scan (fast with "
-        "the solver loop as a scan), fast_rk4loop (fast with RK4's stages in a loop) or "
-        "warp (MJX's Warp backend, needs warp-lang); envs.PROFILES lists them",
+        "physics profile: default (the scenario's), faithful, faithful_ls8 (the model's "
+        "solver, 8 line-search trips), fast, fast_scan (fast with the solver loop as a "
+        "scan), fast_rk4loop (fast with RK4's stages in a loop) or warp (MJX's Warp "
+        "backend, needs warp-lang); envs.PROFILES lists them",
     )
 
     def overrides(self) -> dict[str, Any]:
