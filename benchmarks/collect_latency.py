@@ -1,6 +1,6 @@
 """Milliseconds per env step of whole-episode collection (policy + env + records).
 
-    python benchmarks/collect_latency.py --physics fast --batches 8 128 --check-every 1 50
+    python benchmarks/collect_latency.py --physics fast --batches 8 128 --check-every 1 10 50
 
 Against `env_throughput.py` (env alone) this is the policy's and the episode
 records' share of a collection step; `--check-every` compares the end check
@@ -23,7 +23,7 @@ from profiles import add_extra_profile_arg, register_extra_profiles
 from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main, with_scenario_defaults
-from mbvd_jax.core.collect import collect
+from mbvd_jax.core.collect import CHECK_EVERY_AT_MOST, collect
 from mbvd_jax.core.program import build_learner, init_params
 
 
@@ -65,7 +65,13 @@ def main(argv=None):
     p.add_argument("--scenario", default="halfcheetah_6x1")
     p.add_argument("--physics", nargs="+", default=[None])
     p.add_argument("--batches", nargs="+", type=positive_int, default=[8])
-    p.add_argument("--check-every", nargs="+", type=positive_int, default=[50])
+    p.add_argument(
+        "--check-every",
+        nargs="+",
+        type=positive_int,
+        default=[CHECK_EVERY_AT_MOST],
+        help="steps between end checks (default: the trainer's at a 1000-step limit)",
+    )
     p.add_argument("--repeats", type=positive_int, default=2)
     p.add_argument("--json")
     add_extra_profile_arg(p)
