@@ -23,7 +23,7 @@ from profiles import add_extra_profile_arg, register_extra_profiles
 from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main, with_scenario_defaults
-from mbvd_jax.core.collect import CHECK_EVERY_AT_MOST, collect
+from mbvd_jax.core.collect import check_interval, collect
 from mbvd_jax.core.program import build_learner, init_params
 
 
@@ -31,6 +31,7 @@ def bench(scenario, physics, batch, check_every, repeats):
     env_fields = {"name": scenario, **({"physics": physics} if physics else {})}
     cfg = C.from_dict(with_scenario_defaults({"algo": "qmix", "env": env_fields}, scenario))
     env = build.make_env(cfg)
+    check_every = check_every or check_interval(env.episode_limit)
     # The trainer's own agent network and initialisation (qmix: no world model).
     learner = build_learner(cfg, env)
     agent = learner.agent
@@ -69,8 +70,8 @@ def main(argv=None):
         "--check-every",
         nargs="+",
         type=positive_int,
-        default=[CHECK_EVERY_AT_MOST],
-        help="steps between end checks (default: the trainer's at a 1000-step limit)",
+        default=[None],
+        help="steps between end checks (default: the trainer's, collect.check_interval)",
     )
     p.add_argument("--repeats", type=positive_int, default=2)
     p.add_argument("--json")

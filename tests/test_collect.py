@@ -19,11 +19,14 @@ from mbvd_jax.core.networks import AgentRNN, agent_inputs
 
 
 def test_check_interval_divides_the_limit():
-    assert check_interval(1000) == 10
-    assert check_interval(12) == 6
-    assert check_interval(9) == 9
-    assert check_interval(1000, at_most=50) == 50
-    assert check_interval(120, at_most=50) == 40
+    assert check_interval(1000, backend="gpu") == 10
+    assert check_interval(12, backend="gpu") == 6
+    assert check_interval(9, backend="gpu") == 9
+    assert check_interval(1000, backend="cpu") == 50
+    assert check_interval(120, backend="cpu") == 40
+    assert check_interval(12, backend="cpu") == 12
+    assert check_interval(1000, at_most=20, backend="cpu") == 20
+    assert check_interval(1000) == check_interval(1000, backend=jax.default_backend())
     assert check_interval(97) == 1  # a prime limit falls back to checking every step
 
 

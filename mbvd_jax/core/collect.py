@@ -3,8 +3,8 @@
 One call runs ``E`` envs from reset (for each of R runs' policies, in
 :func:`collect_runs`) until every one of them has terminated or reached the
 episode limit and returns them as :class:`Episode` records ready for replay.
-The loop checks for the end every ``check_every`` steps (at most 10 by default),
-not every step: on a GPU each check of a `lax.while_loop` condition is a
+The loop checks for the end every ``check_every`` steps (by default at most 10
+on a GPU, 50 on a CPU), not every step: on a GPU each check of a `lax.while_loop` condition is a
 device-to-host sync, while steps taken after every env has ended are masked and
 cost only their compute (docs/benchmarks.md).
 """
@@ -118,20 +118,28 @@ def epsilon_greedy(key, q: jnp.ndarray, avail: jnp.ndarray, epsilon) -> jnp.ndar
     return jnp.where(explore, uniform, greedy).astype(jnp.int32)
 
 
-# Steps between end checks, at most. A check costs one device-to-host sync; the steps
-# run past the last episode's end cost half an interval on average. Where an env step
-# is slow that waste dominates: with 50-step intervals the humanoid's iterations (its
-# episodes 23-41 steps long) took either about 7 or about 14 s on an H200, as one or
-# two intervals of its 5 x 32 envs would (docs/benchmarks.md); 100 syncs per 1000
-# steps cost milliseconds.
-CHECK_EVERY_AT_MOST = 10
+# Steps between end checks, at most, per backend. On a GPU a check costs one
+# device-to-host sync, and the steps run past the last episode's end half an interval
+# on average; where an env step is slow that waste dominates: with 50-step intervals
+# the humanoid's iterations (its episodes 23-41 steps long) took either about 7 or
+# about 14 s on an H200, as one or two intervals of its 5 x 32 envs would
+# (docs/benchmarks.md), while 100 syncs per 1000 steps cost milliseconds. On the
+# 2-core CPU 50 stays: the hopper learning test took 187 s with it, 210 s with 10.
+CHECK_EVERY_AT_MOST = {"cpu": 50}
+CHECK_EVERY_AT_MOST_ELSEWHERE = 10
 
 
-def check_interval(episode_limit: int, at_most: int = CHECK_EVERY_AT_MOST) -> int:
-    """The largest divisor of ``episode_limit`` that is at most ``at_most``.
+def check_interval(
+    episode_limit: int, at_most: int | None = None, backend: str | None = None
+) -> int:
+    """The largest divisor of ``episode_limit`` that is at most ``at_most``
+    (default: :data:`CHECK_EVERY_AT_MOST` for ``backend``, default JAX's).
 
     A divisor, so that a whole number of fixed-length chunks ends exactly at the limit.
     """
+    if at_most is None:
+        backend = backend or jax.default_backend()
+        at_most = CHECK_EVERY_AT_MOST.get(backend, CHECK_EVERY_AT_MOST_ELSEWHERE)
     return max(c for c in range(1, min(at_most, episode_limit) + 1) if episode_limit % c == 0)
 
 
