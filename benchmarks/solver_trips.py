@@ -8,14 +8,16 @@ envs step ``--steps`` times from resets, each ended episode starting again. On t
 reference profile (``--reference``, default: the scenario's own) every solve's
 iterations and every line search's iterations are recorded per env, and the trips
 a batched solve takes (its slowest env's). A substep solves once per integrator
-stage: four times under RK4 (the Gymnasium hopper, walker2d and humanoid). From each visited state,
-each ``--compare`` profile takes the same step; the table gives how often its
-observed state differs from the reference's at all, and by more than 1e-3.
+stage: four times under RK4 (the Gymnasium hopper, walker2d and humanoid). From
+each visited state, each ``--compare`` profile takes the same step; the JSON gives
+how often its observed state differs from the reference's at all, and by more
+than 1e-3, and how often the reference's counts passed its caps.
 
 On a GPU a batched solver trip and each of its line-search trips are a chain of
 small kernels: the line search runs a fixed ``ls_iterations`` trips (MJX scans it,
 masking converged envs), the solver's while loop until its slowest env converges.
-So caps that no measured step reaches cut work without changing the physics.
+So lower caps under which no measured step changes cut work without changing the
+physics on those steps (the line search's 8 trips: docs/envs.md).
 
 The counts are read with callbacks on MJX's private solver module
 (``mujoco.mjx._src.solver``), only here; the script stops with a one-line error
@@ -30,7 +32,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _args import check_profiles, check_scenarios, positive_int
+from _args import check_profiles, check_scenarios, device_header, positive_int
 from profiles import add_extra_profile_arg, register_extra_profiles
 
 import envs
@@ -126,6 +128,8 @@ def run(scenario: str, reference: str | None, compare: list[str], batch: int, st
         x = np.asarray(nxt.obs_state)
         for k, f in step_other.items():
             diffs[k].append(np.abs(np.asarray(f(state, acts).obs_state) - x).max(-1))
+        # Ended envs start again here, outside the counted step: envs.AutoReset would
+        # reset inside it, and its resets' solves would be counted with the steps'.
         ended = np.asarray(nxt.terminated | nxt.truncated)
         if ended.any():
             lengths += np.asarray(nxt.episode_length)[ended].tolist()
@@ -191,7 +195,7 @@ def main(argv=None):
     check_profiles(p, "--reference", [args.reference])
     check_profiles(p, "--compare", args.compare)
     result = run(args.scenario, args.reference, args.compare, args.batch, args.steps, args.seed)
-    result = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, **result}
+    result = {**device_header(), **result}
     print(json.dumps(result, indent=1))
     if args.json:
         with open(args.json, "w") as f:

@@ -4,9 +4,9 @@ One call runs ``E`` envs from reset (for each of R runs' policies, in
 :func:`collect_runs`) until every one of them has terminated or reached the
 episode limit and returns them as :class:`Episode` records ready for replay.
 The loop checks for the end every ``check_every`` steps (by default at most 10
-on a GPU, 50 on a CPU), not every step: on a GPU each check of a `lax.while_loop` condition is a
-device-to-host sync, while steps taken after every env has ended are masked and
-cost only their compute (docs/benchmarks.md).
+on a GPU, 50 on a CPU), not every step: on a GPU each check of a
+`lax.while_loop` condition is a device-to-host sync, while steps taken after
+every env has ended are masked and cost only their compute (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -123,8 +123,9 @@ def epsilon_greedy(key, q: jnp.ndarray, avail: jnp.ndarray, epsilon) -> jnp.ndar
 # on average; where an env step is slow that waste dominates: with 50-step intervals
 # the humanoid's iterations (its episodes 23-41 steps long) took either about 7 or
 # about 14 s on an H200, as one or two intervals of its 5 x 32 envs would
-# (docs/benchmarks.md), while 100 syncs per 1000 steps cost milliseconds. On the
-# 2-core CPU 50 stays: the hopper learning test took 187 s with it, 210 s with 10.
+# (docs/benchmarks.md); 100 syncs per 1000 steps should cost milliseconds (not yet
+# timed: `run_gpu.sh humanoid` compares 10 with 50). On the 2-core CPU 50 stays: the
+# hopper learning test's run took 187 s with it, 210 s with 10.
 CHECK_EVERY_AT_MOST = {"cpu": 50}
 CHECK_EVERY_AT_MOST_ELSEWHERE = 10
 

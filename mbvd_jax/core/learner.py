@@ -96,8 +96,9 @@ def resolve_target_scan(choice: str, backend: str) -> str:
 
 # train.scan_unroll = 0 per backend. On an H200 (2026-12-23, docs/benchmarks.md) 8 time
 # steps a trip made walker2d's 1000-step gradient 1.8x quicker (QMIX 81.6 -> 45.8 ms,
-# MBVD 91.1 -> 51.8 ms) for 1.7x its scratch memory, and the humanoid's 250-step one
-# 1.3x; on the 2-core CPU 4 a trip made the gradient slower (2.85 -> 3.48 s).
+# MBVD 91.1 -> 51.8 ms) for 1.66x QMIX's scratch memory and 1.04x MBVD's, and the
+# humanoid's 250-step one 1.2-1.3x; on the 2-core CPU 4 a trip made the gradient slower
+# (2.85 -> 3.48 s).
 AUTO_SCAN_UNROLL = {"cpu": 1}
 AUTO_SCAN_UNROLL_ELSEWHERE = 8
 

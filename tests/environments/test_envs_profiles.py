@@ -52,4 +52,4 @@ def test_line_search_trips_past_eight_change_no_hopper_step():
 @pytest.mark.slow  # the humanoid's step compiles for minutes on a 2-core CPU
 def test_line_search_trips_past_eight_change_no_humanoid_step():
     out = _check_same_steps("humanoid_17x1", batch=8, steps=30)
-    assert out["solver_iterations"]["max"] <= out["iterations"]  # the solver's cap held
+    assert out["solver_at_cap"] == 0.0  # every solve converged before the model's cap
