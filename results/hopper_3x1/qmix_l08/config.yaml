@@ -39,7 +39,7 @@ train:
   envs_per_seed: 32
   batch_size: 32
   remat: false
-  scan_unroll: 1
+  scan_unroll: 0
   target_scan: auto
   length_buckets: 0
   update_group: 0
