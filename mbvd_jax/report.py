@@ -96,11 +96,20 @@ INSTALL_HINT = 'pip install -e ".[report]"'
 def evaluation_grid(steps: Sequence[np.ndarray]) -> np.ndarray:
     """The common grid [G] of seeds evaluated at env steps ``steps[s]`` [E_s] (increasing).
 
-    G is the fewest evaluations of any seed; point e is the largest e-th
-    evaluation step, the step by which every seed had made its e-th evaluation.
+    Point e is the largest e-th evaluation step, the step by which every seed had
+    made its e-th evaluation, up to the step of the earliest last evaluation (the
+    last point): a seed whose episodes end early makes more steps between two
+    evaluations of its program, so at the e-th point the others have been
+    evaluated later than their e-th time, and past the earliest last evaluation a
+    seed's value would be one it scored with fewer steps than the point's.
     """
     count = min(len(s) for s in steps)
-    return np.max([np.asarray(s[:count], dtype=np.float64) for s in steps], axis=0)
+    grid = np.max([np.asarray(s[:count], dtype=np.float64) for s in steps], axis=0)
+    until = min(float(s[-1]) for s in steps)
+    kept = grid[grid <= until]
+    if not len(kept) or kept[-1] < until:
+        kept = np.append(kept, until)
+    return kept
 
 
 def evaluation_marks(steps: np.ndarray, every: float | None) -> np.ndarray:

@@ -89,13 +89,19 @@ def test_grid_takes_each_seeds_last_evaluation_at_or_before_a_point():
     a = (np.array([100.0, 200, 300]), np.array([1.0, 2, 3]))
     b = (np.array([102.0, 205, 303, 400]), np.array([10.0, 20, 30, 40]))
     grid = report.evaluation_grid([a[0], b[0]])
-    # Three evaluations in common; point e is the later of the two e-th steps.
-    np.testing.assert_array_equal(grid, [102, 205, 303])
+    # Point e is the later of the two e-th steps, up to a's last evaluation (300):
+    # at 303 a's value would be one it scored by 300 steps.
+    np.testing.assert_array_equal(grid, [102, 205, 300])
     np.testing.assert_array_equal(report.align(*a, grid), [1, 2, 3])
-    np.testing.assert_array_equal(report.align(*b, grid), [10, 20, 30])
+    np.testing.assert_array_equal(report.align(*b, grid), [10, 20, 20])
     # A seed that lags: nothing before its first evaluation, then its latest one.
     late = (np.array([150.0, 250]), np.array([7.0, 8]))
     np.testing.assert_array_equal(report.align(*late, grid), [np.nan, 7, 8])
+    # Seeds whose steps diverge (short episodes): the grid stops at the slowest
+    # seed's last evaluation, not at the fastest seed's.
+    fast = np.array([100.0, 300, 500, 700])
+    slow = np.array([100.0, 200, 300, 400])
+    np.testing.assert_array_equal(report.evaluation_grid([fast, slow]), [100, 300, 400])
     np.testing.assert_array_equal(
         report.align(*a, np.array([99.0, 100, 299, 1000])), [np.nan, 1, 2, 3]
     )
@@ -156,11 +162,13 @@ def test_curves_are_median_and_quartiles_on_the_grid():
     )
     (curve,) = report.task_curves([seeds])
     assert curve.label == "qmix" and curve.seeds == 3
-    np.testing.assert_array_equal(curve.steps, [101, 202])
-    # Values {0, 1, 2} then {10, 11, 12}: median +1, quartiles +0.5 and +1.5.
-    np.testing.assert_allclose(curve.median, [1, 11])
-    np.testing.assert_allclose(curve.low, [0.5, 10.5])
-    np.testing.assert_allclose(curve.high, [1.5, 11.5])
+    # Up to the first seed's last evaluation (200): by then the other two had
+    # been evaluated only once (their second evaluations came at 202 and 201).
+    np.testing.assert_array_equal(curve.steps, [101, 200])
+    # Values {0, 1, 2} then {10, 1, 2}: medians 1 and 2, quartiles halfway.
+    np.testing.assert_allclose(curve.median, [1, 2])
+    np.testing.assert_allclose(curve.low, [0.5, 1.5])
+    np.testing.assert_allclose(curve.high, [1.5, 6])
 
 
 def test_final_and_auc_from_a_metrics_csv(tmp_path):
