@@ -15,6 +15,12 @@ differ from the online ones and are not differentiated, as in an update.
 With ``--mbvd-set``, MBVD is timed a second time under those config overrides
 (keys ``mbvd_set_*``, and ``mbvd_set_over_mbvd_grad``: its gradient's time over
 the default MBVD's, e.g. the adaptive horizon against fixed k = 3).
+
+With ``--seeds 1 5``, the gradient is also timed vmapped over 5 seeds, each its
+own parameters and batch, as the trainer's runs take their updates side by
+side (keys ``*_seeds5``; ``*_seeds5_over_1``: the 5 seeds' time over one
+seed's, near 1 where the unroll's latency bounds the update, near 5 where its
+arithmetic does).
 """
 
 from __future__ import annotations
@@ -71,6 +77,20 @@ def _total_loss(learner, hp, params, target, batch):
     return loss_fn(params, target, batch, None, hp, jax.random.key(2), learner)[0]
 
 
+def stacked(tree, seeds: int, key):
+    """``tree`` [...] as ``seeds`` [S, ...] different copies (a 1% random change each)."""
+    leaves, treedef = jax.tree.flatten(tree)
+    keys = jax.random.split(key, len(leaves))
+    return treedef.unflatten(
+        [
+            x[None] * (1 + 0.01 * jax.random.normal(k, (seeds, *x.shape), x.dtype))
+            if jnp.issubdtype(x.dtype, jnp.floating)
+            else jnp.broadcast_to(x, (seeds, *x.shape))
+            for x, k in zip(leaves, keys, strict=True)
+        ]
+    )
+
+
 def config_of(algo: str, overrides: dict, env_name: str, limit: int, train: dict) -> C.Config:
     """The timed configuration: ``algo`` on ``env_name`` (episodes of ``limit`` steps) with
     ``train`` fields, then ``overrides`` (dotted keys, as ``--set``)."""
@@ -110,6 +130,13 @@ def main(argv=None):
         metavar="KEY=VALUE",
         help="also time MBVD under these config overrides (keys mbvd_set_*), e.g. "
         "mbvd.horizon_mode=adaptive mbvd.max_horizon=8",
+    )
+    p.add_argument(
+        "--seeds",
+        type=positive_int,
+        nargs="+",
+        default=[1],
+        help="also time the gradient vmapped over these numbers of seeds (keys *_seeds<S>)",
     )
     p.add_argument("--json")
     args = p.parse_args(argv)
@@ -157,6 +184,18 @@ def main(argv=None):
             mem = grad.memory_analysis()
             if mem is not None:
                 row[f"{name}_grad_temp_gb"] = mem.temp_size_in_bytes / 1e9
+            for n in (n for n in args.seeds if n > 1):
+                key = jax.random.key(3 + n)
+                ps, ts = stacked(params, n, key), stacked(target, n, jax.random.fold_in(key, 1))
+                bs = stacked(batch, n, jax.random.fold_in(key, 2))
+                grad_n = compiled(jax.vmap(jax.value_and_grad(total)), ps, ts, bs)
+                row[f"{name}_value_and_grad_s_seeds{n}"] = median_s(grad_n, ps, ts, bs)
+                mem = grad_n.memory_analysis()
+                if mem is not None:
+                    row[f"{name}_grad_temp_gb_seeds{n}"] = mem.temp_size_in_bytes / 1e9
+                row[f"{name}_value_and_grad_s_seeds{n}_over_1"] = (
+                    row[f"{name}_value_and_grad_s_seeds{n}"] / row[f"{name}_value_and_grad_s"]
+                )
             print(name, sfx or "default", row, flush=True)
             rows.update({f"{k}{sfx}": v for k, v in row.items()})
         grad_s = {name: rows[f"{name}_value_and_grad_s{sfx}"] for name, _, _ in algos}

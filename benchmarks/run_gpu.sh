@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|scan|unroll|goals|short|g32|g32-16|target|target-short|rk4|humanoid|others|eval|store|buckets|latency|key|env|train|train-more|multi   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|target|target-short|rk4|scan|humanoid|late|unroll|goals|short|g32|g32-16|others|store|eval|buckets|env|latency|key|train|multi|train-more   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
@@ -193,6 +193,18 @@ case "${1:-env}" in
     XLA_FLAGS="$G" bench hum_collect_graphs 150 collect_latency --scenario humanoid_17x1 \
       --batches 160 --physics faithful_ls8 --check-every 10 --repeats 2
     ;;
+  late)
+    # About 6 minutes: what bounds the hopper's later iterations (11-19 s at 0.7M steps
+    # on an H100, 2026-12-23, episodes of ~300 steps): the gradient at 500 and 1000
+    # steps (the update's two longer versions) for one seed and vmapped over 5, as the
+    # trainer's 5 runs take theirs side by side; then the env alone at 160 envs (5 x 32),
+    # whose step times the longest episode bound a collection.
+    bench late_update_1000 170 profile_update --env hopper_3x1 --unroll 8 --seeds 1 5
+    bench late_update_500 120 profile_update --env hopper_3x1 --episode-limit 500 \
+      --unroll 8 --seeds 1 5
+    bench late_env 60 env_throughput --scenarios hopper_3x1 --profiles fast --batches 160 \
+      --small-steps 300 --no-raw
+    ;;
   unroll)
     # About 4 minutes: one update's parts and its scratch memory with the agent's time
     # scan at 1 and 8 steps per loop trip (train.scan_unroll), each also recomputed in
@@ -295,7 +307,7 @@ print('store run $i: first row wall_time', r['wall_time'], 's')" | tee -a "$OUT/
       --seeds 8 --chunks 1 --iters 2 --buffer-size 1000
     ;;
   *)
-    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e scan humanoid unroll goals short others eval latency key env train train-more multi" >&2
+    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e target target-short rk4 scan humanoid late unroll goals short g32 g32-16 others store eval buckets env latency key train multi train-more" >&2
     exit 2
     ;;
 esac

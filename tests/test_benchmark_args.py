@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import runpy
 import subprocess
 import sys
@@ -33,6 +34,7 @@ def run_script(script, *argv, cwd):
         ("env_parity.py", ["--robots", "nosuch"], "--robots: unknown nosuch; valid: halfcheetah"),
         ("env_throughput.py", ["--extra-profile", "p:1"], "--extra-profile 'p:1': expected NAME"),
         ("profile_update.py", ["--mbvd-set", "mbvd.max_horizon=0"], "mbvd.max_horizon: must be"),
+        ("profile_update.py", ["--seeds", "1", "0"], "--seeds: expected an integer >= 1"),
         ("eval_cost.py", ["--algo", "qmix", "nosuch"], "--algo: unknown nosuch; valid: "),
         ("eval_cost.py", ["--set", "train.lr=0"], "train.lr: must be > 0"),
         ("eval_cost.py", ["--env", "nosuch"], "--env nosuch: unknown scenario 'nosuch'"),
@@ -233,3 +235,14 @@ def test_reproduce_resume_continues_every_run(tmp_path):
     assert record["resumed"] and (results / "reproduce.json").is_file()
     made = record["runs"]["qmix"]["env_steps"]
     assert made == sum(reproduce_steps.values()) - sum(steps_before.values())
+
+
+def test_run_gpu_names_every_phase_in_its_usage_and_its_error():
+    text = (BENCHMARKS / "run_gpu.sh").read_text()
+    phases = {
+        p for label in re.findall(r"^  ([a-z0-9|-]+)\)$", text, re.M) for p in label.split("|")
+    }
+    usage = re.search(r"run_gpu\.sh (\S+)", text).group(1).split("|")
+    error = re.search(r"unknown phase '\$1'; phases: ([^\"]+)\"", text).group(1).split()
+    assert "late" in phases and len(phases) > 20
+    assert set(usage) == phases and set(error) == phases
