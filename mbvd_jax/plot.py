@@ -22,6 +22,9 @@ import numpy as np
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, UsageError, check_run_dir, prepare_output_file, run_main
 
+# The most curves on one axes whose seeds' own lines are drawn too.
+SEED_LINES_UP_TO = 4
+
 # Figure size in inches and resolution: the PNG is FIG_SIZE * DPI pixels.
 FIG_SIZE = (7.0, 4.5)
 DPI = 120
@@ -29,7 +32,9 @@ DPI = 120
 
 @dataclass
 class Curve:
-    """One line: x [P] env steps, and the median and quartiles over seeds [P]."""
+    """One line: x [P] env steps, and the median and quartiles over seeds [P];
+    ``runs``, where given, each seed's own evaluations (env steps [E_s], values
+    [E_s]), drawn thin under the median (they may run past its last point)."""
 
     label: str
     steps: np.ndarray
@@ -37,6 +42,7 @@ class Curve:
     low: np.ndarray
     high: np.ndarray
     seeds: int
+    runs: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
 
 
 def _number(text: str) -> float:
@@ -130,7 +136,10 @@ def draw_curves(
     colors: dict[str, str] | None = None,
 ) -> None:
     """Draw the curves (median line, 25-75% band) and the reference lines on ``ax``;
-    ``colors``: a colour per curve label, so panels of one figure agree."""
+    ``colors``: a colour per curve label, so panels of one figure agree. Each seed's
+    own line (``Curve.runs``) is drawn thin where the axes hold at most
+    :data:`SEED_LINES_UP_TO` curves; past that they would hide the medians."""
+    seed_lines = len(curves) <= SEED_LINES_UP_TO
     for c in curves:
         color = (colors or {}).get(c.label)
         # A marker, else a curve of one evaluation would draw nothing.
@@ -143,11 +152,14 @@ def draw_curves(
             label=f"{c.label} [{c.seeds} seeds]",
         )
         ax.fill_between(c.steps, c.low, c.high, color=line.get_color(), alpha=0.2, linewidth=0)
+        for steps, values in c.runs if seed_lines else ():
+            ax.plot(steps, values, color=line.get_color(), alpha=0.3, linewidth=0.6)
     # One dash pattern per reference, so two lines at similar returns stay apart.
     for (label, value), style in zip(references, itertools.cycle(("--", ":", "-.")), strict=False):
         ax.axhline(value, color="0.3", linestyle=style, linewidth=1, label=label)
     ax.set_xlabel("env steps")
-    ax.set_ylabel(f"{METRICS[metric]} (median, 25-75%)")
+    seeds = "; thin: each seed" if seed_lines and any(c.runs for c in curves) else ""
+    ax.set_ylabel(f"{METRICS[metric]} (median, 25-75%{seeds})")
     if title:
         ax.set_title(title)
     ax.grid(alpha=0.3)

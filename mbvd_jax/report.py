@@ -320,13 +320,15 @@ class TaskSummary:
 
 
 def task_curves(groups: Sequence[Seeds]) -> list[Curve]:
-    """One curve per algorithm: median and quartiles over seeds on its own grid."""
+    """One curve per algorithm: median and quartiles over seeds on its own grid,
+    and each seed's own evaluations."""
     curves = []
     for g in groups:
         grid = evaluation_grid(g.steps)
         values = np.array([align(s, r, grid) for s, r in zip(g.steps, g.returns, strict=True)])
         low, median, high = quartiles(values)
-        curves.append(Curve(g.label, grid, median, low, high, seeds=len(g.steps)))
+        runs = tuple(zip(g.steps, g.returns, strict=True))
+        curves.append(Curve(g.label, grid, median, low, high, seeds=len(g.steps), runs=runs))
     return curves
 
 

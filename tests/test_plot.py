@@ -161,3 +161,27 @@ def test_win_rate_curves_and_report(tmp_path, capsys):
     # Finals: the mean of the 2 evaluations, (1 + s + 2 + s) / 20 = 0.15, 0.25, 0.35.
     assert "| qmix | 3 | 2,000-2,002 | 0.25 [0.20, 0.30] |" in text
     capsys.readouterr()
+
+
+def test_seed_lines_are_drawn_thin_under_the_median():
+    plt = plot._pyplot()
+    runs = (
+        (np.array([1.0, 2, 3]), np.array([0.0, 1, 2])),
+        (np.array([1.0, 2]), np.array([3.0, 4])),
+    )
+    curve = plot.Curve(
+        "a", np.array([1.0, 2]), np.array([1.5, 2.5]), np.zeros(2), np.ones(2), 2, runs
+    )
+    fig, ax = plt.subplots()
+    plot.draw_curves(ax, [curve])
+    median, *seeds = ax.lines
+    assert len(seeds) == 2 and all(line.get_linewidth() < median.get_linewidth() for line in seeds)
+    np.testing.assert_array_equal(seeds[0].get_xdata(), [1, 2, 3])
+    assert all(line.get_color() == median.get_color() for line in seeds)
+    assert "each seed" in ax.get_ylabel()
+    plt.close(fig)
+    # Past SEED_LINES_UP_TO curves on one axes, the medians alone.
+    fig, ax = plt.subplots()
+    plot.draw_curves(ax, [curve] * (plot.SEED_LINES_UP_TO + 1))
+    assert len(ax.lines) == plot.SEED_LINES_UP_TO + 1 and "each seed" not in ax.get_ylabel()
+    plt.close(fig)

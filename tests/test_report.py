@@ -162,6 +162,10 @@ def test_curves_are_median_and_quartiles_on_the_grid():
     )
     (curve,) = report.task_curves([seeds])
     assert curve.label == "qmix" and curve.seeds == 3
+    # Each seed's own evaluations come along, the third's past the median's end.
+    assert len(curve.runs) == 3
+    np.testing.assert_array_equal(curve.runs[2][0], [99, 201, 300])
+    np.testing.assert_array_equal(curve.runs[2][1], [2, 12, 50])
     # Up to the first seed's last evaluation (200): by then the other two had
     # been evaluated only once (their second evaluations came at 202 and 201).
     np.testing.assert_array_equal(curve.steps, [101, 200])
