@@ -97,11 +97,11 @@ def evaluation_grid(steps: Sequence[np.ndarray]) -> np.ndarray:
     """The common grid [G] of seeds evaluated at env steps ``steps[s]`` [E_s] (increasing).
 
     Point e is the largest e-th evaluation step, the step by which every seed had
-    made its e-th evaluation, up to the step of the earliest last evaluation (the
-    last point): a seed whose episodes end early makes more steps between two
-    evaluations of its program, so at the e-th point the others have been
-    evaluated later than their e-th time, and past the earliest last evaluation a
-    seed's value would be one it scored with fewer steps than the point's.
+    made its e-th evaluation; the grid stops at the step of the earliest last
+    evaluation (its last point). The runs of one program collect the same number
+    of episodes between evaluations, so a seed whose episodes last longer makes
+    more env steps: past the earliest last evaluation, that seed's value would
+    be one it scored with fewer env steps than the point's.
     """
     count = min(len(s) for s in steps)
     grid = np.max([np.asarray(s[:count], dtype=np.float64) for s in steps], axis=0)
