@@ -1,7 +1,8 @@
 """Where one update spends its time: agent unroll, world model, mixer, gradient.
 
     python benchmarks/profile_update.py --env halfcheetah_6x1 --batch 32 [--episode-limit 1000]
-        [--unroll 1 8] [--remat] [--target-scan stacked paired]
+        [--unroll 1 8] [--remat] [--target-scan stacked paired] [--seeds 1 5]
+        [--set train.td_lambda=0.8]
         [--mbvd-set mbvd.horizon_mode=adaptive mbvd.max_horizon=8]
 
 Times (median of repeats, compile excluded), each jitted alone on a random
@@ -132,6 +133,15 @@ def main(argv=None):
         "mbvd.horizon_mode=adaptive mbvd.max_horizon=8",
     )
     p.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        dest="sets",
+        metavar="KEY=VALUE",
+        help="config overrides for every timed configuration, e.g. train.td_lambda=0.8 "
+        "(the reproduction runs' TD(lambda) targets)",
+    )
+    p.add_argument(
         "--seeds",
         type=positive_int,
         nargs="+",
@@ -143,19 +153,22 @@ def main(argv=None):
     check_scenarios(p, "--env", [args.env])
     # Explicit variants only: "auto" would name the backend's pick, not a variant.
     check_choices(p, "--target-scan", args.target_scan, [s for s in TARGET_SCANS if s != "auto"])
+    common = dict(C.parse_assignment(text) for text in args.sets)
     overrides = dict(C.parse_assignment(text) for text in args.mbvd_set)
     # (row name, algorithm, overrides); a bad override fails here, before anything compiles.
-    algos = [("qmix", "qmix", {}), ("mbvd", "mbvd", {})]
+    algos = [("qmix", "qmix", common), ("mbvd", "mbvd", common)]
     if overrides:
-        algos.append(("mbvd_set", "mbvd", overrides))
-        config_of("mbvd", overrides, args.env, args.episode_limit, {})
-    env = build.make_env(config_of("qmix", {}, args.env, args.episode_limit, {}))
+        algos.append(("mbvd_set", "mbvd", {**common, **overrides}))
+    for _, algo, sets in algos:
+        config_of(algo, sets, args.env, args.episode_limit, {})
+    env = build.make_env(config_of("qmix", common, args.env, args.episode_limit, {}))
     batch = time_major(random_batch(env, args.batch, jax.random.key(0)))
     rows = {
         "device": jax.devices()[0].device_kind,
         "env": args.env,
         "batch": args.batch,
         "T": args.episode_limit,
+        "set": common,
     }
     variants = itertools.product(
         args.unroll, [False, True] if args.remat else [False], args.target_scan

@@ -196,12 +196,14 @@ case "${1:-env}" in
   late)
     # About 6 minutes: what bounds the hopper's later iterations (11-19 s at 0.7M steps
     # on an H100, 2026-12-23, episodes of ~300 steps): the gradient at 500 and 1000
-    # steps (the update's two longer versions) for one seed and vmapped over 5, as the
+    # steps (the update's two longer versions, with the runs' TD(lambda) targets and
+    # their backward scan) for one seed and vmapped over 5, as the
     # trainer's 5 runs take theirs side by side; then the env alone at 160 envs (5 x 32),
     # whose step times the longest episode bound a collection.
-    bench late_update_1000 170 profile_update --env hopper_3x1 --unroll 8 --seeds 1 5
+    bench late_update_1000 170 profile_update --env hopper_3x1 --unroll 8 --seeds 1 5 \
+      --set train.td_lambda=0.8
     bench late_update_500 120 profile_update --env hopper_3x1 --episode-limit 500 \
-      --unroll 8 --seeds 1 5
+      --unroll 8 --seeds 1 5 --set train.td_lambda=0.8
     bench late_env 60 env_throughput --scenarios hopper_3x1 --profiles fast --batches 160 \
       --small-steps 300 --no-raw
     ;;

@@ -83,7 +83,7 @@ train:  # training
   batch_size: 32
   # recompute the agent scan's activations in the backward pass instead of storing them: same gradients, less update memory (for many seeds on one card)
   remat: false
-  # time steps per loop trip of the learner's agent scan (lax.scan unroll): same results, fewer sequential trips per update, more update memory. 0: auto, 1 on a CPU (where more measured slower), 8 on other backends (an H200's 1000-step gradient 1.8x quicker)
+  # time steps per loop trip of the learner's agent scan and of its TD(lambda) targets' backward scan (lax.scan unroll): the same arithmetic in fewer sequential trips per update (rounding may differ), more update memory. 0: auto, 1 on a CPU (where more measured slower), 8 on other backends (an H200's 1000-step gradient 1.8x quicker)
   scan_unroll: 0
   # how the learner unrolls the target agent beside the online one: stacked (one vmapped scan of both parameter sets, one kernel chain) or paired (one scan, two carries: the target half keeps no activations and gets no backward pass); same results. auto: paired on a CPU, where it is faster, stacked on other backends (one of auto, stacked, paired)
   target_scan: auto

@@ -199,8 +199,9 @@ class TrainConfig:
     )
     scan_unroll: int = _f(
         0,
-        "time steps per loop trip of the learner's agent scan (lax.scan unroll): "
-        "same results, fewer sequential trips per update, more update memory. 0: auto, "
+        "time steps per loop trip of the learner's agent scan and of its TD(lambda) "
+        "targets' backward scan (lax.scan unroll): the same arithmetic in fewer "
+        "sequential trips per update (rounding may differ), more update memory. 0: auto, "
         "1 on a CPU (where more measured slower), 8 on other backends (an H200's "
         "1000-step gradient 1.8x quicker)",
         low=0,

@@ -35,6 +35,7 @@ def run_script(script, *argv, cwd):
         ("env_throughput.py", ["--extra-profile", "p:1"], "--extra-profile 'p:1': expected NAME"),
         ("profile_update.py", ["--mbvd-set", "mbvd.max_horizon=0"], "mbvd.max_horizon: must be"),
         ("profile_update.py", ["--seeds", "1", "0"], "--seeds: expected an integer >= 1"),
+        ("profile_update.py", ["--set", "train.nosuch=1"], "unknown key train.nosuch"),
         ("eval_cost.py", ["--algo", "qmix", "nosuch"], "--algo: unknown nosuch; valid: "),
         ("eval_cost.py", ["--set", "train.lr=0"], "train.lr: must be > 0"),
         ("eval_cost.py", ["--env", "nosuch"], "--env nosuch: unknown scenario 'nosuch'"),

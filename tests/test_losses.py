@@ -57,6 +57,20 @@ def test_lambda_targets_by_hand():
     np.testing.assert_allclose(y1[:2, 0], [2.0, 2.0])
 
 
+def test_lambda_targets_unrolled_are_the_same_numbers():
+    # 37 steps: trips of 8 leave a remainder, which the scan runs on its own.
+    k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
+    rewards = jax.random.normal(k1, (37, 5))
+    terminated = (jax.random.uniform(k2, (37, 5)) < 0.1).astype(jnp.float32)
+    next_q = 10 * jax.random.normal(k3, (37, 5))
+    f = jax.jit(lambda_targets, static_argnums=5)
+    base = f(rewards, terminated, next_q, 0.99, 0.8, 1)
+    for unroll in (2, 8, 37):
+        np.testing.assert_allclose(
+            f(rewards, terminated, next_q, 0.99, 0.8, unroll), base, rtol=1e-6, atol=1e-5
+        )
+
+
 def test_lambda_zero_is_the_one_step_target_exactly():
     lams = jnp.array([0.0, 0.5])
     f = jax.jit(jax.vmap(lambda_targets, in_axes=(None, None, None, None, 0)))

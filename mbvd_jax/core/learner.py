@@ -208,7 +208,9 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     )
     terminated = batch.terminated.astype(jnp.float32)
     if learner.td_lambda:
-        y = lambda_targets(batch.reward, terminated, next_q_tot, hp.gamma, hp.td_lambda)
+        y = lambda_targets(
+            batch.reward, terminated, next_q_tot, hp.gamma, hp.td_lambda, learner.scan_unroll
+        )
     else:
         y = td_targets(batch.reward, terminated, next_q_tot, hp.gamma)
     mask = batch.filled.astype(jnp.float32)

@@ -37,7 +37,7 @@ def td_targets(
 
 
 def lambda_targets(
-    rewards: jax.Array, terminated: jax.Array, next_q_tot: jax.Array, gamma, lam
+    rewards: jax.Array, terminated: jax.Array, next_q_tot: jax.Array, gamma, lam, unroll: int = 1
 ) -> jax.Array:
     """TD(lambda) targets over whole episodes, all `[T, B]` (time axis 0).
 
@@ -47,7 +47,9 @@ def lambda_targets(
     rewards to the end of the stored episode plus its bootstrap there. A
     termination cuts both the bootstrap and the recursion, so the steps after an
     episode's end (padding) never reach the steps before it. `gamma` and `lam`
-    may be traced (per-seed sweeps).
+    may be traced (per-seed sweeps). ``unroll``: time steps per trip of the
+    backward scan's loop (``train.scan_unroll``, as the agent's scan): the same
+    arithmetic in fewer trips.
     """
     not_done = 1.0 - terminated.astype(rewards.dtype)
 
@@ -56,7 +58,9 @@ def lambda_targets(
         y = r + gamma * nd * ((1.0 - lam) * q_next + lam * later)
         return y, y
 
-    _, ys = jax.lax.scan(back, next_q_tot[-1], (rewards, not_done, next_q_tot), reverse=True)
+    _, ys = jax.lax.scan(
+        back, next_q_tot[-1], (rewards, not_done, next_q_tot), reverse=True, unroll=unroll
+    )
     one_step = td_targets(rewards, terminated, next_q_tot, gamma)
     return jnp.where(lam > 0, ys, one_step)
 
