@@ -291,6 +291,9 @@ class AlgoSummary:
     final: np.ndarray
     auc: np.ndarray
     iqm: tuple[float, float, float]
+    # Per seed (its config seed where known, else its index), its whole run:
+    # (seed, env steps of its last evaluation, last return, best return, its env steps).
+    per_seed: tuple[tuple[int, int, float, float, int], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -385,6 +388,7 @@ def summarize_task(
                 final=final,
                 auc=auc,
                 iqm=iqm_interval(final, reps, seed),
+                per_seed=seed_rows(g),
             )
         )
     finals = {a.label: a.final for a in algos}
@@ -414,6 +418,25 @@ def summarize_task(
         random=ref,
         random_note=random_note,
     )
+
+
+def seed_rows(g: Seeds) -> tuple[tuple[int, int, float, float, int], ...]:
+    """Each seed's whole run: (its config seed, else its index; env steps of its last
+    evaluation; that return; its best return; the env steps of the best)."""
+    rows = []
+    for i, (steps, returns) in enumerate(zip(g.steps, g.returns, strict=True)):
+        origin = g.origins[i][1] if i < len(g.origins) else None
+        best = int(np.argmax(returns))
+        rows.append(
+            (
+                i if origin is None else origin,
+                int(steps[-1]),
+                float(returns[-1]),
+                float(returns[best]),
+                int(steps[best]),
+            )
+        )
+    return tuple(rows)
 
 
 def _num(x: float) -> str:
@@ -484,13 +507,34 @@ def render_summary(
         lines.append("")
         if t.note:
             lines.append(t.note + ".")
-            continue
-        lines += ["| comparison | P(X > Y) [95% CI] |", "|---|---|"]
-        for c in t.comparisons:
-            lines.append(
-                f"| {c.candidate} > {c.other} | {_num(c.p)} [{_num(c.low)}, {_num(c.high)}] |"
-            )
+        else:
+            lines += ["| comparison | P(X > Y) [95% CI] |", "|---|---|"]
+            for c in t.comparisons:
+                lines.append(
+                    f"| {c.candidate} > {c.other} | {_num(c.p)} [{_num(c.low)}, {_num(c.high)}] |"
+                )
+        lines += _seed_table(t)
     return "\n".join(lines) + "\n"
+
+
+def _seed_table(t: TaskSummary) -> list[str]:
+    """Each seed's whole run, past the marks the statistics stop at."""
+    rows = [(a.label, row) for a in t.algos for row in a.per_seed]
+    if not rows:
+        return []
+    lines = [
+        "",
+        "Each seed's whole run (its last evaluation may lie past the statistics' marks):",
+        "",
+        "| algorithm | seed | last evaluation (env steps) | last return "
+        "| best return (env steps) |",
+        "|---|---|---|---|---|",
+    ]
+    for label, (seed, steps, last, best, best_steps) in rows:
+        lines.append(
+            f"| {label} | {seed} | {steps:,} | {_num(last)} | {_num(best)} ({best_steps:,}) |"
+        )
+    return lines
 
 
 def zero_reference(ref: dict | None) -> dict | None:

@@ -376,6 +376,9 @@ def test_command_writes_figure_summary_and_json(tmp_path, capsys):
     assert text.index("mbvd > qmix") < text.index("mbvd > my_vdn")  # the baseline first
     assert "Random policy: 18.00 ± 2.50 over 100 episodes." in text
     assert "Zero-action policy (every joint's middle bin): 9.25 ± 0.50 over 100 episodes." in text
+    # Each seed's whole run, by its config seed: QMIX seed 3 ends at 4,003 with 43.
+    assert "| qmix | 3 | 4,003 | 43.00 | 43.00 (4,003) |" in text
+    assert "| my_vdn | 0 | 2,000 | 6.00 | 6.00 (2,000) |" in text
     data = json.loads((out / "marl_eval.json").read_text())
     tasks = data["MaMuJoCo-MJX"]
     assert set(tasks["hopper_3x1"]) == {"mbvd", "qmix", "my_vdn"}
@@ -482,3 +485,15 @@ def test_the_tasks_figure_has_a_panel_per_task_in_shared_colours(tmp_path, monke
     assert set(panels) == {"hopper_3x1", "halfcheetah_6x1"}
     assert panels["halfcheetah_6x1"]["qmix"] == panels["hopper_3x1"]["qmix"] is not None
     assert panels["hopper_3x1"]["mbvd"] != panels["hopper_3x1"]["qmix"]
+
+
+def test_seed_rows_give_each_seeds_last_and_best_evaluation():
+    seeds = report.Seeds(
+        task="t",
+        label="qmix",
+        steps=(np.array([100.0, 200, 300]), np.array([105.0, 210])),
+        returns=(np.array([1.0, 9, 3]), np.array([4.0, 2])),
+        origins=(("runs/a", 7), ("runs/a", None)),
+    )
+    # The config seed where known (7), else the seed's index (1).
+    assert report.seed_rows(seeds) == ((7, 300, 3.0, 9.0, 200), (1, 210, 2.0, 4.0, 105))
