@@ -1,7 +1,8 @@
 """Where one update spends its time: agent unroll, world model, mixer, gradient.
 
     python benchmarks/profile_update.py --env halfcheetah_6x1 --batch 32 [--episode-limit 1000]
-        [--unroll 1 8] [--remat] [--target-scan stacked paired] [--seeds 1 5]
+        [--unroll 1 8] [--remat] [--target-scan stacked paired]
+        [--agent-scan hoisted cell] [--seeds 1 5]
         [--set train.td_lambda=0.8]
         [--mbvd-set mbvd.horizon_mode=adaptive mbvd.max_horizon=8]
 
@@ -11,7 +12,10 @@ loss forward, the MBVD loss forward, and value_and_grad of both losses (the
 update minus the optimizer, which is negligible), with XLA's scratch memory
 of each gradient. Per variant of the agent's time scan: `train.scan_unroll`
 values (`--unroll`), with `--remat` each also with `train.remat`, and each of
-the `train.target_scan` values given (`--target-scan`). The target parameters
+the `train.target_scan` values given (`--target-scan`) and of the `train.agent_scan`
+values given (`--agent-scan`; keys of `cell` end `_cell`: results before
+2026-12-24 have no such keys, their plain keys are the cell's, which was the only
+scan then). The target parameters
 differ from the online ones and are not differentiated, as in an update.
 With ``--mbvd-set``, MBVD is timed a second time under those config overrides
 (keys ``mbvd_set_*``, and ``mbvd_set_over_mbvd_grad``: its gradient's time over
@@ -39,7 +43,7 @@ from _timing import timed
 from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main
-from mbvd_jax.config import TARGET_SCANS
+from mbvd_jax.config import AGENT_SCANS, TARGET_SCANS
 from mbvd_jax.core.collect import empty_episode
 from mbvd_jax.core.learner import agent_forward, loss_fn, time_major
 from mbvd_jax.core.program import build_learner, init_params
@@ -125,6 +129,12 @@ def main(argv=None):
         help="train.target_scan values to time (stacked, paired)",
     )
     p.add_argument(
+        "--agent-scan",
+        nargs="+",
+        default=["hoisted"],
+        help="train.agent_scan values to time (hoisted, cell)",
+    )
+    p.add_argument(
         "--mbvd-set",
         nargs="+",
         default=[],
@@ -153,6 +163,7 @@ def main(argv=None):
     check_scenarios(p, "--env", [args.env])
     # Explicit variants only: "auto" would name the backend's pick, not a variant.
     check_choices(p, "--target-scan", args.target_scan, [s for s in TARGET_SCANS if s != "auto"])
+    check_choices(p, "--agent-scan", args.agent_scan, list(AGENT_SCANS))
     common = dict(C.parse_assignment(text) for text in args.sets)
     overrides = dict(C.parse_assignment(text) for text in args.mbvd_set)
     # (row name, algorithm, overrides); a bad override fails here, before anything compiles.
@@ -171,14 +182,20 @@ def main(argv=None):
         "set": common,
     }
     variants = itertools.product(
-        args.unroll, [False, True] if args.remat else [False], args.target_scan
+        args.unroll, [False, True] if args.remat else [False], args.target_scan, args.agent_scan
     )
-    for u, remat, target_scan in variants:
+    for u, remat, target_scan, agent_scan in variants:
         # The default variant keeps the plain names (earlier results); others get a suffix.
         sfx = ("" if u == 1 else f"_unroll{u}") + ("_remat" if remat else "")
         sfx += "" if target_scan == "stacked" else f"_{target_scan}"
+        sfx += "" if agent_scan == "hoisted" else f"_{agent_scan}"
         for name, algo, sets in algos:
-            train = {"scan_unroll": u, "remat": remat, "target_scan": target_scan}
+            train = {
+                "scan_unroll": u,
+                "remat": remat,
+                "target_scan": target_scan,
+                "agent_scan": agent_scan,
+            }
             cfg = config_of(algo, sets, args.env, args.episode_limit, train)
             learner = build_learner(cfg, env)
             params = init_params(learner, env, jax.random.key(1))

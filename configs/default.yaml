@@ -79,6 +79,8 @@ train:  # training
   total_steps: 2000000
   # parallel envs per seed (E); E episodes and E updates an iteration
   envs_per_seed: 1
+  # episodes: each iteration runs its E envs from reset until every episode has ended (the longest sets the iteration's physics); rolling: each env keeps its episode across iterations and starts the next as soon as one ends, an iteration stores the episodes that ended in it (at least E over time, one gradient step per stored episode either way): less padding where episode lengths spread, episodes that span parameter updates (mbvd_jax/core/rolling.py) (one of episodes, rolling)
+  collect: episodes
   # episodes per gradient step
   batch_size: 32
   # recompute the agent scan's activations in the backward pass instead of storing them: same gradients, less update memory (for many seeds on one card)
@@ -87,6 +89,8 @@ train:  # training
   scan_unroll: 0
   # how the learner unrolls the target agent beside the online one: stacked (one vmapped scan of both parameter sets, one kernel chain) or paired (one scan, two carries: the target half keeps no activations and gets no backward pass); same results. auto: paired on a CPU, where it is faster, stacked on other backends (one of auto, stacked, paired)
   target_scan: auto
+  # what runs inside the learner's agent time scan: hoisted (only the GRU's recurrent product and gates; the encoder, the GRU's input products and the Q head run outside it as one matrix product each over all steps) or cell (the agent network's whole step each trip, as collection runs it); same results up to rounding, hoisted a shorter sequential chain per update (one of hoisted, cell)
+  agent_scan: hoisted
   # versions b of the gradient step, on the first ceil(T / 2^i) steps of a batch (i = b-1 .. 0); an update runs the shortest that holds every episode of every run's batch: the same losses (the rest is padding), less work where episodes end early; each version adds a gradient step's compile. 1: the whole T only; 0: 3 where episodes can end early (all robots but halfcheetah) and T >= 200, else 1
   length_buckets: 0
   # runs (sweep points x seeds) whose gradient steps run side by side, the rest waiting in a loop; must divide the runs. 0: all at once. Same results; the update's scratch memory grows with this, not with the runs (for many seeds on one card)

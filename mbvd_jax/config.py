@@ -20,6 +20,8 @@ from typing import Any
 import yaml
 
 from mbvd_jax.config_fields import (  # noqa: F401 (the schema, re-exported)
+    AGENT_SCANS,
+    COLLECT_MODES,
     HORIZON_ESTIMATES,
     HORIZON_MODES,
     INT_MAX,
@@ -304,6 +306,15 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"unknown algorithm {cfg.algo!r}; valid: {', '.join(sorted(ALGOS))}")
     if cfg.train.batch_size > cfg.train.buffer_size:
         raise ConfigError("train.batch_size must not exceed train.buffer_size")
+    from mbvd_jax.core.rolling import ROOM_PER_ENV
+
+    room = ROOM_PER_ENV * cfg.train.envs_per_seed
+    if cfg.train.collect == "rolling" and room > cfg.train.buffer_size:
+        raise ConfigError(
+            f"train.collect=rolling stores up to {room} episodes an iteration "
+            f"({ROOM_PER_ENV} x train.envs_per_seed); train.buffer_size={cfg.train.buffer_size} "
+            "holds fewer: raise it or use train.collect=episodes"
+        )
     if cfg.train.seed + cfg.train.seeds > SEED_LIMIT:
         raise ConfigError(
             f"train.seed + train.seeds must not exceed {SEED_LIMIT} (32-bit PRNG seeds), "
@@ -409,6 +420,7 @@ CONFIG_FREE_KEYS = (
     "train.remat",
     "train.scan_unroll",
     "train.target_scan",
+    "train.agent_scan",
     "train.update_group",
     "train.length_buckets",
 )

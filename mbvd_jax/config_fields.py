@@ -17,6 +17,12 @@ from typing import Any
 # How the learner's scan unrolls the target agent beside the online one (learner.agent_forward;
 # "auto" picks one per backend, learner.resolve_target_scan).
 TARGET_SCANS = ("auto", "stacked", "paired")
+# What runs inside that scan: the GRU's recurrence alone, the rest over all steps at once
+# ("hoisted"), or the agent network's whole step ("cell"); learner.agent_forward.
+AGENT_SCANS = ("hoisted", "cell")
+# How an iteration collects: E episodes from reset to their end, or envs that keep their
+# episodes across iterations and never wait for each other (mbvd_jax/core/rolling.py).
+COLLECT_MODES = ("episodes", "rolling")
 # Rollout horizon: one k for every state, or one per state from the world model's uncertainty
 # (mbvd_jax/core/horizon.py), estimated by a learned error predictor or an ensemble of prior heads.
 HORIZON_MODES = ("fixed", "adaptive")
@@ -191,6 +197,16 @@ class TrainConfig:
     envs_per_seed: int = _f(
         1, "parallel envs per seed (E); E episodes and E updates an iteration", low=1
     )
+    collect: str = _f(
+        "episodes",
+        "episodes: each iteration runs its E envs from reset until every episode has "
+        "ended (the longest sets the iteration's physics); rolling: each env keeps its "
+        "episode across iterations and starts the next as soon as one ends, an iteration "
+        "stores the episodes that ended in it (at least E over time, one gradient step "
+        "per stored episode either way): less padding where episode lengths spread, "
+        "episodes that span parameter updates (mbvd_jax/core/rolling.py)",
+        choices=COLLECT_MODES,
+    )
     batch_size: int = _f(32, "episodes per gradient step", low=1)
     remat: bool = _f(
         False,
@@ -214,6 +230,15 @@ class TrainConfig:
         "pass); same results. auto: paired on a CPU, where it is faster, stacked on "
         "other backends",
         choices=TARGET_SCANS,
+    )
+    agent_scan: str = _f(
+        "hoisted",
+        "what runs inside the learner's agent time scan: hoisted (only the GRU's "
+        "recurrent product and gates; the encoder, the GRU's input products and the Q "
+        "head run outside it as one matrix product each over all steps) or cell (the "
+        "agent network's whole step each trip, as collection runs it); same results up "
+        "to rounding, hoisted a shorter sequential chain per update",
+        choices=AGENT_SCANS,
     )
     length_buckets: int = _f(
         0,

@@ -188,12 +188,18 @@ def test_auto_scan_unroll_is_one_on_cpu_and_eight_elsewhere():
 
 # Each knob alone; the default suite runs only the combinations (an MBVD loss
 # compiles in ~20 s on 2 cores), which change the result if any one knob does.
+# The reference is the cell's stacked scan without remat or unroll; the rest run the
+# default hoisted scan unless they say cell.
+REFERENCE_KNOBS = {"target_scan": "stacked", "agent_scan": "cell"}
 SPEED_KNOBS = [
+    pytest.param({"target_scan": "stacked"}, marks=pytest.mark.slow),
     pytest.param({"target_scan": "stacked", "remat": True}, marks=pytest.mark.slow),
     pytest.param({"target_scan": "stacked", "scan_unroll": 4}, marks=pytest.mark.slow),
     pytest.param({"target_scan": "paired"}, marks=pytest.mark.slow),
+    pytest.param({"target_scan": "paired", "agent_scan": "cell"}, marks=pytest.mark.slow),
     {"target_scan": "stacked", "remat": True, "scan_unroll": 4},  # 4 does not divide T + 1
     {"target_scan": "paired", "remat": True, "scan_unroll": 4},
+    {"target_scan": "paired", "remat": True, "scan_unroll": 4, "agent_scan": "cell"},
 ]
 
 
@@ -228,16 +234,15 @@ def knob_loss_and_grad():
 
 @pytest.mark.parametrize("knobs", SPEED_KNOBS, ids=str)
 def test_speed_knobs_keep_loss_and_gradients(knob_loss_and_grad, knobs):
-    """Rematerialising the agent scan, unrolling it or pairing the target's carry with
-    the online one changes memory and speed only."""
-    (loss0, _), grads0 = knob_loss_and_grad({"target_scan": "stacked"})
+    """Rematerialising the agent scan, unrolling it, pairing the target's carry with
+    the online one or hoisting all but the recurrence out of it changes memory and
+    speed only."""
+    (loss0, _), grads0 = knob_loss_and_grad(REFERENCE_KNOBS)
     assert float(optax.tree.norm(grads0)) > 0  # a gradient that is not trivially zero
     (loss1, _), grads1 = knob_loss_and_grad(knobs)
     np.testing.assert_allclose(loss1, loss0, rtol=1e-5, err_msg=str(knobs))
     for a, b in zip(jax.tree.leaves(grads1), jax.tree.leaves(grads0), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=str(knobs))
-        for a, b in zip(jax.tree.leaves(grads1), jax.tree.leaves(grads0), strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=str(knobs))
 
 
 @pytest.mark.parametrize("algo", ["qmix", "qmix_rs"])

@@ -13,6 +13,8 @@ from mbvd_jax.core.networks import (
     agent_inputs,
     make_mixer,
     unroll_agent,
+    unroll_agent_hoisted,
+    unroll_agent_pair,
 )
 
 N, A, OBS, H, S = 3, 4, 5, 8, 6
@@ -155,6 +157,53 @@ def test_unroll_matches_python_loop(unroll):
         h, q = step(params, h, inputs[t])
         np.testing.assert_allclose(hs[t], h, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(qs[t], q, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("unroll, remat", [(1, False), (4, True)])
+def test_hoisted_unroll_is_the_cells_step_by_step(unroll, remat):
+    """Outside the scan only what does not depend on the hidden state: every hidden
+    state and Q of both parameter sets is the module's own step's."""
+    module, params = _agent()
+    _, target = _agent(key=7)
+    inputs, h0 = _unroll_inputs()
+    run = jax.jit(unroll_agent_hoisted, static_argnums=(3, 4))
+    hs, qs, ths, tqs = run(params, inputs, h0, unroll, remat, target)
+    step = jax.jit(module.apply)
+    h, th = h0, h0
+    for t in range(inputs.shape[0]):
+        h, q = step(params, h, inputs[t])
+        th, tq = step(target, th, inputs[t])
+        for got, want in ((hs[t], h), (qs[t], q), (ths[t], th), (tqs[t], tq)):
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    alone = run(params, inputs, h0, unroll, remat, None)
+    assert len(alone) == 2
+    np.testing.assert_allclose(alone[1], qs, rtol=1e-6, atol=1e-7)
+    assert not np.allclose(tqs, qs, atol=1e-3)  # the two sets really differ
+
+
+@pytest.mark.parametrize("remat", [False, True])
+def test_hoisted_unroll_has_the_cells_gradient(remat):
+    module, params = _agent()
+    _, target = _agent(key=7)
+    inputs, h0 = _unroll_inputs()
+    w = jax.random.normal(jax.random.key(9), (A,))
+
+    def loss(unroll_fn, p):
+        hs, qs, _, tqs = unroll_fn(p)
+        # The target half under stop_gradient, as the learner has it.
+        return jnp.sum(jnp.tanh(qs) @ w) + jnp.sum(hs**2) + jnp.sum(qs * tqs)
+
+    tg = jax.lax.stop_gradient(target)
+    cell = jax.grad(lambda p: loss(lambda p: unroll_agent_pair(module, p, tg, inputs, h0), p))
+    hoisted = jax.grad(
+        lambda p: loss(lambda p: unroll_agent_hoisted(p, inputs, h0, 1, remat, tg), p)
+    )
+    want, got = jax.jit(cell)(params), jax.jit(hoisted)(params)
+    for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(want), jax.tree.leaves(got), strict=True
+    ):
+        assert float(jnp.abs(a).max()) > 0, path
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5, err_msg=str(path))
 
 
 def test_unroll_reset_equals_fresh_start():

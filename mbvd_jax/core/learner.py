@@ -23,7 +23,13 @@ from mbvd_jax.core.losses import (
     td_targets,
 )
 from mbvd_jax.core.model_terms import RolloutSpec, WorldModelInputs, world_model_forward
-from mbvd_jax.core.networks import AgentRNN, agent_inputs, unroll_agent, unroll_agent_pair
+from mbvd_jax.core.networks import (
+    AgentRNN,
+    agent_inputs,
+    unroll_agent,
+    unroll_agent_hoisted,
+    unroll_agent_pair,
+)
 from mbvd_jax.core.normalize import normalize
 from mbvd_jax.core.replay import buffer_can_sample, buffer_sample
 from mbvd_jax.core.slots import ActionSlots
@@ -55,6 +61,7 @@ class Learner:
     scan_unroll: int = 1  # time steps per trip of the agent's time scan
     remat: bool = False  # recompute the agent scan's activations in the backward pass
     target_scan: str = "stacked"  # "stacked" or "paired" (agent_forward)
+    agent_scan: str = "hoisted"  # "hoisted" or "cell" (agent_forward)
     adaptive: AdaptiveHorizon | None = None  # None: fixed horizon (mbvd_jax/core/horizon.py)
     # Whether any run may have train.td_lambda > 0: only then does the loss run the
     # targets' reverse time scan (T more sequential steps per update); else the
@@ -126,7 +133,10 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
     kernels for both; the stacked hidden state has a tangent, so the target half keeps
     its activations and runs a backward pass whose gradient is dropped. "paired" carries
     two hidden states; the target's carry has no tangent, so JAX's partial evaluation of
-    the scan keeps it out of the backward pass and its residuals.
+    the scan keeps it out of the backward pass and its residuals. ``learner.agent_scan``
+    says what runs inside the scan: "hoisted" only the GRU's recurrence, the encoder,
+    the input products and the Q head outside it over all steps at once
+    (`unroll_agent_hoisted`); "cell" the whole network's step (`unroll_agent`).
 
     Args:
       states: [T+1, B, S] (normalised) observed states, the agents' observations are
@@ -142,6 +152,17 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
     inputs = agent_inputs(obs, last, A)
     h0 = jnp.zeros((B, n, learner.agent.hidden_dim))
     target_params = jax.lax.stop_gradient(target_params)
+    u, remat = learner.scan_unroll, learner.remat
+    if learner.agent_scan == "hoisted":
+        if learner.target_scan == "paired":
+            hs, qs, target_hs, target_qs = unroll_agent_hoisted(
+                params, inputs, h0, u, remat, target_params=target_params
+            )
+        else:
+            both = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, target_params)
+            hs, qs = jax.vmap(lambda p: unroll_agent_hoisted(p, inputs, h0, u, remat))(both)
+            hs, target_hs, qs, target_qs = hs[0], hs[1], qs[0], qs[1]
+        return hs, learner.slots.slot_q(qs), target_hs, learner.slots.slot_q(target_qs)
     if learner.target_scan == "paired":
         hs, qs, target_hs, target_qs = unroll_agent_pair(
             learner.agent,

@@ -139,6 +139,95 @@ def unroll_agent_pair(
     return hs, qs, ths, tqs
 
 
+def hoisted_weights(params) -> dict:
+    """The `AgentRNN`'s parameters as the hoisted unroll multiplies them.
+
+    The GRU's three input kernels side by side (`wi [E, 3H]`, biases `bi [3H]`) and its
+    three recurrent kernels side by side (`wh [H, 3H]`), gates in the order r, z, n of
+    `flax.linen.GRUCell`, whose step `AgentRNN.__call__` is; `bhn [H]` is the bias of
+    the n gate's recurrent product, which the reset gate scales. A pure re-arrangement:
+    the parameters (and checkpoints) keep the module's layout.
+    """
+    p = params["params"]
+    g = p["gru"]
+    gates = ("r", "z", "n")
+    return {
+        "enc_w": p["encoder"]["kernel"],
+        "enc_b": p["encoder"]["bias"],
+        "wi": jnp.concatenate([g[f"i{x}"]["kernel"] for x in gates], axis=-1),
+        "bi": jnp.concatenate([g[f"i{x}"]["bias"] for x in gates], axis=-1),
+        "wh": jnp.concatenate([g[f"h{x}"]["kernel"] for x in gates], axis=-1),
+        "bhn": g["hn"]["bias"],
+        "head_w": p["head"]["kernel"],
+        "head_b": p["head"]["bias"],
+    }
+
+
+def input_gates(w: dict, x: jax.Array) -> jax.Array:
+    """The GRU's input side for every step at once: `x [..., D]` -> `[..., 3H]`."""
+    return nn.relu(x @ w["enc_w"] + w["enc_b"]) @ w["wi"] + w["bi"]
+
+
+def gru_recur(w: dict, h: jax.Array, gi: jax.Array) -> jax.Array:
+    """One GRU step from its precomputed input side: `h [..., H]`, `gi [..., 3H]` -> `h`.
+
+    The same arithmetic as `flax.linen.GRUCell` (r and z from the summed input and
+    recurrent products; n from the input product plus r times the biased recurrent
+    one), with the three recurrent products as one matrix product.
+    """
+    H = h.shape[-1]
+    gh = h @ w["wh"]
+    r = jax.nn.sigmoid(gi[..., :H] + gh[..., :H])
+    z = jax.nn.sigmoid(gi[..., H : 2 * H] + gh[..., H : 2 * H])
+    n = jnp.tanh(gi[..., 2 * H :] + r * (gh[..., 2 * H :] + w["bhn"]))
+    return (1.0 - z) * n + z * h
+
+
+def unroll_agent_hoisted(
+    params,
+    inputs: jax.Array,
+    h0: jax.Array,
+    unroll: int = 1,
+    remat: bool = False,
+    target_params=None,
+):
+    """`unroll_agent_pair` (or, without ``target_params``, `unroll_agent` without resets)
+    with everything but the recurrence outside the time scan.
+
+    The encoder, the GRU's input products and the Q head do not depend on the hidden
+    state, so they run as one matrix product each over all `T x B x n` rows, and each
+    trip of the scan keeps only the recurrent product and the gates: the sequential
+    chain of an update's whole-episode unroll (and of its backward pass) is a few
+    kernels a step instead of the cell's eight matrix products and their gradients.
+    Same results as the cell's unroll up to rounding.
+
+    Args:
+      params: the `AgentRNN`'s parameters; target_params: a second set, carried beside
+        it in the same scan (its carry has no tangent when under ``stop_gradient``).
+      inputs: `[T, B, n, D]`; h0: `[B, n, H]`; unroll, remat: as `unroll_agent`
+        (remat recomputes each step's gates in the backward pass).
+
+    Returns:
+      `(hs [T, B, n, H], qs [T, B, n, A])`, and with ``target_params`` also the target's
+      `(target_hs, target_qs)` after them.
+    """
+    sets = [hoisted_weights(params)]
+    if target_params is not None:
+        sets.append(hoisted_weights(target_params))
+    gis = tuple(input_gates(w, inputs) for w in sets)
+    recur = jax.checkpoint(gru_recur) if remat else gru_recur
+
+    def step(carry, gi):
+        carry = tuple(recur(w, h, g) for w, h, g in zip(sets, carry, gi, strict=True))
+        return carry, carry
+
+    _, hs = jax.lax.scan(step, (h0,) * len(sets), gis, unroll=unroll)
+    out = []
+    for w, h in zip(sets, hs, strict=True):
+        out += [h, h @ w["head_w"] + w["head_b"]]
+    return tuple(out)
+
+
 class VDNMixer(nn.Module):
     """Q_tot = sum of the agents' chosen Qs. No parameters; the state is ignored."""
 

@@ -39,9 +39,17 @@ from mbvd_jax.core.learner import (
 )
 from mbvd_jax.core.networks import AgentRNN, make_mixer
 from mbvd_jax.core.normalize import norm_init, norm_update
-from mbvd_jax.core.replay import buffer_add, buffer_init
+from mbvd_jax.core.replay import buffer_add, buffer_add_first, buffer_init
+from mbvd_jax.core.rolling import (
+    ROLLING_CHECK_EVERY,
+    collect_rolling,
+    rolling_init,
+)
 from mbvd_jax.core.slots import ActionSlots
 from mbvd_jax.core.state import HyperParams, TrainState, epsilon_at, hyper_from_config
+
+# train.collect=rolling: the fold of a run's key its rolling envs draw from.
+ROLLING_KEY = 0x726F6C6C
 
 STATE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
@@ -142,6 +150,7 @@ def build_learner(cfg: Config, env) -> Learner:
         scan_unroll=resolve_scan_unroll(cfg.train.scan_unroll, jax.default_backend()),
         remat=cfg.train.remat,
         target_scan=resolve_target_scan(cfg.train.target_scan, jax.default_backend()),
+        agent_scan=cfg.train.agent_scan,
         adaptive=adaptive,
         td_lambda=any(point_config(cfg, p).train.td_lambda > 0 for p in sweep_points(cfg)),
         length_buckets=length_buckets(
@@ -244,10 +253,21 @@ def make_train(cfg: Config, env) -> Trainer:
     )
     keys = jnp.stack([jax.random.key(r.seed) for r in runs])
 
+    rolling = tc.collect == "rolling"
+    if rolling and not env.state_is_selectable:
+        raise UnsupportedConfig(
+            f"{cfg.env.name}: train.collect=rolling keeps each env's own episode, which "
+            "needs env states that can be selected per env (MJX's Warp data cannot); use "
+            "train.collect=episodes"
+        )
+
     def init_run(params, k_run, hp):
         opt_state = tx.init(params)
         opt_state.hyperparams["learning_rate"] = hp.lr
         opt_state.hyperparams["max_norm"] = hp.grad_clip
+        # Its own key stream, so that the episodes protocol's random numbers stay as
+        # they were without the option.
+        k_roll = jax.random.fold_in(k_run, ROLLING_KEY)
         return TrainState(
             params=params,
             target_params=params,
@@ -260,6 +280,9 @@ def make_train(cfg: Config, env) -> Trainer:
             episodes=jnp.int32(0),
             updates=jnp.int32(0),
             last_sync=jnp.int32(0),
+            rolling=rolling_init(env, learner.agent.hidden_dim, E, k_roll, state_dtype)
+            if rolling
+            else None,
         )
 
     group = resolve_update_group(cfg.train.update_group, len(runs))
@@ -283,7 +306,69 @@ def make_train(cfg: Config, env) -> Trainer:
         played = collect_groups(env, learner.agent, groups, state_dtype)
         episodes, stats = played[0]
         test = evaluation(*played[1]) if eval_keys is not None else None
-        return jax.vmap(store)(ts, episodes, stats, key), stats, eps, test
+        ts = jax.vmap(store)(ts, episodes, stats, key)
+        # Update j of the E that follow stands for episode (episodes before) + j + 1.
+        first_episode = ts.episodes - E + 1
+        valid = jnp.ones(stats.ret.shape, jnp.bool_)
+        return ts, stats, valid, eps, test, first_episode
+
+    def collect_store_rolling(ts: TrainState, eval_keys=None, eval_active=None):
+        """``collect_store`` under train.collect=rolling: the episodes that end in this
+        iteration, at least each run's quota (core/rolling.py); ``valid`` [R, C] marks
+        the slots of ``stats`` that hold one."""
+        key, k_collect = split_each(ts.key)
+        eps = jax.vmap(epsilon_at)(ts.hp, ts.env_steps)
+        test = None
+        if eval_keys is not None:
+            greedy = jnp.zeros(len(runs))
+            test = PolicyGroup(ts.params["agent"], ts.norm, greedy, eval_keys, V, eval_active)
+        roll, fin, played = collect_rolling(
+            env,
+            learner.agent,
+            ts.params["agent"],
+            ts.norm,
+            eps,
+            k_collect,
+            ts.rolling,
+            E,
+            ROLLING_CHECK_EVERY,
+            state_dtype,
+            test,
+        )
+        ts = jax.vmap(store_first)(
+            ts.replace(rolling=roll), fin.episodes, fin.count, fin.steps, key
+        )
+        # The E updates that follow pay for the oldest unpaid episodes.
+        first_episode = ts.episodes - ts.rolling.pending + 1
+        ts = ts.replace(rolling=ts.rolling.replace(pending=ts.rolling.pending - E))
+        test = None if played is None else rolling_evaluation(played)
+        return ts, fin.stats, fin.valid(), eps, test, first_episode
+
+    def store_first(ts: TrainState, episodes, count, steps, key):
+        """One run's first ``count`` finished episodes into its replay and statistics."""
+        norm = ts.norm
+        if norm is not None:
+            valid = jax.vmap(valid_states)(episodes.filled)
+            valid = valid & (jnp.arange(valid.shape[0]) < count)[:, None]
+            norm = norm_update(norm, episodes.state, valid)
+        return ts.replace(
+            buffer=buffer_add_first(ts.buffer, episodes, count),
+            norm=norm,
+            key=key,
+            env_steps=ts.env_steps + steps,
+            episodes=ts.episodes + count,
+        )
+
+    def rolling_evaluation(played):
+        """:func:`evaluation`'s dict from the rolling loop's test episodes."""
+        out = {"returns": played["ret"], "lengths": played["length"]}
+        if not env.has_action_masks:
+            out["action_sq"] = played["action_sq"]
+        if played["won"] is not None:
+            out["won"] = played["won"]
+        return out
+
+    collect_phase = collect_store_rolling if rolling else collect_store
 
     def store(ts: TrainState, episodes, stats, key):
         """One run's E new episodes into its replay and state statistics."""
@@ -299,15 +384,17 @@ def make_train(cfg: Config, env) -> Trainer:
             episodes=ts.episodes + E,
         )
 
-    def summarize(ts: TrainState, upd, stats, eps):
-        """One run's metrics of an iteration; ``upd`` leaves are [E] (one per update)."""
+    def summarize(ts: TrainState, upd, stats, valid, eps):
+        """One run's metrics of an iteration; ``upd`` leaves are [E] (one per update);
+        ``stats`` of the iteration's episodes, those where ``valid``."""
         done = upd.pop("updated")
         metrics = {k: _mean_where(v, done) for k, v in upd.items()}
         metrics["nonfinite"] = jnp.any((done > 0) & ~jnp.isfinite(upd["loss"]))
+        won = {} if stats.won is None else {"train_win_rate": _mean_where(stats.won, valid)}
         metrics.update(
-            train_return=stats.ret.mean(),
-            episode_length=stats.length.mean().astype(jnp.float32),
-            **({} if stats.won is None else {"train_win_rate": stats.won.mean()}),
+            train_return=_mean_where(stats.ret, valid),
+            episode_length=_mean_where(stats.length.astype(jnp.float32), valid),
+            **won,
             epsilon=eps,
             env_steps=ts.env_steps,
             episodes=ts.episodes,
@@ -321,9 +408,7 @@ def make_train(cfg: Config, env) -> Trainer:
         ``evals``: None, or ``(keys [R], active)`` of greedy test episodes beside the
         collection (:func:`collect_store`), returned second.
         """
-        ts, stats, eps, test = collect_store(ts, *(evals or (None, None)))
-        # Update j stands for episode (episodes before this iteration) + j + 1.
-        first_episode = ts.episodes - E + 1
+        ts, stats, valid, eps, test, first_episode = collect_phase(ts, *(evals or (None, None)))
 
         def update_then_sync(s, j):
             s, m = update_step_groups(s, tx, learner, group)
@@ -331,7 +416,7 @@ def make_train(cfg: Config, env) -> Trainer:
 
         ts, upd = jax.lax.scan(update_then_sync, ts, jnp.arange(E, dtype=jnp.int32))
         # upd leaves are [E, R]: the run axis is their second.
-        metrics = jax.vmap(summarize, in_axes=(0, 1, 0, 0))(ts, upd, stats, eps)
+        metrics = jax.vmap(summarize, in_axes=(0, 1, 0, 0, 0))(ts, upd, stats, valid, eps)
         return ts, (metrics, test)
 
     steps_per_iter = E * env.episode_limit

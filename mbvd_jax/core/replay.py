@@ -65,6 +65,30 @@ def buffer_add(buf: EpisodeBuffer, episodes) -> EpisodeBuffer:
     )
 
 
+def buffer_add_first(buf: EpisodeBuffer, episodes, count) -> EpisodeBuffer:
+    """`buffer_add` of the first `count` of `N` episodes (each leaf `[N, ...]`,
+    `N <= capacity`; `count` traced, `0 <= count <= N`), in their order.
+
+    The rest are not written: their scatter indices lie past the buffer (each its own,
+    so the indices stay unique) and are dropped.
+    """
+    num = jax.tree.leaves(episodes)[0].shape[0]
+    if num > buf.capacity:
+        raise ValueError(f"cannot add {num} episodes to a buffer of {buf.capacity}")
+    slot = jnp.arange(num, dtype=jnp.int32)
+    idx = jnp.where(slot < count, (buf.insert_pos + slot) % buf.capacity, buf.capacity + slot)
+    data = jax.tree.map(
+        lambda d, x: d.at[idx].set(x.astype(d.dtype), mode="drop", unique_indices=True),
+        buf.data,
+        episodes,
+    )
+    return buf.replace(
+        data=data,
+        insert_pos=(buf.insert_pos + count) % buf.capacity,
+        num_stored=jnp.minimum(buf.num_stored + count, buf.capacity),
+    )
+
+
 def buffer_can_sample(buf: EpisodeBuffer, batch_size: int) -> jax.Array:
     """`[]` bool: at least `batch_size` episodes are stored (PyMARL's rule)."""
     return buf.num_stored >= batch_size

@@ -95,3 +95,5 @@ class TrainState:
     episodes: jnp.ndarray  # int32 []
     updates: jnp.ndarray  # int32 []
     last_sync: jnp.ndarray  # int32 [] episodes at the last target update
+    # train.collect=rolling: the envs and their episodes in progress (core/rolling.py).
+    rolling: Any = None
