@@ -2,7 +2,7 @@
 
     python benchmarks/profile_update.py --env halfcheetah_6x1 --batch 32 [--episode-limit 1000]
         [--unroll 1 8] [--remat] [--target-scan stacked paired]
-        [--agent-scan hoisted cell] [--seeds 1 5]
+        [--agent-scan cell hoisted] [--seeds 1 5]
         [--set train.td_lambda=0.8]
         [--mbvd-set mbvd.horizon_mode=adaptive mbvd.max_horizon=8]
 
@@ -13,9 +13,7 @@ update minus the optimizer, which is negligible), with XLA's scratch memory
 of each gradient. Per variant of the agent's time scan: `train.scan_unroll`
 values (`--unroll`), with `--remat` each also with `train.remat`, and each of
 the `train.target_scan` values given (`--target-scan`) and of the `train.agent_scan`
-values given (`--agent-scan`; keys of `cell` end `_cell`: results before
-2026-12-24 have no such keys, their plain keys are the cell's, which was the only
-scan then). The target parameters
+values given (`--agent-scan`; keys of `hoisted` end `_hoisted`). The target parameters
 differ from the online ones and are not differentiated, as in an update.
 With ``--mbvd-set``, MBVD is timed a second time under those config overrides
 (keys ``mbvd_set_*``, and ``mbvd_set_over_mbvd_grad``: its gradient's time over
@@ -131,8 +129,8 @@ def main(argv=None):
     p.add_argument(
         "--agent-scan",
         nargs="+",
-        default=["hoisted"],
-        help="train.agent_scan values to time (hoisted, cell)",
+        default=["cell"],
+        help="train.agent_scan values to time (cell, hoisted)",
     )
     p.add_argument(
         "--mbvd-set",
@@ -188,7 +186,7 @@ def main(argv=None):
         # The default variant keeps the plain names (earlier results); others get a suffix.
         sfx = ("" if u == 1 else f"_unroll{u}") + ("_remat" if remat else "")
         sfx += "" if target_scan == "stacked" else f"_{target_scan}"
-        sfx += "" if agent_scan == "hoisted" else f"_{agent_scan}"
+        sfx += "" if agent_scan == "cell" else f"_{agent_scan}"
         for name, algo, sets in algos:
             train = {
                 "scan_unroll": u,

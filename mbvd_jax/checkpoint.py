@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 import re
 import sys
@@ -122,10 +123,21 @@ def _is_key(x) -> bool:
     return jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key)
 
 
+def _is_empty(x) -> bool:
+    return hasattr(x, "shape") and math.prod(x.shape) == 0
+
+
 def to_saveable(tree):
-    """Typed PRNG keys become their raw uint32 data (what Orbax can write)."""
+    """Typed PRNG keys become their raw uint32 data (what Orbax can write), and arrays
+    of no elements (an MJX state's fields for what a model lacks, e.g. the hopper's
+    actuator activations, in ``train.collect=rolling``'s envs) a one-element stand-in:
+    Orbax refuses to write them, and :func:`from_saveable` gives them back empty."""
 
     def leaf(x):
+        if _is_empty(x):
+            if isinstance(x, jax.ShapeDtypeStruct):
+                return jax.ShapeDtypeStruct((1,), x.dtype)
+            return np.zeros((1,), x.dtype)
         if not _is_key(x):
             return x
         if isinstance(x, jax.ShapeDtypeStruct):
@@ -147,11 +159,14 @@ def _key_impl(template):
 
 
 def from_saveable(template, tree):
-    return jax.tree.map(
-        lambda t, x: jax.random.wrap_key_data(x, impl=_key_impl(t)) if _is_key(t) else x,
-        template,
-        tree,
-    )
+    def leaf(t, x):
+        if _is_empty(t):
+            empty = jnp.zeros(t.shape, t.dtype)
+            sharding = getattr(t, "sharding", None)
+            return empty if sharding is None else jax.device_put(empty, sharding)
+        return jax.random.wrap_key_data(x, impl=_key_impl(t)) if _is_key(t) else x
+
+    return jax.tree.map(leaf, template, tree)
 
 
 def _fields(x) -> dict:

@@ -19,7 +19,7 @@ from typing import Any
 TARGET_SCANS = ("auto", "stacked", "paired")
 # What runs inside that scan: the GRU's recurrence alone, the rest over all steps at once
 # ("hoisted"), or the agent network's whole step ("cell"); learner.agent_forward.
-AGENT_SCANS = ("hoisted", "cell")
+AGENT_SCANS = ("cell", "hoisted")
 # How an iteration collects: E episodes from reset to their end, or envs that keep their
 # episodes across iterations and never wait for each other (mbvd_jax/core/rolling.py).
 COLLECT_MODES = ("episodes", "rolling")
@@ -232,12 +232,13 @@ class TrainConfig:
         choices=TARGET_SCANS,
     )
     agent_scan: str = _f(
-        "hoisted",
-        "what runs inside the learner's agent time scan: hoisted (only the GRU's "
+        "cell",
+        "what runs inside the learner's agent time scan: cell (the agent network's "
+        "whole step each trip, as collection runs it) or hoisted (only the GRU's "
         "recurrent product and gates; the encoder, the GRU's input products and the Q "
-        "head run outside it as one matrix product each over all steps) or cell (the "
-        "agent network's whole step each trip, as collection runs it); same results up "
-        "to rounding, hoisted a shorter sequential chain per update",
+        "head run outside it as one matrix product each over all steps: a shorter "
+        "sequential chain per update, slower on a CPU, not yet timed on a GPU); same "
+        "results up to rounding",
         choices=AGENT_SCANS,
     )
     length_buckets: int = _f(

@@ -188,18 +188,19 @@ def test_auto_scan_unroll_is_one_on_cpu_and_eight_elsewhere():
 
 # Each knob alone; the default suite runs only the combinations (an MBVD loss
 # compiles in ~20 s on 2 cores), which change the result if any one knob does.
-# The reference is the cell's stacked scan without remat or unroll; the rest run the
-# default hoisted scan unless they say cell.
+# The reference: the cell's stacked scan without remat or unroll.
 REFERENCE_KNOBS = {"target_scan": "stacked", "agent_scan": "cell"}
+HOISTED = {"agent_scan": "hoisted"}
 SPEED_KNOBS = [
-    pytest.param({"target_scan": "stacked"}, marks=pytest.mark.slow),
     pytest.param({"target_scan": "stacked", "remat": True}, marks=pytest.mark.slow),
     pytest.param({"target_scan": "stacked", "scan_unroll": 4}, marks=pytest.mark.slow),
     pytest.param({"target_scan": "paired"}, marks=pytest.mark.slow),
-    pytest.param({"target_scan": "paired", "agent_scan": "cell"}, marks=pytest.mark.slow),
+    pytest.param({"target_scan": "stacked", **HOISTED}, marks=pytest.mark.slow),
+    pytest.param({"target_scan": "paired", **HOISTED}, marks=pytest.mark.slow),
     {"target_scan": "stacked", "remat": True, "scan_unroll": 4},  # 4 does not divide T + 1
     {"target_scan": "paired", "remat": True, "scan_unroll": 4},
-    {"target_scan": "paired", "remat": True, "scan_unroll": 4, "agent_scan": "cell"},
+    {"target_scan": "stacked", "remat": True, "scan_unroll": 4, **HOISTED},
+    {"target_scan": "paired", "remat": True, "scan_unroll": 4, **HOISTED},
 ]
 
 

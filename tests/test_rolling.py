@@ -8,6 +8,7 @@ from test_program import small_config
 from toy_env import CoordinationGame, MaskedDuel
 
 from mbvd_jax import config as C
+from mbvd_jax.config_fields import replace_dotted
 from mbvd_jax.core.collect import PolicyGroup, collect
 from mbvd_jax.core.networks import AgentRNN
 from mbvd_jax.core.program import UnsupportedConfig, make_train
@@ -170,3 +171,42 @@ def test_buffer_add_first_writes_only_the_first_count_in_order():
     none = jax.jit(buffer_add_first)(buf, new, jnp.int32(0))
     np.testing.assert_array_equal(none.data, buf.data)
     assert int(none.insert_pos) == 3 and int(none.num_stored) == 3
+
+
+def test_a_stopped_and_resumed_rolling_run_matches_a_straight_run(tmp_path):
+    """The envs' episodes in progress are in the checkpoint: a run stopped between
+    chunks and resumed is the straight run, bit for bit, rows and evaluations too."""
+    from test_checkpoint import leaves, metric_rows, new_dir, toy_config
+
+    from mbvd_jax.loop import train
+
+    cfg = toy_config(total_steps=240)
+    cfg = replace_dotted(replace_dotted(cfg, "train.collect", "rolling"), "train.envs_per_seed", 2)
+    # Episodes of 4 to 30 steps against end checks every 10: some span iterations.
+    env = lambda: MaskedDuel(num_actions=4, episode_limit=30, win_hits=4)
+    straight = train(cfg, new_dir(cfg, tmp_path / "straight"), env=env())
+    run_dir = new_dir(cfg, tmp_path / "stopped")
+    first = train(cfg, run_dir, env=env(), max_chunks=3)
+    assert 0 < first.env_steps < straight.env_steps
+    assert int(np.asarray(first.state.rolling.length).sum()) > 0  # saved mid-episode
+    resumed = train(cfg, run_dir, env=env(), resume=True)
+    assert resumed.env_steps == straight.env_steps
+    for x, y in zip(leaves(straight.state), leaves(resumed.state), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert metric_rows(straight.run_dir) == metric_rows(run_dir)
+    np.testing.assert_allclose(straight.test_returns, resumed.test_returns)
+
+
+def test_empty_arrays_survive_the_checkpoint_format():
+    """MJX states hold arrays of no elements (the hopper's actuator activations), which
+    Orbax cannot write: they are saved as a stand-in and come back empty."""
+    from mbvd_jax import checkpoint as ckpt
+
+    tree = {"act": jnp.zeros((2, 3, 0)), "q": jnp.ones((2, 3))}
+    saved = ckpt.to_saveable(tree)
+    assert saved["act"].shape == (1,) and saved["q"].shape == (2, 3)
+    back = ckpt.from_saveable(tree, saved)
+    assert back["act"].shape == (2, 3, 0) and back["act"].dtype == tree["act"].dtype
+    np.testing.assert_array_equal(back["q"], tree["q"])
+    abstract = ckpt.to_saveable(jax.eval_shape(lambda: tree))
+    assert abstract["act"].shape == (1,)

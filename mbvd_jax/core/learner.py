@@ -61,7 +61,7 @@ class Learner:
     scan_unroll: int = 1  # time steps per trip of the agent's time scan
     remat: bool = False  # recompute the agent scan's activations in the backward pass
     target_scan: str = "stacked"  # "stacked" or "paired" (agent_forward)
-    agent_scan: str = "hoisted"  # "hoisted" or "cell" (agent_forward)
+    agent_scan: str = "cell"  # "cell" or "hoisted" (agent_forward)
     adaptive: AdaptiveHorizon | None = None  # None: fixed horizon (mbvd_jax/core/horizon.py)
     # Whether any run may have train.td_lambda > 0: only then does the loss run the
     # targets' reverse time scan (T more sequential steps per update); else the

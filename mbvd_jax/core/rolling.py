@@ -122,6 +122,12 @@ class Finished:
         return jnp.arange(self.stats.ret.shape[1]) < self.count[:, None]
 
 
+def _flat(x):
+    """``[R, E, ...]`` -> ``[R * E, ...]``, sizes spelled out: some env state leaves have
+    a zero-sized axis, which ``reshape(-1, ...)`` cannot infer."""
+    return x.reshape((x.shape[0] * x.shape[1], *x.shape[2:]))
+
+
 def _where_env(mask, new, old):
     """Per env ``new`` where ``mask [N]`` else ``old``, for pytrees of ``[N, ...]`` leaves."""
     return jax.tree.map(
@@ -173,7 +179,7 @@ def collect_rolling(
 
     def joined(a, b):  # [R, E, ...] and [R, V, ...] -> [R * (E + V), ...]
         x = a if b is None else jnp.concatenate([a, b], axis=1)
-        return x.reshape((-1, *x.shape[2:]))
+        return _flat(x)
 
     def split(x):  # [R * (E + V), ...] -> [R, E, ...], [R, V, ...] (None without test)
         x = x.reshape((R, E + V, *x.shape[1:]))
@@ -248,16 +254,16 @@ def collect_rolling(
             both = jax.tree.map(joined, rs, tc["env_state"])
             acts = joined(env_actions, t_env_actions)
         else:
-            both = jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), rs)
-            acts = env_actions.reshape((-1, *env_actions.shape[2:]))
+            both = jax.tree.map(_flat, rs)
+            acts = _flat(env_actions)
         stepped = jax.vmap(env.step)(both, acts)
         new_rs = jax.tree.map(lambda x: split(x)[0], stepped)
         # Ended and paused envs keep their state: a paused env's episode goes on later.
         flat_live = live.reshape(-1)
         keep = _where_env(
             flat_live,
-            jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), new_rs),
-            jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), rs),
+            jax.tree.map(_flat, new_rs),
+            jax.tree.map(_flat, rs),
         )
         new_rs = jax.tree.map(lambda x: x.reshape((R, E, *x.shape[1:])), keep)
         t = roll.length  # [R, E]: each env writes its own step
@@ -328,7 +334,7 @@ def collect_rolling(
         fresh = jax.vmap(
             lambda k: jax.vmap(lambda k: env.reset(k, forward=False))(jax.random.split(k, E))
         )(k_new)
-        flat = lambda tree: jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), tree)
+        flat = lambda tree: jax.tree.map(_flat, tree)
         env_state = jax.tree.map(
             lambda x: x.reshape((R, E, *x.shape[1:])),
             _where_env(ended.reshape(-1), flat(fresh), flat(roll.env_state)),
