@@ -194,18 +194,22 @@ case "${1:-env}" in
       --batches 160 --physics faithful_ls8 --check-every 10 --repeats 2
     ;;
   late)
-    # About 6 minutes: what bounds the hopper's later iterations (11-19 s at 0.7M steps
-    # on an H100, 2026-12-23, episodes of ~300 steps): the gradient at 500 and 1000
-    # steps (the update's two longer versions, with the runs' TD(lambda) targets and
-    # their backward scan) for one seed and vmapped over 5, as the
-    # trainer's 5 runs take theirs side by side; then the env alone at 160 envs (5 x 32),
-    # whose step times the longest episode bound a collection.
-    bench late_update_1000 170 profile_update --env hopper_3x1 --unroll 8 --seeds 1 5 \
-      --set train.td_lambda=0.8
+    # About 9 minutes: what bounds the hopper's later iterations (9-19 s at 0.7M steps
+    # on an H100, 2026-12-23, episodes of ~300 steps): the gradient at 1000 steps (with
+    # the runs' TD(lambda) targets and their backward scan) for one seed and vmapped
+    # over 5, as the trainer's 5 runs take theirs side by side, with the agent's whole
+    # cell in the time scan and with only its recurrence there (train.agent_scan); at
+    # 500 steps, the cell; the env alone at 160 envs (5 x 32), whose step times the
+    # longest episode bound a collection; and collection of 5 x 32 episodes from reset
+    # against rolling envs (train.collect), the untrained agent random and greedy.
+    bench late_update_1000 240 profile_update --env hopper_3x1 --unroll 8 --seeds 1 5 \
+      --set train.td_lambda=0.8 --agent-scan cell hoisted
     bench late_update_500 120 profile_update --env hopper_3x1 --episode-limit 500 \
       --unroll 8 --seeds 1 5 --set train.td_lambda=0.8
     bench late_env 60 env_throughput --scenarios hopper_3x1 --profiles fast --batches 160 \
       --small-steps 300 --no-raw
+    bench late_rolling 100 rolling_collect --scenario hopper_3x1 --seeds 5 --envs-per-seed 32 \
+      --epsilon 1.0 0.0 --iterations 6
     ;;
   unroll)
     # About 4 minutes: one update's parts and its scratch memory with the agent's time

@@ -89,7 +89,7 @@ train:  # training
   scan_unroll: 0
   # how the learner unrolls the target agent beside the online one: stacked (one vmapped scan of both parameter sets, one kernel chain) or paired (one scan, two carries: the target half keeps no activations and gets no backward pass); same results. auto: paired on a CPU, where it is faster, stacked on other backends (one of auto, stacked, paired)
   target_scan: auto
-  # what runs inside the learner's agent time scan: cell (the agent network's whole step each trip, as collection runs it) or hoisted (only the GRU's recurrent product and gates; the encoder, the GRU's input products and the Q head run outside it as one matrix product each over all steps: a shorter sequential chain per update, slower on a CPU, not yet timed on a GPU); same results up to rounding (one of cell, hoisted)
+  # what runs inside the learner's agent time scan: cell (the agent network's whole step each trip, as collection runs it) or hoisted (only the GRU's recurrent product and gates; the encoder, the GRU's input products and the Q head run outside it as one matrix product each over all steps: a shorter sequential chain per update; on a CPU about the cell's gradient time, not yet timed on a GPU); same results up to rounding (one of cell, hoisted)
   agent_scan: cell
   # versions b of the gradient step, on the first ceil(T / 2^i) steps of a batch (i = b-1 .. 0); an update runs the shortest that holds every episode of every run's batch: the same losses (the rest is padding), less work where episodes end early; each version adds a gradient step's compile. 1: the whole T only; 0: 3 where episodes can end early (all robots but halfcheetah) and T >= 200, else 1
   length_buckets: 0

@@ -237,8 +237,8 @@ class TrainConfig:
         "whole step each trip, as collection runs it) or hoisted (only the GRU's "
         "recurrent product and gates; the encoder, the GRU's input products and the Q "
         "head run outside it as one matrix product each over all steps: a shorter "
-        "sequential chain per update, slower on a CPU, not yet timed on a GPU); same "
-        "results up to rounding",
+        "sequential chain per update; on a CPU about the cell's gradient time, not yet "
+        "timed on a GPU); same results up to rounding",
         choices=AGENT_SCANS,
     )
     length_buckets: int = _f(

@@ -39,6 +39,9 @@ def run_script(script, *argv, cwd):
         ("eval_cost.py", ["--algo", "qmix", "nosuch"], "--algo: unknown nosuch; valid: "),
         ("eval_cost.py", ["--set", "train.lr=0"], "train.lr: must be > 0"),
         ("eval_cost.py", ["--env", "nosuch"], "--env nosuch: unknown scenario 'nosuch'"),
+        ("rolling_collect.py", ["--epsilon", "1.5"], "--epsilon: 1.5 is not in [0, 1]"),
+        ("rolling_collect.py", ["--scenario", "nosuch"], "--scenario nosuch: unknown scenario"),
+        ("profile_update.py", ["--agent-scan", "nosuch"], "--agent-scan: unknown nosuch"),
     ],
 )
 def test_bad_argument_is_one_line_exit_2(script, argv, needle, tmp_path, monkeypatch, capsys):

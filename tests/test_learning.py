@@ -12,11 +12,18 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 SCRIPT = Path(__file__).parent / "learning_run.py"
 
 
-def test_qmix_on_hopper_beats_the_random_policy_by_a_margin(tmp_path):
+@pytest.mark.parametrize(
+    "collect",
+    # Rolling collection (episodes that span iterations) must learn as well: slow, run
+    # with -m slow (docs/benchmarks.md has its 2-core CPU figures).
+    ["episodes", pytest.param("rolling", marks=pytest.mark.slow)],
+)
+def test_qmix_on_hopper_beats_the_random_policy_by_a_margin(tmp_path, collect):
     """Two seeds, 50-step episodes, 20k env steps per seed (tests/learning_run.py).
 
     The random policy is measured in the same run: the first iteration's 8
@@ -38,7 +45,10 @@ def test_qmix_on_hopper_beats_the_random_policy_by_a_margin(tmp_path):
     # -P: the script's folder (tests/) not first on sys.path, so `envs` and
     # `mbvd_jax` come from the checkout as the user's would.
     run = subprocess.run(
-        [sys.executable, "-P", str(SCRIPT), str(out)], env=env, capture_output=True, text=True
+        [sys.executable, "-P", str(SCRIPT), str(out), collect],
+        env=env,
+        capture_output=True,
+        text=True,
     )
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(out.read_text())

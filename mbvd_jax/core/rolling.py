@@ -110,12 +110,15 @@ class Finished:
       stats: their ``EpisodeStats`` ``[R, C]``; count: ``[R]`` int32.
       steps: ``[R]`` int32 env steps taken in the iteration, the unfinished
         episodes' included.
+      trips: ``[]`` int32 steps the loop ran, each one step of the whole env batch
+        (``steps / (trips * E)`` is the share of a run's batch that did work).
     """
 
     episodes: Episode
     stats: EpisodeStats
     count: jnp.ndarray
     steps: jnp.ndarray
+    trips: jnp.ndarray
 
     def valid(self) -> jnp.ndarray:
         """``[R, C]`` bool: the slot holds a finished episode."""
@@ -218,6 +221,7 @@ def collect_rolling(
         ),
         count=jnp.zeros(R, jnp.int32),
         steps=jnp.zeros(R, jnp.int32),
+        trips=jnp.zeros((), jnp.int32),
     )
     ended = jnp.zeros((R, E), jnp.bool_)  # the episode ended, waiting for the next check
     r_idx = jnp.arange(R)[:, None]
@@ -365,6 +369,7 @@ def collect_rolling(
             0, check_every, lambda _, x: step(x), (roll, ended, out, k_roll, tc, k_test)
         )
         roll, ended, out, k_reset = check(roll, ended, out, k_reset)
+        out = out.replace(trips=out.trips + check_every)
         return roll, ended, out, k_roll, tc, k_test, k_reset
 
     carry = (rolling, ended, out, k_roll, test_carry, test_keys, k_reset)
