@@ -269,6 +269,8 @@ def test_terminated_episodes_end_collection_early():
     trainer = make_train(small_config(seeds=1), env)
     ts, m = run_chunks(trainer, 1)
     np.testing.assert_array_equal(m["episode_length"][0], 2)
+    # Its loop ran one chunk between end checks: 6 steps (check_interval(6)) of 2 taken.
+    np.testing.assert_array_equal(m["batch_steps"][0], 6)
     stored = jax.device_get(ts.buffer.data)
     assert stored.filled[0, 0].tolist() == [True, True, False, False, False, False]
     assert stored.terminated[0, 0].tolist() == [False, True, False, False, False, False]

@@ -125,6 +125,9 @@ def test_rolling_trainer_learns_and_pays_one_update_per_episode():
     # The last copy follows the update that paid for the last multiple of 7 episodes.
     np.testing.assert_array_equal(np.asarray(ts.last_sync), paid // 7 * 7)
     assert (np.asarray(m["episode_length"]) <= env.episode_limit).all()
+    # The loop's steps: whole chunks between end checks, the same for every run.
+    steps = np.asarray(m["batch_steps"])
+    assert (steps % 10 == 0).all() and (steps == steps[:1]).all()
     assert np.isfinite(np.asarray(m["train_win_rate"])).any()
 
 

@@ -23,6 +23,7 @@ from mbvd_jax.core.algos import get_algo
 from mbvd_jax.core.collect import (
     PolicyGroup,
     action_magnitude,
+    check_interval,
     collect_groups,
     collect_runs,
     empty_episode,
@@ -310,7 +311,11 @@ def make_train(cfg: Config, env) -> Trainer:
         # Update j of the E that follow stands for episode (episodes before) + j + 1.
         first_episode = ts.episodes - E + 1
         valid = jnp.ones(stats.ret.shape, jnp.bool_)
-        return ts, stats, valid, eps, test, first_episode
+        # The loop ran to the first end check at or past the longest episode of the batch.
+        longest = jnp.max(jnp.stack([jnp.max(p[1].length) for p in played]))
+        c = check_interval(env.episode_limit)
+        batch_steps = jnp.minimum(-(-longest // c) * c, env.episode_limit)
+        return ts, stats, valid, eps, test, first_episode, batch_steps
 
     def collect_store_rolling(ts: TrainState, eval_keys=None, eval_active=None):
         """``collect_store`` under train.collect=rolling: the episodes that end in this
@@ -342,7 +347,7 @@ def make_train(cfg: Config, env) -> Trainer:
         first_episode = ts.episodes - ts.rolling.pending + 1
         ts = ts.replace(rolling=ts.rolling.replace(pending=ts.rolling.pending - E))
         test = None if played is None else rolling_evaluation(played)
-        return ts, fin.stats, fin.valid(), eps, test, first_episode
+        return ts, fin.stats, fin.valid(), eps, test, first_episode, fin.trips
 
     def store_first(ts: TrainState, episodes, count, steps, key):
         """One run's first ``count`` finished episodes into its replay and statistics."""
@@ -384,9 +389,10 @@ def make_train(cfg: Config, env) -> Trainer:
             episodes=ts.episodes + E,
         )
 
-    def summarize(ts: TrainState, upd, stats, valid, eps):
+    def summarize(ts: TrainState, upd, stats, valid, eps, batch_steps):
         """One run's metrics of an iteration; ``upd`` leaves are [E] (one per update);
-        ``stats`` of the iteration's episodes, those where ``valid``."""
+        ``stats`` of the iteration's episodes, those where ``valid``; ``batch_steps`` the
+        steps its collection loop ran (each a step of the whole env batch)."""
         done = upd.pop("updated")
         metrics = {k: _mean_where(v, done) for k, v in upd.items()}
         metrics["nonfinite"] = jnp.any((done > 0) & ~jnp.isfinite(upd["loss"]))
@@ -396,6 +402,7 @@ def make_train(cfg: Config, env) -> Trainer:
             episode_length=_mean_where(stats.length.astype(jnp.float32), valid),
             **won,
             epsilon=eps,
+            batch_steps=batch_steps.astype(jnp.float32),
             env_steps=ts.env_steps,
             episodes=ts.episodes,
             updates=ts.updates,
@@ -408,7 +415,9 @@ def make_train(cfg: Config, env) -> Trainer:
         ``evals``: None, or ``(keys [R], active)`` of greedy test episodes beside the
         collection (:func:`collect_store`), returned second.
         """
-        ts, stats, valid, eps, test, first_episode = collect_phase(ts, *(evals or (None, None)))
+        ts, stats, valid, eps, test, first_episode, batch_steps = collect_phase(
+            ts, *(evals or (None, None))
+        )
 
         def update_then_sync(s, j):
             s, m = update_step_groups(s, tx, learner, group)
@@ -416,7 +425,9 @@ def make_train(cfg: Config, env) -> Trainer:
 
         ts, upd = jax.lax.scan(update_then_sync, ts, jnp.arange(E, dtype=jnp.int32))
         # upd leaves are [E, R]: the run axis is their second.
-        metrics = jax.vmap(summarize, in_axes=(0, 1, 0, 0, 0))(ts, upd, stats, valid, eps)
+        metrics = jax.vmap(summarize, in_axes=(0, 1, 0, 0, 0, None))(
+            ts, upd, stats, valid, eps, batch_steps
+        )
         return ts, (metrics, test)
 
     steps_per_iter = E * env.episode_limit
