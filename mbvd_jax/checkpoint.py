@@ -378,10 +378,22 @@ class CheckpointManager:
         """
         step = self.check_step(step)
         core = to_saveable(template.replace(buffer=None))
-        saved_hp = self._saved_hyper_names(step)
+        saved = self._saved_fields(step)
+        saved_hp = None if saved is None else saved.get("hp")
         target = core
         if saved_hp is not None and saved_hp != set(_fields(core.hp)):
             target = core.replace(hp=self._hyper_target(step, template.hp, saved_hp))
+        # A checkpoint from before a state field that defaults to None (``rolling``,
+        # train.collect=rolling's envs) lacks it: restore the fields it has.
+        absent = (
+            []
+            if saved is None
+            else [
+                name for name, value in _fields(core).items() if value is None and name not in saved
+            ]
+        )
+        if absent:
+            target = {k: v for k, v in _fields(target).items() if k not in absent}
         # Restored to host memory and placed on devices here: Orbax building the
         # device arrays itself (from its worker threads) intermittently left the
         # next computation on them waiting forever on the CPU backend.
@@ -394,7 +406,9 @@ class CheckpointManager:
             items["buffer"] = ocp.args.StandardRestore(_host_target(template.buffer))
         out = self._restore_items(step, **items)
         restored = out["state"]
-        if target is not core:
+        if absent:
+            restored = type(core)(**restored, **dict.fromkeys(absent))
+        if saved_hp is not None and saved_hp != set(_fields(core.hp)):
             restored = restored.replace(hp=_hyper_filled(restored.hp, template.hp))
         state = from_saveable(template.replace(buffer=None), _to_devices(core, restored))
         if "buffer" in items:
@@ -406,16 +420,20 @@ class CheckpointManager:
             extra["test_returns"] = np.asarray(extra["test_returns"])
         return step, state, extra
 
-    def _saved_hyper_names(self, step: int) -> set[str] | None:
-        """The hyperparameters checkpoint ``step`` holds (None: its metadata does not say,
-        and the restore reports what is wrong)."""
+    def _saved_fields(self, step: int) -> dict[str, set[str] | None] | None:
+        """The state fields checkpoint ``step`` holds, each with the names of its own
+        fields where it is a mapping (the hyperparameters'); None: its metadata does not
+        say, and the restore reports what is wrong."""
         try:
             # The handler's own reading of the item's metadata: the manager's needs its
             # handlers registered, which only a first restore does.
             metadata = ocp.StandardCheckpointHandler().metadata(
                 self.directory / str(step) / "state"
             )
-            return set(metadata["hp"].keys())
+            return {
+                name: set(value.keys()) if hasattr(value, "keys") else None
+                for name, value in metadata.items()
+            }
         except Exception:  # Orbax raises many types for unreadable metadata
             return None
 

@@ -934,3 +934,32 @@ def test_a_checkpoint_without_a_newer_hyperparameter_restores_with_it(tmp_path):
         # An abstract template has no values to give: a one-line error names the field.
         with pytest.raises(ckpt.CheckpointError, match=r"predates the hyperparameters horizon;"):
             reader.restore(jax.eval_shape(trainer.init), with_buffer=False)
+
+
+def test_a_checkpoint_from_before_a_state_field_restores_without_it(tmp_path, monkeypatch):
+    """A checkpoint of a version before a state field that is None unless an option uses
+    it (``rolling``, train.collect=rolling's envs) lacks that field: it restores, the
+    field None as the configuration has it, everything else as saved."""
+    from mbvd_jax.core.program import make_train
+
+    cfg = toy_config(total_steps=32, save_buffer=False)
+    trainer = make_train(cfg, CoordinationGame(episode_limit=4))
+    ts = trainer.init()
+    assert ts.rolling is None
+    saveable = ckpt.to_saveable
+    older = lambda tree: {
+        f.name: getattr(saveable(tree), f.name)
+        for f in dataclasses.fields(tree)
+        if f.name != "rolling"
+    }
+    new_dir(cfg, tmp_path / "run")
+    with monkeypatch.context() as patch:
+        patch.setattr(ckpt, "to_saveable", older)
+        with ckpt.CheckpointManager(tmp_path / "run", cfg) as writer:
+            writer.save(16, ts, {"test_returns": None})
+    with ckpt.CheckpointManager(tmp_path / "run", cfg, read_only=True) as reader:
+        for template in (ts, jax.eval_shape(trainer.init)):
+            step, got, _ = reader.restore(template, with_buffer=False)
+            assert step == 16 and got.rolling is None and type(got) is type(ts)
+            for x, y in zip(leaves(got), leaves(ts.replace(buffer=got.buffer)), strict=True):
+                np.testing.assert_array_equal(x, y)

@@ -118,7 +118,7 @@ def test_rolling_trainer_learns_and_pays_one_update_per_episode():
     # E gradient steps an iteration, each paying for one stored episode.
     paid = np.asarray(ts.episodes) - np.asarray(ts.rolling.pending)
     np.testing.assert_array_equal(paid, 4 * iterations)
-    assert ((0 <= ts.rolling.pending) & (ts.rolling.pending < (ROOM_PER_ENV - 1) * 4)).all()
+    assert ((0 <= ts.rolling.pending) & (ts.rolling.pending <= (ROOM_PER_ENV - 1) * 4)).all()
     # Updates start once 8 episodes are stored: at most the first iteration's 4 ran none.
     unpaid = paid - np.asarray(ts.updates)
     assert ((unpaid == 0) | (unpaid == 4)).all()
@@ -129,6 +129,49 @@ def test_rolling_trainer_learns_and_pays_one_update_per_episode():
     steps = np.asarray(m["batch_steps"])
     assert (steps % 10 == 0).all() and (steps == steps[:1]).all()
     assert np.isfinite(np.asarray(m["train_win_rate"])).any()
+
+
+class QuitGame(CoordinationGame):
+    """Terminates as soon as the first agent picks action 0."""
+
+    def __init__(self):
+        super().__init__(num_actions=2, episode_limit=50)
+        self.ends_early = True
+
+    def step(self, state, actions):
+        out = super().step(state, actions)
+        quit_ = actions.reshape(-1)[0] == 0
+        return out.replace(terminated=quit_, truncated=out.truncated & ~quit_)
+
+
+def test_rolling_pending_stays_bounded_when_runs_differ_in_speed():
+    """Run 0 plays at random (its episodes end after 2 steps on average), run 1 greedily
+    never quits (50 steps). Run 0 keeps playing while run 1 meets its quota, but banks
+    no more than 2E pending episodes, however many iterations go by."""
+    env = QuitGame()
+    agent, params = _policy(env)
+    params["params"]["head"]["bias"] = params["params"]["head"]["bias"].at[:, 0].set(-100.0)
+    roll = jax.vmap(lambda k: rolling_init(env, H, E, k))(jax.random.split(jax.random.key(1), R))
+    eps = jnp.array([1.0, 0.0])
+    run = jax.jit(
+        lambda roll, keys: collect_rolling(env, agent, params, None, eps, keys, roll, E, 5)
+    )
+    keys = jax.random.split(jax.random.key(2), R)
+    pendings = []
+    for _ in range(8):
+        keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
+        before = np.asarray(roll.pending)
+        roll, out, _ = run(roll, keys)
+        count = np.asarray(out.count)
+        assert (count >= np.maximum(E - before, 0)).all()
+        assert (before + count <= ROOM_PER_ENV * E).all(), (before, count)
+        np.testing.assert_array_equal(np.asarray(out.stats.length)[1, : count[1]], 50)
+        roll = roll.replace(pending=roll.pending - E)  # the trainer's E updates
+        pendings.append(np.asarray(roll.pending))
+    pendings = np.array(pendings)
+    assert (pendings >= 0).all() and (pendings <= (ROOM_PER_ENV - 1) * E).all(), pendings
+    assert pendings[:, 0].max() > 0  # the fast run did bank episodes past its quota
+    np.testing.assert_array_equal(pendings[:, 1], 0)  # the slow one finished exactly E
 
 
 def test_rolling_refuses_a_replay_smaller_than_an_iteration():

@@ -33,10 +33,13 @@ from mbvd_jax.core.collect import Episode, EpisodeStats, empty_episode, policy_s
 from mbvd_jax.core.normalize import NormStats, normalize
 from mbvd_jax.core.slots import ActionSlots
 
-# Finished episodes an iteration can hold per run, in multiples of E: the quota (up to
-# E), one more end check's worth (up to E envs end at once), and one more E for the
-# episodes that end while test episodes still play. A run whose buffer could overflow
-# at the next check pauses (its envs keep their episodes) until the next iteration.
+# Finished episodes an iteration can hold per run, in multiples of E, pending ones from
+# earlier iterations counted: the quota (up to E), one more end check's worth (up to E
+# envs end at once), and one more E for the episodes that end while test episodes or
+# slower runs still play. A run whose pending and finished episodes could pass this at
+# the next check pauses (its envs keep their episodes) until the next iteration, so a
+# run banks at most 2E pending episodes after its E gradient steps, however much faster
+# its episodes end than another run's.
 ROOM_PER_ENV = 3
 # Steps between end checks. No divisor of T is needed (episodes do not start together);
 # 10 as the episodes protocol's GPU default: a check is one device-to-host sync there,
@@ -131,6 +134,20 @@ def _flat(x):
     return x.reshape((x.shape[0] * x.shape[1], *x.shape[2:]))
 
 
+def _put_rows(buf, t, x):
+    """``buf [R, E, T', ...]`` with row ``t [R, E]`` of each env set to ``x [R, E, ...]``
+    (rows out of range dropped). Vmapped over runs and envs rather than indexed by them:
+    a batch axis of the scatter, so a run axis sharded over devices stays local."""
+    one = lambda b, i, v: b.at[i].set(v.astype(b.dtype), mode="drop")
+    return jax.vmap(jax.vmap(one))(buf, t, x)
+
+
+def _put_slots(buf, pos, x):
+    """One run's ``buf [C, ...]`` with slots ``pos [E]`` set to ``x [E, ...]`` (slots out
+    of range dropped, each its own so that the indices stay unique)."""
+    return buf.at[pos].set(x.astype(buf.dtype), mode="drop", unique_indices=True)
+
+
 def _where_env(mask, new, old):
     """Per env ``new`` where ``mask [N]`` else ``old``, for pytrees of ``[N, ...]`` leaves."""
     return jax.tree.map(
@@ -156,7 +173,9 @@ def collect_rolling(
     A run's quota is ``num_envs - rolling.pending`` (at least 0). The loop checks for
     ended episodes every ``check_every`` steps: it moves them to the finished buffer and
     resets their envs; an env whose episode ended waits, masked, for that check. A
-    run whose buffer could not take another check's episodes pauses.
+    run whose pending and finished episodes could pass ``ROOM_PER_ENV * num_envs`` at
+    the next check pauses: each run stores at most that many less its pending ones, and
+    keeps at most ``2 * num_envs`` pending after the trainer's ``num_envs`` updates.
 
     Args:
       agent_params, norm, epsilon, keys: each run's (leaves ``[R, ...]``), as
@@ -224,12 +243,13 @@ def collect_rolling(
         trips=jnp.zeros((), jnp.int32),
     )
     ended = jnp.zeros((R, E), jnp.bool_)  # the episode ended, waiting for the next check
-    r_idx = jnp.arange(R)[:, None]
     e_idx = jnp.arange(E)[None, :]
 
     def step(c):
         roll, ended, out, k_roll, tc, k_test = c
-        paused = out.count + E > C  # [R]
+        # Room for one more check's E episodes, pending ones counted: a run that has
+        # met its quota goes on while others catch up, but banks at most 2E.
+        paused = rolling.pending + out.count + E > C  # [R]
         live = ~ended & ~paused[:, None]  # [R, E]
         k_roll, k_act = split_each(k_roll)
         rs = roll.env_state
@@ -276,27 +296,21 @@ def collect_rolling(
         t_obs = jnp.where(live, t + 1, drop)
         ep = roll.ep
         ep = ep.replace(
-            state=ep.state.at[r_idx, e_idx, t_obs].set(
-                new_rs.obs_state.astype(ep.state.dtype), mode="drop"
-            ),
-            actions=ep.actions.at[r_idx, e_idx, t_act].set(
-                actions.astype(ep.actions.dtype), mode="drop"
-            ),
-            reward=ep.reward.at[r_idx, e_idx, t_act].set(new_rs.reward, mode="drop"),
-            terminated=ep.terminated.at[r_idx, e_idx, t_act].set(new_rs.terminated, mode="drop"),
-            filled=ep.filled.at[r_idx, e_idx, t_act].set(True, mode="drop"),
+            state=_put_rows(ep.state, t_obs, new_rs.obs_state),
+            actions=_put_rows(ep.actions, t_act, actions),
+            reward=_put_rows(ep.reward, t_act, new_rs.reward),
+            terminated=_put_rows(ep.terminated, t_act, new_rs.terminated),
+            filled=_put_rows(ep.filled, t_act, jnp.ones_like(live)),
         )
         if env.has_action_masks:
-            ep = ep.replace(
-                avail=ep.avail.at[r_idx, e_idx, t_obs].set(new_rs.avail_actions > 0, mode="drop")
-            )
-        w = live.astype(jnp.float32)
+            ep = ep.replace(avail=_put_rows(ep.avail, t_obs, new_rs.avail_actions > 0))
         roll = roll.replace(
             env_state=new_rs,
             h=jnp.where(live[..., None, None], h, roll.h),
             last_a=jnp.where(live[..., None], actions, roll.last_a),
             ep=ep,
-            ret=roll.ret + w * new_rs.reward,
+            # where, not a product: an ended env's reward may be anything.
+            ret=roll.ret + jnp.where(live, new_rs.reward, 0.0),
             length=roll.length + live.astype(jnp.int32),
             won=None if roll.won is None else roll.won | (live & new_rs.won),
         )
@@ -306,15 +320,14 @@ def collect_rolling(
             t_new = jax.tree.map(lambda x: split(x)[1], stepped)
             t_live = ~tc["done"]
             u = 2.0 * t_actions.astype(jnp.float32) / (env.num_actions - 1) - 1.0
-            tw = t_live.astype(jnp.float32)
             tc = {
                 "env_state": t_new,
                 "h": th,
                 "last_a": t_actions,
                 "done": tc["done"] | t_new.terminated | t_new.truncated,
-                "ret": tc["ret"] + tw * t_new.reward,
+                "ret": tc["ret"] + jnp.where(t_live, t_new.reward, 0.0),
                 "length": tc["length"] + t_live.astype(jnp.int32),
-                "u2": tc["u2"] + tw * jnp.sum(u * u * valid_slots, axis=-1),
+                "u2": tc["u2"] + jnp.where(t_live, jnp.sum(u * u * valid_slots, axis=-1), 0.0),
                 "u_count": tc["u_count"] + t_live.astype(jnp.int32) * valid_slots.sum(),
                 "won": None if tc["won"] is None else tc["won"] | (t_live & t_new.won),
             }
@@ -324,7 +337,7 @@ def collect_rolling(
         """Move the ended episodes to the finished buffer and start their envs afresh."""
         pos = out.count[:, None] + jnp.cumsum(ended, axis=1, dtype=jnp.int32) - 1
         pos = jnp.where(ended, pos, C + e_idx)  # out of range: dropped
-        put = lambda buf, x: buf.at[r_idx, pos].set(x.astype(buf.dtype), mode="drop")
+        put = lambda buf, x: jax.vmap(_put_slots)(buf, pos, x)
         out = out.replace(
             episodes=jax.tree.map(put, out.episodes, roll.ep),
             stats=EpisodeStats(
