@@ -271,6 +271,16 @@ def patch_trainer(monkeypatch, replace) -> None:
     monkeypatch.setattr(program_mod, "make_train", make_train)
 
 
+@pytest.fixture
+def sigint_handled():
+    """SIGINT raising KeyboardInterrupt, as in a foreground process, for the tests that
+    send it: a shell's background job starts with it ignored, where the trainer rightly
+    installs no handler (test_an_ignored_interrupt_stays_ignored)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 def before_trainer_calls(monkeypatch, method: str, before) -> None:
     """Make the trainer of the next train() call run ``before(n)`` ahead of its n-th
     call of ``method`` (n from 1)."""
@@ -305,7 +315,7 @@ def interrupt_in_chunk(monkeypatch, when: int, times: int = 1) -> None:
 
 
 def test_an_interrupt_stops_after_the_chunk_with_its_evaluation_and_a_checkpoint(
-    straight, tmp_path, monkeypatch, capfd
+    straight, tmp_path, monkeypatch, capfd, sigint_handled
 ):
     """SIGINT during the chunk that ends at step 64 (an evaluation step, fused): the
     chunk finishes, its evaluation plays on its own, a checkpoint is saved at 64 and
@@ -331,7 +341,7 @@ def test_an_interrupt_stops_after_the_chunk_with_its_evaluation_and_a_checkpoint
         np.testing.assert_array_equal(x, y)
 
 
-def test_a_second_interrupt_stops_at_once(tmp_path, monkeypatch):
+def test_a_second_interrupt_stops_at_once(tmp_path, monkeypatch, sigint_handled):
     """Two SIGINTs: KeyboardInterrupt in the chunk ending at 48, before its save; the
     rows of the chunks before it stay, step 32's without the evaluation that chunk
     was playing."""
@@ -348,7 +358,7 @@ def test_a_second_interrupt_stops_at_once(tmp_path, monkeypatch):
     assert not any(r["test_return"] for r in rows)
 
 
-def test_an_interrupt_between_chunks_stops_before_the_next(tmp_path, monkeypatch):
+def test_an_interrupt_between_chunks_stops_before_the_next(tmp_path, monkeypatch, sigint_handled):
     """SIGINT during step 32's evaluation (played on its own, after that chunk's
     check): the run stops there, saved at 32, without another chunk."""
 

@@ -78,30 +78,46 @@ def test_rolling_episodes_are_whole_and_every_step_is_in_exactly_one():
     assert len(set(lengths)) > 1  # the lengths did spread
 
 
-def test_rolling_test_episodes_are_the_standalone_evaluation():
-    """Greedy test episodes played inside the rolling loop are evaluate_stats's episodes
-    (the same keys; the toy's arithmetic does not depend on the batch)."""
-    for env in (CoordinationGame(num_actions=4, episode_limit=4), MaskedDuel(episode_limit=6)):
-        cfg = small_config(collect="rolling", envs_per_seed=4, buffer_size=64, batch_size=4)
-        trainer = make_train(cfg, env)
-        ts, _ = trainer.chunk(trainer.init())
-        key = jax.random.key(4)
-        want = jax.device_get(trainer.evaluate_stats(ts, key))
-        _, _, played = trainer.chunk_eval(ts, jax.random.split(key, 2))
-        played = jax.device_get(played)
-        assert set(played) == set(want)
-        for name in want:
-            np.testing.assert_allclose(played[name], want[name], rtol=1e-6, err_msg=name)
-
-
-def test_rolling_trainer_learns_and_pays_one_update_per_episode():
-    """Random play wins MaskedDuel (3 hits in 6 steps) rarely; the greedy policy
-    trained with rolling collection wins most episodes, both rates measured here."""
+@pytest.fixture(scope="module")
+def duel():
+    """MaskedDuel (3 hits in 6 steps) and a rolling trainer of it: the learning test's,
+    whose compiled chunk and evaluation the test-episode check reuses."""
     env = MaskedDuel(num_actions=4, episode_limit=6, win_hits=3)
     cfg = small_config(
         collect="rolling", envs_per_seed=4, buffer_size=64, batch_size=8, target_update_episodes=7
     )
-    trainer = make_train(cfg, env)
+    return env, make_train(cfg, env)
+
+
+def _check_test_episodes(trainer):
+    ts, _ = trainer.chunk(trainer.init())
+    key = jax.random.key(4)
+    want = jax.device_get(trainer.evaluate_stats(ts, key))
+    _, _, played = trainer.chunk_eval(ts, jax.random.split(key, 2))
+    played = jax.device_get(played)
+    assert set(played) == set(want)
+    for name in want:
+        np.testing.assert_allclose(played[name], want[name], rtol=1e-6, err_msg=name)
+
+
+def test_rolling_test_episodes_are_the_standalone_evaluation(duel):
+    """Greedy test episodes played inside the rolling loop are evaluate_stats's episodes
+    (the same keys; the toy's arithmetic does not depend on the batch), masks and wins
+    included."""
+    _check_test_episodes(duel[1])
+
+
+@pytest.mark.slow  # the same check without masks or wins: another three compiles
+def test_rolling_test_episodes_without_masks_are_the_standalone_evaluation():
+    env = CoordinationGame(num_actions=4, episode_limit=4)
+    cfg = small_config(collect="rolling", envs_per_seed=4, buffer_size=64, batch_size=4)
+    _check_test_episodes(make_train(cfg, env))
+
+
+def test_rolling_trainer_learns_and_pays_one_update_per_episode(duel):
+    """Random play wins MaskedDuel (3 hits in 6 steps) rarely; the greedy policy
+    trained with rolling collection wins most episodes, both rates measured here."""
+    env, trainer = duel
     ts = trainer.init()
     random_play = jax.vmap(lambda p, k: collect(env, trainer.learner.agent, p, None, 1.0, k, 256))
     random_rate = float(
