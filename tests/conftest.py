@@ -24,3 +24,25 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="mbvd_jax_test_cache_")
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+
+# The longest test files by their time on the 2-core CPU (docs/benchmarks.md, "Test
+# suite"), started first: the two workers take one file at a time (--dist loadfile),
+# so a long file taken last would leave the other worker idle until it ends.
+LONGEST_FIRST = (
+    "test_learning.py",
+    "environments/test_envs_step.py",
+    "test_program.py",
+    "test_checkpoint.py",
+    "test_rolling.py",
+    "test_evaluate.py",
+    "test_losses.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item):
+        path = item.path.as_posix()
+        hits = [i for i, name in enumerate(LONGEST_FIRST) if path.endswith(f"tests/{name}")]
+        return hits[0] if hits else len(LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: each file's own order is kept
