@@ -29,11 +29,13 @@ def test_qmix_on_hopper_beats_the_random_policy_by_a_margin(tmp_path, collect):
     The random policy is measured in the same run: the first iteration's 8
     episodes per seed are played at epsilon = 1. It falls after ~20 steps
     (results/random_policy.json: 18.5 over 64 full-length episodes; 13.6 over
-    these 16). A trained hopper stands and hops the 50 steps: on the 2-core
-    CPU the seeds scored 68.1 and 53.2. Greedy returns of one evaluation swing
-    (in a run of this setup a seed's fell from 85 to 26 between two
-    evaluations), so a seed's score is the mean of its evaluations from 12k
-    steps on.
+    these 16). A trained hopper stays up the 50 steps: on the 2-core CPU the
+    seeds scored 68.1 and 53.2. Standing still scores 49.45 here (the
+    zero-action policy, benchmarks/results/2026-12-23_cpu_rolling/learning),
+    so the margin asked for is learning to stay up, not yet to hop. Greedy
+    returns of one evaluation swing (in a run of this setup a seed's fell
+    from 85 to 26 between two evaluations), so a seed's score is the mean of
+    its evaluations from 12k steps on.
     """
     out = tmp_path / "learning.json"
     env = dict(os.environ)
