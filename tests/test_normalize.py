@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from toy_env import CoordinationGame
 
 from mbvd_jax import config as C
@@ -74,11 +75,14 @@ def test_normalize_standardises_and_clips():
     np.testing.assert_array_equal(normalize(flat, jnp.array([[0.0], [1.0]])), [[0.0], [CLIP]])
 
 
-def test_trainer_carries_statistics_of_the_valid_states():
+@pytest.mark.parametrize("collect", ["episodes", "rolling"])
+def test_trainer_carries_statistics_of_the_valid_states(collect):
     """Episodes end by termination after 2 of 6 steps: 3 valid states each, 4 zero rows.
 
     The toy state is a one-hot of a uniform target over 4 symbols, so every
-    entry's mean tends to 1/4; zero rows leaking in would pull it to 3/28.
+    entry's mean tends to 1/4; zero rows leaking in would pull it to 3/28. Rolling
+    envs (train.collect=rolling) store the episodes that ended in an iteration, as
+    many as the loop finished: the statistics count exactly those.
     """
     env = CoordinationGame(num_actions=4, episode_limit=6, terminate_at=2)
     cfg = C.from_dict(
@@ -90,6 +94,7 @@ def test_trainer_carries_statistics_of_the_valid_states():
                 "batch_size": 8,
                 "eps_anneal_steps": 200,
                 "normalize": True,
+                "collect": collect,
             },
             "run": {"log_every": 120},
         }
@@ -100,12 +105,14 @@ def test_trainer_carries_statistics_of_the_valid_states():
     ts, m = trainer.chunk(ts)
     m = jax.device_get(m)
     episodes = np.asarray(ts.episodes)
-    np.testing.assert_array_equal(episodes, trainer.iterations_per_chunk)
+    pending = 0 if ts.rolling is None else np.asarray(ts.rolling.pending)
+    np.testing.assert_array_equal(episodes - pending, trainer.iterations_per_chunk)
     np.testing.assert_array_equal(ts.norm.count, 3 * episodes)
     mean = np.asarray(ts.norm.mean)
     assert mean.shape == (2, env.state_size)
     np.testing.assert_allclose(mean.sum(-1), 1.0, rtol=1e-5)  # one-hot rows
-    np.testing.assert_allclose(mean, 0.25, atol=0.1)
+    # 60 states a run: 0.25 within about two standard deviations (0.056 each).
+    np.testing.assert_allclose(mean, 0.25, atol=0.12)
     # Exact: the carried mean is the average of the stored valid states.
     stored = jax.device_get(ts.buffer.data)
     valid = np.concatenate([np.ones_like(stored.filled[:, :, :1]), stored.filled], axis=-1)

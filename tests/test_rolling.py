@@ -272,3 +272,40 @@ def test_empty_arrays_survive_the_checkpoint_format():
     np.testing.assert_array_equal(back["q"], tree["q"])
     abstract = ckpt.to_saveable(jax.eval_shape(lambda: tree))
     assert abstract["act"].shape == (1,)
+
+
+@pytest.mark.slow  # an MBVD program of two swept runs (25 s of compiling): a combination
+def test_rolling_mbvd_sweep_trains_every_run_and_pays_its_episodes():
+    """MBVD under rolling envs, over a sweep of the horizon (each run its own envs):
+    every run's world model and TD losses and imagination errors are finite, and each
+    run pays one gradient step per stored episode."""
+    env = MaskedDuel(num_actions=4, episode_limit=6, win_hits=3)
+    cfg = C.from_dict(
+        {
+            "algo": "mbvd",
+            "train": {
+                "seeds": 1,
+                "collect": "rolling",
+                "envs_per_seed": 4,
+                "buffer_size": 32,
+                "batch_size": 8,
+            },
+            "run": {"log_every": 240},
+        }
+    )
+    cfg = replace_dotted(cfg, "sweep", {"mbvd.horizon": [1, 3]})
+    trainer = make_train(cfg, env)
+    ts = trainer.init()
+    for _ in range(2):
+        ts, m = trainer.chunk(ts)
+    m = jax.device_get(m)
+    iterations = 2 * trainer.iterations_per_chunk
+    paid = np.asarray(ts.episodes) - np.asarray(ts.rolling.pending)
+    np.testing.assert_array_equal(paid, 4 * iterations)
+    assert (np.asarray(ts.updates) > 0).all()
+    for name in ("loss_td", "loss_rc", "loss_kl_balance"):
+        assert np.isfinite(m[name][:, -1]).all(), name
+    # Every run imagines the sweep's largest k and logs each step's error.
+    for i in (1, 2, 3):
+        assert np.isfinite(m[f"imagine_err_{i}"][:, -1]).all(), i
+    assert sorted(run.point["mbvd.horizon"] for run in trainer.runs) == [1, 3]
