@@ -1,7 +1,11 @@
 """Train the coordination game with 4 seeds, sharded over N (fake CPU) devices.
 
 Run as a script so XLA_FLAGS can create the devices before JAX starts:
-    XLA_FLAGS=--xla_force_host_platform_device_count=4 python tests/sharded_run.py N OUT.npz
+    XLA_FLAGS=--xla_force_host_platform_device_count=4 \
+        python tests/sharded_run.py N OUT.npz [COLLECT]
+
+COLLECT is ``train.collect`` (default episodes; rolling keeps each run's envs in the
+carry, sharded with it).
 """
 
 import sys
@@ -48,7 +52,7 @@ def save_and_restore(cfg, ts):
     return restored
 
 
-def main(devices: int, out: str) -> None:
+def main(devices: int, out: str, collect: str = "episodes") -> None:
     cfg = C.from_dict(
         {
             "algo": "mbvd",
@@ -63,6 +67,7 @@ def main(devices: int, out: str) -> None:
                 # Episodes of 2 of 8 steps: every update takes the 2-step version (of
                 # 2, 4 and 8), its choice made over the runs of every device.
                 "length_buckets": 3,
+                "collect": collect,
             },
             "run": {"log_every": 80, "devices": devices},
         }
@@ -79,6 +84,8 @@ def main(devices: int, out: str) -> None:
     restored = save_and_restore(cfg, ts)
     restored_equal = same(restored, ts)
     restored_devices = len(devices_of(restored))
+    # Rolling envs stay on their runs' devices (each run's episodes in progress).
+    rolling_devices = 0 if ts.rolling is None else len(devices_of(ts.rolling))
     kernel = ts.params["agent"]["params"]["encoder"]["kernel"]
     out_devices = len(kernel.sharding.device_set)
     kernel = np.asarray(kernel)
@@ -90,9 +97,13 @@ def main(devices: int, out: str) -> None:
         jax.tree.map(jnp.copy, ts), jax.random.split(key, cfg.train.seeds)
     )
     played = jax.device_get(played)
-    fused_equal = all(
-        np.array_equal(a, b)
-        for a, b in zip(jax.tree.leaves(played), jax.tree.leaves(wanted), strict=True)
+    # Returns and lengths exactly; the mean squared action to float32 rounding (rolling
+    # envs' test episodes sum it step by step, evaluate_stats over the whole episode).
+    fused_equal = set(played) == set(wanted) and all(
+        np.allclose(played[k], wanted[k], rtol=1e-6, atol=0)
+        if k == "action_sq"
+        else np.array_equal(played[k], wanted[k])
+        for k in wanted
     )
     fused_devices = len(devices_of(fused_ts))
     # chunk donates its input carry: each continuation consumes its own copy.
@@ -113,8 +124,9 @@ def main(devices: int, out: str) -> None:
         fused_equal=fused_equal,
         fused_devices=fused_devices,
         fused_trains_as_chunk=fused_trains_as_chunk,
+        rolling_devices=rolling_devices,
     )
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]), sys.argv[2])
+    main(int(sys.argv[1]), *sys.argv[2:4])

@@ -26,7 +26,8 @@ def test_device_count_choice():
 
 # Minutes on a 2-core CPU (two training subprocesses); run with -m slow.
 @pytest.mark.slow
-def test_four_devices_match_one(tmp_path):
+@pytest.mark.parametrize("collect", ["episodes", "rolling"])
+def test_four_devices_match_one(tmp_path, collect):
     env = {
         **os.environ,
         # The session's flags (conftest.py) and four CPU devices.
@@ -37,7 +38,7 @@ def test_four_devices_match_one(tmp_path):
     for devices in (1, 4):
         out = tmp_path / f"d{devices}.npz"
         subprocess.run(
-            [sys.executable, str(SCRIPT), str(devices), str(out)],
+            [sys.executable, str(SCRIPT), str(devices), str(out), collect],
             env=env,
             check=True,
             capture_output=True,
@@ -54,6 +55,7 @@ def test_four_devices_match_one(tmp_path):
         # The fused evaluation plays on the sharded carry as on its own, and keeps it sharded.
         assert bool(r["fused_equal"]) and bool(r["fused_trains_as_chunk"]), devices
         assert int(r["fused_devices"]) == devices
+        assert int(r["rolling_devices"]) == (devices if collect == "rolling" else 0)
         assert (r["update_steps"] == 2).all()  # the short version, chosen across devices
     # One run per device instead of four vmapped on one changes XLA's batching of
     # the float32 kernels, so values agree to rounding (amplified by training), not
