@@ -8,6 +8,7 @@
 #
 #     bash benchmarks/rolling_learning.sh OUT [SEEDS] [TOTAL_STEPS]
 #
+# (PYTHON=.venv/bin/python to use a venv not activated; about 16 minutes on a 2-core CPU.)
 # OUT gets hopper_3x1/qmix_episodes/ and hopper_3x1/qmix_rolling/ (each run's
 # metrics.csv and config.yaml) with reproduce's records and logs beside them,
 # random_policy.json, and report/ (figure, summary.md, marl-eval JSON).
