@@ -8,7 +8,7 @@ Per mode, ``--iterations`` iterations of R = seeds runs x E envs (the trainer's
 collection, the untrained agent at each epsilon), after one that compiles:
 
 - ``episodes``: E episodes per run from reset until every one has ended
-  (``collect.collect_runs``, the end checked every ``check_interval(T)`` steps);
+  (``collect.collect_groups``, the end checked every ``check_interval(T)`` steps);
 - ``rolling``: envs that keep their episodes across iterations, until each run has
   finished E (``rolling.collect_rolling``, the trainer's carry of pending episodes).
 
@@ -28,12 +28,12 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _args import check_profiles, check_scenarios, positive_int
+from _args import check_profiles, check_scenarios, device_header, positive_int, write_json
 
 from mbvd_jax import build
 from mbvd_jax import config as C
 from mbvd_jax.cli import OneLineParser, run_main, with_scenario_defaults
-from mbvd_jax.core.collect import check_interval, collect_runs, split_each
+from mbvd_jax.core.collect import PolicyGroup, collect_groups, split_each
 from mbvd_jax.core.program import build_learner, init_params
 from mbvd_jax.core.rolling import ROLLING_CHECK_EVERY, collect_rolling, rolling_init
 
@@ -52,14 +52,14 @@ def run_mode(mode, env, agent, params, seeds, E, epsilon, iterations):
     eps = jnp.full(seeds, epsilon)
     keys = jax.random.split(jax.random.key(1), seeds)
     if mode == "episodes":
-        c = check_interval(env.episode_limit)
-        fn = jax.jit(lambda k: collect_runs(env, agent, params, None, eps, k, E, check_every=c)[1])
+        # The trainer's collection: one group of the runs' E envs, the end checked every
+        # check_interval(T) steps; the loop reports the steps it ran.
+        fn = jax.jit(lambda k: collect_groups(env, agent, [PolicyGroup(params, None, eps, k, E)]))
 
         def one(state, k):
-            stats = fn(k)
+            ((_, stats),), trips = fn(k)
             length = np.asarray(stats.length)
-            trips = -(-int(length.max()) // c) * c
-            return state, int(length.sum()), trips, int(length.size)
+            return state, int(length.sum()), int(trips), int(length.size)
 
         state = None
     else:
@@ -124,6 +124,7 @@ def main(argv=None):
     if bad:
         p.error(f"--epsilon: {bad[0]} is not in [0, 1]")
     env, agent, params = setup(args.scenario, args.physics, args.seeds)
+    header = device_header()
     rows = []
     for epsilon in args.epsilon:
         for mode in ("episodes", "rolling"):
@@ -138,10 +139,7 @@ def main(argv=None):
             )
             print(json.dumps(row), flush=True)
             rows.append(row)
-    result = {"device": jax.devices()[0].device_kind, "rows": rows}
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+            write_json(args.json, header, rows)  # after each row: a cut-off run keeps them
 
 
 if __name__ == "__main__":

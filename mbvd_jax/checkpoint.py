@@ -378,20 +378,20 @@ class CheckpointManager:
         """
         step = self.check_step(step)
         core = to_saveable(template.replace(buffer=None))
-        saved = self._saved_fields(step)
-        saved_hp = None if saved is None else saved.get("hp")
+        # Empty where the metadata does not say: the restore then reports what is wrong.
+        saved = self._saved_fields(step) or {}
+        saved_hp = saved.get("hp")
+        older_hp = saved_hp is not None and saved_hp != set(_fields(core.hp))
         target = core
-        if saved_hp is not None and saved_hp != set(_fields(core.hp)):
+        if older_hp:
             target = core.replace(hp=self._hyper_target(step, template.hp, saved_hp))
         # A checkpoint from before a state field that defaults to None (``rolling``,
         # train.collect=rolling's envs) lacks it: restore the fields it has.
-        absent = (
-            []
-            if saved is None
-            else [
-                name for name, value in _fields(core).items() if value is None and name not in saved
-            ]
-        )
+        absent = [
+            name
+            for name, value in _fields(core).items()
+            if saved and value is None and name not in saved
+        ]
         if absent:
             target = {k: v for k, v in _fields(target).items() if k not in absent}
         # Restored to host memory and placed on devices here: Orbax building the
@@ -408,7 +408,7 @@ class CheckpointManager:
         restored = out["state"]
         if absent:
             restored = type(core)(**restored, **dict.fromkeys(absent))
-        if saved_hp is not None and saved_hp != set(_fields(core.hp)):
+        if older_hp:
             restored = restored.replace(hp=_hyper_filled(restored.hp, template.hp))
         state = from_saveable(template.replace(buffer=None), _to_devices(core, restored))
         if "buffer" in items:
@@ -423,7 +423,7 @@ class CheckpointManager:
     def _saved_fields(self, step: int) -> dict[str, set[str] | None] | None:
         """The state fields checkpoint ``step`` holds, each with the names of its own
         fields where it is a mapping (the hyperparameters'); None: its metadata does not
-        say, and the restore reports what is wrong."""
+        say."""
         try:
             # The handler's own reading of the item's metadata: the manager's needs its
             # handlers registered, which only a first restore does.

@@ -42,7 +42,7 @@ LONGEST_FIRST = (
 def pytest_collection_modifyitems(config, items):
     def rank(item):
         path = item.path.as_posix()
-        hits = [i for i, name in enumerate(LONGEST_FIRST) if path.endswith(f"tests/{name}")]
-        return hits[0] if hits else len(LONGEST_FIRST)
+        names = enumerate(LONGEST_FIRST)
+        return next((i for i, name in names if path.endswith(f"tests/{name}")), len(LONGEST_FIRST))
 
     items.sort(key=rank)  # stable: each file's own order is kept

@@ -97,11 +97,11 @@ def main(devices: int, out: str, collect: str = "episodes") -> None:
         jax.tree.map(jnp.copy, ts), jax.random.split(key, cfg.train.seeds)
     )
     played = jax.device_get(played)
-    # Returns and lengths exactly; the mean squared action to float32 rounding (rolling
-    # envs' test episodes sum it step by step, evaluate_stats over the whole episode).
+    # Bit for bit, but rolling envs' mean squared action: their test episodes sum it step
+    # by step, evaluate_stats over the whole episode, so it agrees to float32 rounding.
     fused_equal = set(played) == set(wanted) and all(
         np.allclose(played[k], wanted[k], rtol=1e-6, atol=0)
-        if k == "action_sq"
+        if collect == "rolling" and k == "action_sq"
         else np.array_equal(played[k], wanted[k])
         for k in wanted
     )

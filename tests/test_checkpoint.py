@@ -957,11 +957,13 @@ def test_a_checkpoint_from_before_a_state_field_restores_without_it(tmp_path, mo
     ts = trainer.init()
     assert ts.rolling is None
     saveable = ckpt.to_saveable
-    older = lambda tree: {
-        f.name: getattr(saveable(tree), f.name)
-        for f in dataclasses.fields(tree)
-        if f.name != "rolling"
-    }
+
+    def older(tree):
+        saved = saveable(tree)
+        return {
+            f.name: getattr(saved, f.name) for f in dataclasses.fields(saved) if f.name != "rolling"
+        }
+
     new_dir(cfg, tmp_path / "run")
     with monkeypatch.context() as patch:
         patch.setattr(ckpt, "to_saveable", older)

@@ -124,7 +124,9 @@ def _groups_alone_and_together(env, hidden=8, check_every=None):
             env, agent, g.agent_params, None, g.epsilon, g.keys, g.num_envs, check_every=check_every
         )
 
-    together = jax.jit(lambda: collect_groups(env, agent, [train, test], check_every=check_every))
+    together = jax.jit(
+        lambda: collect_groups(env, agent, [train, test], check_every=check_every)[0]
+    )
     return [jax.device_get(jax.jit(lambda g=g: alone(g))()) for g in (train, test)], (
         jax.device_get(together())
     )
@@ -297,12 +299,17 @@ def test_an_inactive_group_plays_nothing_and_holds_nothing_open():
     keys = jax.random.split(jax.random.key(2), 3)
     train = PolicyGroup(params, None, jnp.full(3, 0.5), keys, 4)
     idle = PolicyGroup(params, None, jnp.zeros(3), keys, 2, active=jnp.bool_(False))
-    alone = jax.device_get(jax.jit(lambda: collect_groups(env, agent, [train], check_every=4))())
-    both = jax.device_get(
+    alone, alone_steps = jax.device_get(
+        jax.jit(lambda: collect_groups(env, agent, [train], check_every=4))()
+    )
+    both, both_steps = jax.device_get(
         jax.jit(lambda: collect_groups(env, agent, [train, idle], check_every=4))()
     )
     for a, b in zip(jax.tree.leaves(alone[0]), jax.tree.leaves(both[0]), strict=True):
         np.testing.assert_array_equal(a, b)
+    # The idle group adds no steps: the loop ends at the first check past train's longest.
+    longest = int(np.asarray(alone[0][1].length).max())
+    assert int(alone_steps) == int(both_steps) == -(-longest // 4) * 4
     ep, stats = both[1]
     assert not ep.filled.any() and not stats.length.any() and not stats.ret.any()
 

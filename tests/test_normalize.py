@@ -111,8 +111,9 @@ def test_trainer_carries_statistics_of_the_valid_states(collect):
     mean = np.asarray(ts.norm.mean)
     assert mean.shape == (2, env.state_size)
     np.testing.assert_allclose(mean.sum(-1), 1.0, rtol=1e-5)  # one-hot rows
-    # 60 states a run: 0.25 within about two standard deviations (0.056 each).
-    np.testing.assert_allclose(mean, 0.25, atol=0.12)
+    # About 60 states a run (a standard deviation of 0.056 each entry); rolling envs draw
+    # other targets, whose entries come within 0.12 (the exact check follows).
+    np.testing.assert_allclose(mean, 0.25, atol=0.1 if collect == "episodes" else 0.12)
     # Exact: the carried mean is the average of the stored valid states.
     stored = jax.device_get(ts.buffer.data)
     valid = np.concatenate([np.ones_like(stored.filled[:, :, :1]), stored.filled], axis=-1)

@@ -274,7 +274,7 @@ def test_empty_arrays_survive_the_checkpoint_format():
     assert abstract["act"].shape == (1,)
 
 
-@pytest.mark.slow  # two swept MBVD runs, 25 s of compiling: options each tested alone above
+@pytest.mark.slow  # two swept MBVD runs (25 s): options each tested alone above
 def test_rolling_mbvd_sweep_trains_every_run_and_pays_its_episodes():
     """MBVD under rolling envs, over a sweep of the horizon (each run its own envs):
     every run's world model and TD losses and imagination errors are finite, and each

@@ -275,7 +275,7 @@ def collect_runs(
       with ``trace``, also the traced pytree with leading axes [R, E, T+1].
     """
     group = PolicyGroup(agent_params, norm, epsilon, keys, num_envs)
-    (out,) = collect_groups(env, agent, [group], state_dtype, check_every, trace)
+    (out,), _ = collect_groups(env, agent, [group], state_dtype, check_every, trace)
     return out
 
 
@@ -304,8 +304,9 @@ def collect_groups(
     over devices keeps every run's envs on its device.
 
     Returns:
-      One ``(Episode, EpisodeStats)`` per group (with ``trace``, the traced pytree
-      third), leading axes [R, E_g], as :func:`collect_runs` returns them.
+      ``(results, steps)``: one ``(Episode, EpisodeStats)`` per group (with ``trace``,
+      the traced pytree third), leading axes [R, E_g], as :func:`collect_runs` returns
+      them; and the steps the loop ran, [] int32, each a step of the whole env batch.
     """
     T, n, H = env.episode_limit, env.num_agents, agent.hidden_dim
     if trace is not None:
@@ -482,11 +483,11 @@ def collect_groups(
 
     carry = (jnp.int32(0), env_state, keys, carries, kept)
     if check_every == T:
-        *_, carries, kept = body(carry)
+        steps, _, _, carries, kept = body(carry)
     else:
-        *_, carries, kept = jax.lax.while_loop(cond, body, carry)
+        steps, _, _, carries, kept = jax.lax.while_loop(cond, body, carry)
     results = []
     for i, c in enumerate(carries):
         stats = EpisodeStats(ret=c["ret"], length=c["length"], won=c["won"])
         results.append((c["ep"], stats) if trace is None else (c["ep"], stats, kept[i]))
-    return results
+    return results, steps

@@ -23,7 +23,6 @@ from mbvd_jax.core.algos import get_algo
 from mbvd_jax.core.collect import (
     PolicyGroup,
     action_magnitude,
-    check_interval,
     collect_groups,
     collect_runs,
     empty_episode,
@@ -304,17 +303,13 @@ def make_train(cfg: Config, env) -> Trainer:
             groups.append(
                 PolicyGroup(ts.params["agent"], ts.norm, greedy, eval_keys, V, eval_active)
             )
-        played = collect_groups(env, learner.agent, groups, state_dtype)
+        played, batch_steps = collect_groups(env, learner.agent, groups, state_dtype)
         episodes, stats = played[0]
         test = evaluation(*played[1]) if eval_keys is not None else None
         ts = jax.vmap(store)(ts, episodes, stats, key)
         # Update j of the E that follow stands for episode (episodes before) + j + 1.
         first_episode = ts.episodes - E + 1
         valid = jnp.ones(stats.ret.shape, jnp.bool_)
-        # The loop ran to the first end check at or past the longest episode of the batch.
-        longest = jnp.max(jnp.stack([jnp.max(p[1].length) for p in played]))
-        c = check_interval(env.episode_limit)
-        batch_steps = jnp.minimum(-(-longest // c) * c, env.episode_limit)
         return ts, stats, valid, eps, test, first_episode, batch_steps
 
     def collect_store_rolling(ts: TrainState, eval_keys=None, eval_active=None):
