@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, in phases of under 10 minutes each.
-#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|target|target-short|rk4|scan|humanoid|late|unroll|goals|short|g32|g32-16|others|store|eval|buckets|env|latency|key|train|multi|train-more   (logs and JSON under $OUT)
+#   bash benchmarks/run_gpu.sh prepare|loop|core|min|loop-short|warp|train-e|target|target-short|rk4|scan|humanoid|late|horizon|unroll|goals|short|g32|g32-16|others|store|eval|buckets|env|latency|key|train|multi|train-more   (logs and JSON under $OUT)
 # Order of phases by the time available on the GPU machine (starting it takes about
 # 1.5 minutes; later phases on the same running machine start nothing):
 #   >= 20 min: goals (with .whl, .warp/a), target, warp (with .warp/b), others, unroll
@@ -211,6 +211,19 @@ case "${1:-env}" in
     bench late_rolling 100 rolling_collect --scenario hopper_3x1 --seeds 5 --envs-per-seed 32 \
       --epsilon 1.0 0.0 --iterations 6
     ;;
+  horizon)
+    # About 6 minutes: the adaptive rollout horizon's update against fixed k = 3 (its
+    # goal: at most 1.3x), the MBVD gradient at the reproduction's batch with TD(lambda)
+    # targets, for one seed and vmapped over 5, with each uncertainty estimate at
+    # max_horizon 8 (mbvd_set_over_mbvd_grad in each JSON); halfcheetah_6x1, the hopper.
+    for est in error ensemble; do
+      bench "horizon_halfcheetah_$est" 150 profile_update --env halfcheetah_6x1 --unroll 8 \
+        --seeds 1 5 --set train.td_lambda=0.8 --mbvd-set mbvd.horizon_mode=adaptive \
+        mbvd.max_horizon=8 "mbvd.horizon_estimate=$est"
+    done
+    bench horizon_hopper_error 150 profile_update --env hopper_3x1 --unroll 8 --seeds 1 5 \
+      --set train.td_lambda=0.8 --mbvd-set mbvd.horizon_mode=adaptive mbvd.max_horizon=8
+    ;;
   unroll)
     # About 4 minutes: one update's parts and its scratch memory with the agent's time
     # scan at 1 and 8 steps per loop trip (train.scan_unroll), each also recomputed in
@@ -313,7 +326,7 @@ print('store run $i: first row wall_time', r['wall_time'], 's')" | tee -a "$OUT/
       --seeds 8 --chunks 1 --iters 2 --buffer-size 1000
     ;;
   *)
-    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e target target-short rk4 scan humanoid late unroll goals short g32 g32-16 others store eval buckets env latency key train multi train-more" >&2
+    echo "unknown phase '$1'; phases: prepare loop core min loop-short warp train-e target target-short rk4 scan humanoid late horizon unroll goals short g32 g32-16 others store eval buckets env latency key train multi train-more" >&2
     exit 2
     ;;
 esac
