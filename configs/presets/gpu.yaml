@@ -1,6 +1,8 @@
 # The protocol on a GPU, as the reproduction validated it (docs/results.md):
 # 32 envs per seed, so an iteration collects 32 episodes per seed, then makes 32
-# updates (still one update per collected episode), and TD(lambda) targets with
+# updates (still one update per collected episode; level with the paper's one
+# env per seed in five seeds each on hopper_3x1 with 50-step episodes on the CPU,
+# docs/results.md), and TD(lambda) targets with
 # lambda 0.8. Collection is bound by the latency of a step, which barely grows
 # with the batch, so more envs per seed is the lever for throughput: MBVD on
 # halfcheetah_6x1 with 8 seeds x 32 envs did 28,179 env steps/s with learning
