@@ -3,7 +3,8 @@
 # (MBVD's halfcheetah chunk 44 s, the hopper's 184 s on 2026-12-21/23; 18 s from a cache).
 # The cache travels as xz parts of at most 15 MiB in .xla_cache/ (git-ignored; carry it):
 #   restore_compile_cache   unpacks .xla_cache/jax_cache.tar.xz.* into the user cache
-#   save_compile_cache      packs that cache into $OUT/jax_cache.tar.xz.* (at most 2 parts)
+#   save_compile_cache      packs that cache into $OUT/jax_cache.tar.xz.* (at most 2 parts;
+#                           past 30 MiB only the entries this call compiled)
 # Locally, replace .xla_cache/ with the parts a call brings back. Entries are keyed by the
 # program, the jax version and the card, so H100 and H200 programs live side by side and a
 # stale entry is only never read.
@@ -14,17 +15,30 @@ restore_compile_cache() {
   mkdir -p "$JAX_CACHE"
   cat .xla_cache/jax_cache.tar.xz.* | tar -xJ -C "$JAX_CACHE" \
     && echo "compile cache: $(find "$JAX_CACHE" -type f | wc -l) entries restored"
+  # Unpacked entries keep their old times: what this call compiles is newer than this.
+  touch /tmp/jax_cache.restored
+}
+
+# _pack_cache [find args...]: the cache's files that match, xz-packed into /tmp; their count.
+_pack_cache() {
+  (cd "$JAX_CACHE" && find . -type f "$@" -print0 \
+    | XZ_OPT="-T0 -6" tar -cJ --null -T - -f /tmp/jax_cache.tar.xz && find . -type f "$@" | wc -l)
 }
 
 save_compile_cache() {
   [ -d "$JAX_CACHE" ] || return 0
-  local tmp=/tmp/jax_cache.tar.xz
-  XZ_OPT="-T0 -6" tar -cJ -C "$JAX_CACHE" . >"$tmp" || return 0
-  local size; size=$(stat -c %s "$tmp")
-  if [ "$size" -gt $((30 * 1024 * 1024)) ]; then
+  local cap=$((30 * 1024 * 1024)) count size
+  count=$(_pack_cache) || return 0
+  size=$(stat -c %s /tmp/jax_cache.tar.xz)
+  # Too large with the restored entries: keep only what this call compiled.
+  if [ "$size" -gt "$cap" ] && [ -f /tmp/jax_cache.restored ]; then
+    count=$(_pack_cache -newer /tmp/jax_cache.restored) || return 0
+    size=$(stat -c %s /tmp/jax_cache.tar.xz)
+  fi
+  if [ "$size" -gt "$cap" ]; then
     echo "compile cache: $size bytes packed, over the 30 MiB that may come back; not saved"
     return 0
   fi
-  split -b 15M -d -a 1 "$tmp" "$OUT/jax_cache.tar.xz."
-  echo "compile cache: $(find "$JAX_CACHE" -type f | wc -l) entries, $size bytes packed"
+  split -b 15M -d -a 1 /tmp/jax_cache.tar.xz "$OUT/jax_cache.tar.xz."
+  echo "compile cache: $count entries, $size bytes packed"
 }
