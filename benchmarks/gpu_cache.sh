@@ -5,9 +5,9 @@
 #   restore_compile_cache   unpacks .xla_cache/jax_cache.tar.xz.* into the user cache
 #   save_compile_cache      packs that cache into $OUT/jax_cache.tar.xz.* (at most 2 parts;
 #                           past 30 MiB only the entries this call compiled)
-# Locally, replace .xla_cache/ with the parts a call brings back. Entries are keyed by the
-# program, the jax version and the card, so H100 and H200 programs live side by side and a
-# stale entry is only never read.
+# Locally, replace .xla_cache/ with the parts a call brings back. JAX keys an entry by the
+# program, the jax version, the XLA flags and the device topology, so a stale entry is only
+# never read.
 JAX_CACHE=${XDG_CACHE_HOME:-${HOME:-/root}/.cache}/mbvd_jax/jax_cache
 
 restore_compile_cache() {
