@@ -9,6 +9,7 @@
 # program, the jax version, the XLA flags and the device topology, so a stale entry is only
 # never read.
 JAX_CACHE=${XDG_CACHE_HOME:-${HOME:-/root}/.cache}/mbvd_jax/jax_cache
+RESTORED_AT=$JAX_CACHE.restored  # its time: when the carried entries were unpacked
 
 restore_compile_cache() {
   compgen -G ".xla_cache/jax_cache.tar.xz.*" >/dev/null || return 0
@@ -16,29 +17,30 @@ restore_compile_cache() {
   cat .xla_cache/jax_cache.tar.xz.* | tar -xJ -C "$JAX_CACHE" \
     && echo "compile cache: $(find "$JAX_CACHE" -type f | wc -l) entries restored"
   # Unpacked entries keep their old times: what this call compiles is newer than this.
-  touch /tmp/jax_cache.restored
+  touch "$RESTORED_AT"
 }
 
 # _pack_cache [find args...]: the cache's files that match, xz-packed into /tmp; their count.
 _pack_cache() {
   (cd "$JAX_CACHE" && find . -type f "$@" -print0 \
-    | XZ_OPT="-T0 -6" tar -cJ --null -T - -f /tmp/jax_cache.tar.xz && find . -type f "$@" | wc -l)
+    | XZ_OPT="-T0 -6" tar -cJ --null -T - -f "$JAX_CACHE.tar.xz" && find . -type f "$@" | wc -l)
 }
 
 save_compile_cache() {
   [ -d "$JAX_CACHE" ] || return 0
-  local cap=$((30 * 1024 * 1024)) count size
+  # 30 MiB: two of the eight files a call brings back (JAX_CACHE_CAP_MIB for tests).
+  local cap=$((${JAX_CACHE_CAP_MIB:-30} * 1024 * 1024)) count size
   count=$(_pack_cache) || return 0
-  size=$(stat -c %s /tmp/jax_cache.tar.xz)
+  size=$(stat -c %s "$JAX_CACHE.tar.xz")
   # Too large with the restored entries: keep only what this call compiled.
-  if [ "$size" -gt "$cap" ] && [ -f /tmp/jax_cache.restored ]; then
-    count=$(_pack_cache -newer /tmp/jax_cache.restored) || return 0
-    size=$(stat -c %s /tmp/jax_cache.tar.xz)
+  if [ "$size" -gt "$cap" ] && [ -f "$RESTORED_AT" ]; then
+    count=$(_pack_cache -newer "$RESTORED_AT") || return 0
+    size=$(stat -c %s "$JAX_CACHE.tar.xz")
   fi
   if [ "$size" -gt "$cap" ]; then
-    echo "compile cache: $size bytes packed, over the 30 MiB that may come back; not saved"
+    echo "compile cache: $size bytes packed, over the $((cap / 1048576)) MiB that may come back; not saved"
     return 0
   fi
-  split -b 15M -d -a 1 /tmp/jax_cache.tar.xz "$OUT/jax_cache.tar.xz."
+  split -b 15M -d -a 1 "$JAX_CACHE.tar.xz" "$OUT/jax_cache.tar.xz."
   echo "compile cache: $count entries, $size bytes packed"
 }

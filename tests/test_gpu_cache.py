@@ -1,0 +1,102 @@
+"""benchmarks/gpu_cache.sh: the compile cache packed after a GPU call comes back whole."""
+
+import os
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "gpu_cache.sh"
+
+pytestmark = pytest.mark.skipif(
+    not (shutil.which("bash") and shutil.which("xz")), reason="needs bash and xz"
+)
+
+
+def cache_call(function, tree, cache_home, out, cap_mib=30):
+    env = {
+        **os.environ,
+        "XDG_CACHE_HOME": str(cache_home),
+        "OUT": str(out),
+        "JAX_CACHE_CAP_MIB": str(cap_mib),
+    }
+    done = subprocess.run(
+        ["bash", "-c", f"source {SCRIPT}; {function}"],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def entries(cache_home):
+    root = cache_home / "mbvd_jax" / "jax_cache"
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def fill(cache_home, files):
+    root = cache_home / "mbvd_jax" / "jax_cache"
+    for name, data in files.items():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_bytes(data)
+
+
+def bring_back(out, tree):
+    """What the caller does with a call's files: they replace .xla_cache/."""
+    shutil.rmtree(tree / ".xla_cache", ignore_errors=True)
+    (tree / ".xla_cache").mkdir(parents=True)
+    for part in sorted(out.glob("jax_cache.tar.xz.*")):
+        shutil.move(part, tree / ".xla_cache" / part.name)
+
+
+def test_a_packed_cache_unpacks_to_the_same_entries(tmp_path):
+    tree, out = tmp_path / "tree", tmp_path / "out"
+    tree.mkdir(), out.mkdir()
+    files = {"jit_chunk-abc": os.urandom(3 << 20), "sub/jit_eval-def": b"x" * 1000}
+    fill(tmp_path / "gpu1", files)
+    assert "2 entries" in cache_call("save_compile_cache", tree, tmp_path / "gpu1", out)
+    # Parts of at most 15 MiB each: 3 MiB of random bytes make one.
+    assert [p.name for p in out.iterdir()] == ["jax_cache.tar.xz.0"]
+    bring_back(out, tree)
+    said = cache_call("restore_compile_cache", tree, tmp_path / "gpu2", out)
+    assert "2 entries restored" in said
+    assert entries(tmp_path / "gpu2") == files
+
+
+def test_no_carried_cache_restores_nothing(tmp_path):
+    tree = tmp_path / "tree"
+    tree.mkdir()
+    assert cache_call("restore_compile_cache", tree, tmp_path / "gpu", tmp_path) == ""
+    assert not (tmp_path / "gpu").exists()
+
+
+def test_past_the_cap_only_this_calls_entries_are_packed(tmp_path):
+    tree, out = tmp_path / "tree", tmp_path / "out"
+    tree.mkdir(), out.mkdir()
+    old = {"old-entry": os.urandom(700 << 10)}
+    fill(tmp_path / "gpu1", old)
+    cache_call("save_compile_cache", tree, tmp_path / "gpu1", out)
+    bring_back(out, tree)
+    cache_call("restore_compile_cache", tree, tmp_path / "gpu2", out)
+    time.sleep(1.1)  # file times have a resolution of a second on some file systems
+    new = {"new-entry": os.urandom(600 << 10)}
+    fill(tmp_path / "gpu2", new)
+    # Both together pass a cap of 1 MiB; the new one alone does not.
+    assert "1 entries" in cache_call("save_compile_cache", tree, tmp_path / "gpu2", out, 1)
+    bring_back(out, tree)
+    cache_call("restore_compile_cache", tree, tmp_path / "gpu3", out)
+    assert entries(tmp_path / "gpu3") == new
+
+
+def test_a_cache_past_the_cap_on_its_own_is_not_saved(tmp_path):
+    tree, out = tmp_path / "tree", tmp_path / "out"
+    tree.mkdir(), out.mkdir()
+    fill(tmp_path / "gpu", {"big": os.urandom(1200 << 10)})
+    said = cache_call("save_compile_cache", tree, tmp_path / "gpu", out, 1)
+    assert "over the 1 MiB that may come back; not saved" in said
+    assert list(out.iterdir()) == []
