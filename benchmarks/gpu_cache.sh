@@ -1,14 +1,16 @@
 # Sourced by the GPU scripts: JAX's persistent compilation cache carried between sessions.
 # A lent machine starts bare, so every session's first call compiled its programs again
-# (MBVD's halfcheetah chunk 44 s, the hopper's 184 s on 2026-12-21/23; 18 s from a cache).
+# (QMIX's halfcheetah chunk at 8 seeds x 32 envs: 43.7 s, 18.1 s from a cache, H100,
+# 2026-12-15; MBVD's hopper chunk 184 s, H200, 2026-12-21).
 # The cache travels as xz parts of at most 15 MiB in .xla_cache/ (git-ignored; carry it):
-#   restore_compile_cache   unpacks .xla_cache/jax_cache.tar.xz.* into the user cache
+#   restore_compile_cache   unpacks .xla_cache/jax_cache.tar.xz.* into $JAX_CACHE, the
+#                           folder the caller gives the runs (--set run.compile_cache=...)
 #   save_compile_cache      packs that cache into $OUT/jax_cache.tar.xz.* (at most 2 parts;
 #                           past 30 MiB only the entries this call compiled)
 # Locally, replace .xla_cache/ with the parts a call brings back. JAX keys an entry by the
 # program, the jax version, the XLA flags and the device topology, so a stale entry is only
 # never read.
-JAX_CACHE=${XDG_CACHE_HOME:-${HOME:-/root}/.cache}/mbvd_jax/jax_cache
+JAX_CACHE=${JAX_CACHE:-/tmp/mbvd_jax_cache}
 RESTORED_AT=$JAX_CACHE.restored  # its time: when the carried entries were unpacked
 
 restore_compile_cache() {
@@ -20,10 +22,12 @@ restore_compile_cache() {
   touch "$RESTORED_AT"
 }
 
-# _pack_cache [find args...]: the cache's files that match, xz-packed into /tmp; their count.
+# _pack_cache [find args...]: the cache's files that match, xz-packed beside it; their count.
+# (JAX names its entries in letters, digits, '-' and '_', one per line of the list.)
 _pack_cache() {
-  (cd "$JAX_CACHE" && find . -type f "$@" -print0 \
-    | XZ_OPT="-T0 -6" tar -cJ --null -T - -f "$JAX_CACHE.tar.xz" && find . -type f "$@" | wc -l)
+  (cd "$JAX_CACHE" && find . -type f "$@" >"$JAX_CACHE.list" \
+    && XZ_OPT="-T0 -6" tar -cJ -T "$JAX_CACHE.list" -f "$JAX_CACHE.tar.xz" \
+    && wc -l <"$JAX_CACHE.list")
 }
 
 save_compile_cache() {
@@ -38,7 +42,8 @@ save_compile_cache() {
     size=$(stat -c %s "$JAX_CACHE.tar.xz")
   fi
   if [ "$size" -gt "$cap" ]; then
-    echo "compile cache: $size bytes packed, over the $((cap / 1048576)) MiB that may come back; not saved"
+    echo "compile cache: $size bytes packed, over the $((cap / 1048576)) MiB that may" \
+      "come back; not saved"
     return 0
   fi
   split -b 15M -d -a 1 "$JAX_CACHE.tar.xz" "$OUT/jax_cache.tar.xz."

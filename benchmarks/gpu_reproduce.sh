@@ -26,6 +26,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 source benchmarks/gpu_cache.sh; restore_compile_cache
 # The deadline leaves the call's last minute for the runs' final rows and the transfer.
 python3 benchmarks/reproduce.py --env "$task" --results "$OUT" --deadline "${DEADLINE:-520}" \
-  --poll 10 --commit "${COMMIT:-unknown}" "$@" 2>&1 | tee "$OUT/reproduce.log"
+  --poll 10 --commit "${COMMIT:-unknown}" --set "run.compile_cache=$JAX_CACHE" "$@" 2>&1 \
+  | tee "$OUT/reproduce.log"
 tail -n 3 /tmp/mbvd_reproduce/"$task"/*.log
 save_compile_cache

@@ -11,7 +11,8 @@
 #     bash benchmarks/protocol_learning.sh OUT [SEEDS] [TOTAL_STEPS] [ENVS]
 #
 # (PYTHON=.venv/bin/python to use a venv not activated; ENVS defaults to 32, the GPU
-# preset's; about 20 minutes on a 2-core CPU.) OUT gets hopper_3x1/qmix_e1/ and
+# preset's; 67 minutes on a 2-core CPU at the defaults, 2026-12-24, the one-env loop the
+# longest: 3,982 s, the 32-env one 751 s beside it.) OUT gets hopper_3x1/qmix_e1/ and
 # hopper_3x1/qmix_e<ENVS>/ (each run's metrics.csv and config.yaml) with reproduce's
 # record and log beside them, random_policy.json, and report/ (figure, summary.md,
 # marl-eval JSON).

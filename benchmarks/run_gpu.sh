@@ -212,7 +212,7 @@ case "${1:-env}" in
       --epsilon 1.0 0.0 --iterations 6
     ;;
   horizon)
-    # About 6 minutes: the adaptive rollout horizon's update against fixed k = 3 (its
+    # At most 7.5 minutes (three of 150 s): the adaptive horizon's update against fixed k = 3 (its
     # goal: at most 1.3x), the MBVD gradient at the reproduction's batch with TD(lambda)
     # targets, for one seed and vmapped over 5, with each uncertainty estimate at
     # max_horizon 8 (mbvd_set_over_mbvd_grad in each JSON); halfcheetah_6x1, the hopper.

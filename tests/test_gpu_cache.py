@@ -15,10 +15,10 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def cache_call(function, tree, cache_home, out, cap_mib=30):
+def cache_call(function, tree, cache, out, cap_mib=30):
     env = {
         **os.environ,
-        "XDG_CACHE_HOME": str(cache_home),
+        "JAX_CACHE": str(cache),
         "OUT": str(out),
         "JAX_CACHE_CAP_MIB": str(cap_mib),
     }
@@ -34,16 +34,16 @@ def cache_call(function, tree, cache_home, out, cap_mib=30):
     return done.stdout
 
 
-def entries(cache_home):
-    root = cache_home / "mbvd_jax" / "jax_cache"
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+def entries(cache):
+    return {
+        p.relative_to(cache).as_posix(): p.read_bytes() for p in cache.rglob("*") if p.is_file()
+    }
 
 
-def fill(cache_home, files):
-    root = cache_home / "mbvd_jax" / "jax_cache"
+def fill(cache, files):
     for name, data in files.items():
-        (root / name).parent.mkdir(parents=True, exist_ok=True)
-        (root / name).write_bytes(data)
+        (cache / name).parent.mkdir(parents=True, exist_ok=True)
+        (cache / name).write_bytes(data)
 
 
 def bring_back(out, tree):
