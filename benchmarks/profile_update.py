@@ -3,14 +3,16 @@
     python benchmarks/profile_update.py --env halfcheetah_6x1 --batch 32 [--episode-limit 1000]
         [--unroll 1 8] [--remat] [--target-scan stacked paired]
         [--agent-scan cell hoisted] [--seeds 1 5]
-        [--set train.td_lambda=0.8]
+        [--set train.td_lambda=0.8] [--algos qmix mbvd]
         [--mbvd-set mbvd.horizon_mode=adaptive mbvd.max_horizon=8]
 
 Times (median of repeats, compile excluded), each jitted alone on a random
 batch of stored episodes: the online+target agent unroll (forward), the QMIX
 loss forward, the MBVD loss forward, and value_and_grad of both losses (the
 update minus the optimizer, which is negligible), with XLA's scratch memory
-of each gradient. Per variant of the agent's time scan: `train.scan_unroll`
+of each gradient. ``--algos mbvd`` leaves QMIX (and the unroll it is timed with)
+out: each configuration compiles its own programs, and a question about MBVD
+alone, such as the adaptive horizon's cost, need not wait for QMIX's. Per variant of the agent's time scan: `train.scan_unroll`
 values (`--unroll`), with `--remat` each also with `train.remat`, and each of
 the `train.target_scan` values given (`--target-scan`) and of the `train.agent_scan`
 values given (`--agent-scan`; keys of `hoisted` end `_hoisted`). The target parameters
@@ -133,6 +135,12 @@ def main(argv=None):
         help="train.agent_scan values to time (cell, hoisted)",
     )
     p.add_argument(
+        "--algos",
+        nargs="+",
+        default=["qmix", "mbvd"],
+        help="algorithms to time (qmix, mbvd); the unroll is timed with qmix",
+    )
+    p.add_argument(
         "--mbvd-set",
         nargs="+",
         default=[],
@@ -162,10 +170,13 @@ def main(argv=None):
     # Explicit variants only: "auto" would name the backend's pick, not a variant.
     check_choices(p, "--target-scan", args.target_scan, [s for s in TARGET_SCANS if s != "auto"])
     check_choices(p, "--agent-scan", args.agent_scan, list(AGENT_SCANS))
+    check_choices(p, "--algos", args.algos, ["qmix", "mbvd"])
+    if args.mbvd_set and "mbvd" not in args.algos:
+        p.error("--mbvd-set times MBVD against its default: --algos must include mbvd")
     common = dict(C.parse_assignment(text) for text in args.sets)
     overrides = dict(C.parse_assignment(text) for text in args.mbvd_set)
     # (row name, algorithm, overrides); a bad override fails here, before anything compiles.
-    algos = [("qmix", "qmix", common), ("mbvd", "mbvd", common)]
+    algos = [(a, a, common) for a in ("qmix", "mbvd") if a in args.algos]
     if overrides:
         algos.append(("mbvd_set", "mbvd", {**common, **overrides}))
     for _, algo, sets in algos:
@@ -227,7 +238,8 @@ def main(argv=None):
             print(name, sfx or "default", row, flush=True)
             rows.update({f"{k}{sfx}": v for k, v in row.items()})
         grad_s = {name: rows[f"{name}_value_and_grad_s{sfx}"] for name, _, _ in algos}
-        rows[f"mbvd_over_qmix_grad{sfx}"] = grad_s["mbvd"] / grad_s["qmix"]
+        if len(args.algos) == 2:
+            rows[f"mbvd_over_qmix_grad{sfx}"] = grad_s["mbvd"] / grad_s["qmix"]
         if overrides:
             rows[f"mbvd_set_over_mbvd_grad{sfx}"] = grad_s["mbvd_set"] / grad_s["mbvd"]
     print(json.dumps(rows, indent=1))

@@ -212,16 +212,18 @@ case "${1:-env}" in
       --epsilon 1.0 0.0 --iterations 6
     ;;
   horizon)
-    # At most 7.5 minutes (three of 150 s): the adaptive horizon's update against fixed k = 3 (its
-    # goal: at most 1.3x), the MBVD gradient at the reproduction's batch with TD(lambda)
-    # targets, for one seed and vmapped over 5, with each uncertainty estimate at
-    # max_horizon 8 (mbvd_set_over_mbvd_grad in each JSON); halfcheetah_6x1, the hopper.
+    # At most 9 minutes (190 + 190 + 150 s): the adaptive horizon's update against fixed
+    # k = 3 (its goal: at most 1.3x), MBVD's gradient at the reproduction's batch with
+    # TD(lambda) targets, one seed, each uncertainty estimate at max_horizon 8
+    # (mbvd_set_over_mbvd_grad in each JSON); halfcheetah_6x1, then the hopper. MBVD
+    # only: on 2026-12-24 (H200) 150 s a bench with QMIX and 5 vmapped seeds as well
+    # timed QMIX and no MBVD (each variant compiles its own programs, at T = 1000).
     for est in error ensemble; do
-      bench "horizon_halfcheetah_$est" 150 profile_update --env halfcheetah_6x1 --unroll 8 \
-        --seeds 1 5 --set train.td_lambda=0.8 --mbvd-set mbvd.horizon_mode=adaptive \
+      bench "horizon_halfcheetah_$est" 190 profile_update --env halfcheetah_6x1 --unroll 8 \
+        --algos mbvd --set train.td_lambda=0.8 --mbvd-set mbvd.horizon_mode=adaptive \
         mbvd.max_horizon=8 "mbvd.horizon_estimate=$est"
     done
-    bench horizon_hopper_error 150 profile_update --env hopper_3x1 --unroll 8 --seeds 1 5 \
+    bench horizon_hopper_error 150 profile_update --env hopper_3x1 --unroll 8 --algos mbvd \
       --set train.td_lambda=0.8 --mbvd-set mbvd.horizon_mode=adaptive mbvd.max_horizon=8
     ;;
   unroll)

@@ -42,6 +42,12 @@ def run_script(script, *argv, cwd):
         ("rolling_collect.py", ["--epsilon", "1.5"], "--epsilon: 1.5 is not in [0, 1]"),
         ("rolling_collect.py", ["--scenario", "nosuch"], "--scenario nosuch: unknown scenario"),
         ("profile_update.py", ["--agent-scan", "nosuch"], "--agent-scan: unknown nosuch"),
+        ("profile_update.py", ["--algos", "vdn"], "--algos: unknown vdn; valid: qmix, mbvd"),
+        (
+            "profile_update.py",
+            ["--algos", "qmix", "--mbvd-set", "mbvd.max_horizon=8"],
+            "--algos must include mbvd",
+        ),
     ],
 )
 def test_bad_argument_is_one_line_exit_2(script, argv, needle, tmp_path, monkeypatch, capsys):
