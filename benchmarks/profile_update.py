@@ -12,10 +12,11 @@ loss forward, the MBVD loss forward, and value_and_grad of both losses (the
 update minus the optimizer, which is negligible), with XLA's scratch memory
 of each gradient. ``--algos mbvd`` leaves QMIX (and the unroll it is timed with)
 out: each configuration compiles its own programs, and a question about MBVD
-alone, such as the adaptive horizon's cost, need not wait for QMIX's. Per variant of the agent's time scan: `train.scan_unroll`
-values (`--unroll`), with `--remat` each also with `train.remat`, and each of
-the `train.target_scan` values given (`--target-scan`) and of the `train.agent_scan`
-values given (`--agent-scan`; keys of `hoisted` end `_hoisted`). The target parameters
+alone, such as the adaptive horizon's cost, need not wait for QMIX's. Per
+variant of the agent's time scan: `train.scan_unroll` values (`--unroll`), with
+`--remat` each also with `train.remat`, and each of the `train.target_scan`
+values given (`--target-scan`) and of the `train.agent_scan` values given
+(`--agent-scan`; keys of `hoisted` end `_hoisted`). The target parameters
 differ from the online ones and are not differentiated, as in an update.
 With ``--mbvd-set``, MBVD is timed a second time under those config overrides
 (keys ``mbvd_set_*``, and ``mbvd_set_over_mbvd_grad``: its gradient's time over

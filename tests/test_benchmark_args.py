@@ -42,6 +42,9 @@ def run_script(script, *argv, cwd):
         ("rolling_collect.py", ["--epsilon", "1.5"], "--epsilon: 1.5 is not in [0, 1]"),
         ("rolling_collect.py", ["--scenario", "nosuch"], "--scenario nosuch: unknown scenario"),
         ("profile_update.py", ["--agent-scan", "nosuch"], "--agent-scan: unknown nosuch"),
+        ("world_model_fit.py", ["--epsilon", "1.5"], "--epsilon: 1.5 is not in [0, 1]"),
+        ("world_model_fit.py", ["--episodes", "16", "8"], "--batch 32: more than the 16"),
+        ("world_model_fit.py", ["--set", "mbvd.nosuch=1"], "unknown key mbvd.nosuch"),
         ("profile_update.py", ["--algos", "vdn"], "--algos: unknown vdn; valid: qmix, mbvd"),
         (
             "profile_update.py",
