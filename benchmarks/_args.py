@@ -21,6 +21,11 @@ def positive_int(text: str) -> int:
     return value
 
 
+def add_overrides(parser: argparse.ArgumentParser, help: str) -> None:
+    """``--set KEY=VALUE ...`` (into ``args.sets``): config overrides, dotted keys."""
+    parser.add_argument("--set", nargs="+", default=[], dest="sets", metavar="KEY=VALUE", help=help)
+
+
 def _check_each(parser: argparse.ArgumentParser, flag: str, names, check) -> None:
     """Refuse the first name ``check`` raises ValueError for, with its first line."""
     for name in names:

@@ -38,7 +38,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
-from _args import check_choices, check_scenarios, positive_int
+from _args import add_overrides, check_choices, check_scenarios, positive_int
 from _timing import timed
 
 from mbvd_jax import build
@@ -149,13 +149,9 @@ def main(argv=None):
         help="also time MBVD under these config overrides (keys mbvd_set_*), e.g. "
         "mbvd.horizon_mode=adaptive mbvd.max_horizon=8",
     )
-    p.add_argument(
-        "--set",
-        nargs="+",
-        default=[],
-        dest="sets",
-        metavar="KEY=VALUE",
-        help="config overrides for every timed configuration, e.g. train.td_lambda=0.8 "
+    add_overrides(
+        p,
+        "config overrides for every timed configuration, e.g. train.td_lambda=0.8 "
         "(the reproduction runs' TD(lambda) targets)",
     )
     p.add_argument(

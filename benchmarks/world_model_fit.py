@@ -33,7 +33,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import optax
-from _args import check_scenarios, positive_int
+from _args import add_overrides, check_scenarios, positive_int
 
 from mbvd_jax import build
 from mbvd_jax import config as C
@@ -102,13 +102,23 @@ def wm_loss(wm_params, params, inputs, key, learner, hp):
         key,
         hp,
     )
-    return world_model_loss(aux, hp), metrics
+    return world_model_loss(aux, hp), {**metrics, **{f"loss_{k}": v for k, v in aux.items()}}
 
 
-def forecast_row(metrics) -> dict:
-    """``prior_err``, ``still`` and their ratio from one batch's metrics."""
+# Besides the forecast's error: the latents' scale and spread, and each loss term.
+SCALES = ("latent_norm", "post_std", "prior_std")
+TERMS = ("loss_rc", "loss_rc_prior", "loss_kl_prior_std", "loss_kl_balance")
+
+
+def forecast_row(metrics, extra=()) -> dict:
+    """``prior_err``, ``still`` and their ratio from one batch's metrics, with ``extra``."""
     prior, still = float(metrics["prior_err"]), float(metrics["imagine_still_1"])
-    return {"prior_err": prior, "still": still, "ratio": prior / still}
+    return {
+        "prior_err": prior,
+        "still": still,
+        "ratio": prior / still,
+        **{k: float(metrics[k]) for k in extra},
+    }
 
 
 def main(argv=None):
@@ -128,14 +138,7 @@ def main(argv=None):
     p.add_argument("--batch", type=positive_int, default=32)
     p.add_argument("--epsilon", type=float, default=1.0, help="the collecting agent's epsilon")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--set",
-        nargs="+",
-        default=[],
-        dest="sets",
-        metavar="KEY=VALUE",
-        help="config overrides, e.g. mbvd.prior_residual=true mbvd.w_kl_std=0",
-    )
+    add_overrides(p, "config overrides, e.g. mbvd.prior_action_loss=mse mbvd.w_kl=0.1")
     p.add_argument("--json")
     args = p.parse_args(argv)
     check_scenarios(p, "--env", [args.env])
@@ -185,11 +188,10 @@ def main(argv=None):
     for i in range(args.steps + 1):
         if i % args.eval_every == 0 or i == args.steps:
             test = evaluate(wm_params, test_in)
-            row = {"step": i, "test": forecast_row(test)}
+            row = {"step": i, "test": forecast_row(test, SCALES + TERMS)}
             if last is not None:
                 row["train"] = forecast_row(last[1])
                 row["loss"] = float(last[0])
-            row["latent_norm"] = float(test["latent_norm"])
             rows.append(row)
             print(json.dumps(row), flush=True)
         if i < args.steps:
