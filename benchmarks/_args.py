@@ -26,6 +26,13 @@ def add_overrides(parser: argparse.ArgumentParser, help: str) -> None:
     parser.add_argument("--set", nargs="+", default=[], dest="sets", metavar="KEY=VALUE", help=help)
 
 
+def check_epsilons(parser: argparse.ArgumentParser, flag: str, values) -> None:
+    """Refuse an exploration rate outside [0, 1]."""
+    bad = [e for e in values if not 0.0 <= e <= 1.0]
+    if bad:
+        parser.error(f"{flag}: {bad[0]} is not in [0, 1]")
+
+
 def _check_each(parser: argparse.ArgumentParser, flag: str, names, check) -> None:
     """Refuse the first name ``check`` raises ValueError for, with its first line."""
     for name in names:

@@ -235,7 +235,7 @@ def main(argv=None):
             print(name, sfx or "default", row, flush=True)
             rows.update({f"{k}{sfx}": v for k, v in row.items()})
         grad_s = {name: rows[f"{name}_value_and_grad_s{sfx}"] for name, _, _ in algos}
-        if len(args.algos) == 2:
+        if {"qmix", "mbvd"} <= grad_s.keys():
             rows[f"mbvd_over_qmix_grad{sfx}"] = grad_s["mbvd"] / grad_s["qmix"]
         if overrides:
             rows[f"mbvd_set_over_mbvd_grad{sfx}"] = grad_s["mbvd_set"] / grad_s["mbvd"]

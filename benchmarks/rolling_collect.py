@@ -28,7 +28,14 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _args import check_profiles, check_scenarios, device_header, positive_int, write_json
+from _args import (
+    check_epsilons,
+    check_profiles,
+    check_scenarios,
+    device_header,
+    positive_int,
+    write_json,
+)
 
 from mbvd_jax import build
 from mbvd_jax import config as C
@@ -120,9 +127,7 @@ def main(argv=None):
     check_scenarios(p, "--scenario", [args.scenario])
     if args.physics:
         check_profiles(p, "--physics", [args.physics])
-    bad = [e for e in args.epsilon if not 0.0 <= e <= 1.0]
-    if bad:
-        p.error(f"--epsilon: {bad[0]} is not in [0, 1]")
+    check_epsilons(p, "--epsilon", args.epsilon)
     env, agent, params = setup(args.scenario, args.physics, args.seeds)
     header = device_header()
     rows = []

@@ -33,41 +33,33 @@ import sys
 import jax
 import jax.numpy as jnp
 import optax
-from _args import add_overrides, check_scenarios, positive_int
+from _args import add_overrides, check_epsilons, check_scenarios, positive_int
 
 from mbvd_jax import build
 from mbvd_jax import config as C
-from mbvd_jax.cli import OneLineParser, run_main
+from mbvd_jax.cli import OneLineParser, assemble_config, run_main
 from mbvd_jax.core.collect import collect
 from mbvd_jax.core.learner import (
     agent_forward,
+    normalized_states,
     slot_avail,
     time_major,
     valid_states,
     world_model_loss,
     world_model_terms,
 )
-from mbvd_jax.core.normalize import norm_init, norm_update, normalize
+from mbvd_jax.core.normalize import norm_init, norm_update
 from mbvd_jax.core.program import build_learner, init_params
 from mbvd_jax.core.state import hyper_from_config
 
 
-def fit_config(env_name: str, limit: int, overrides: dict) -> C.Config:
-    """MBVD on ``env_name`` with episodes of ``limit`` steps, then ``overrides``."""
-    data = {"algo": "mbvd", "env": {"name": env_name, "episode_limit": limit}}
-    for key, value in overrides.items():
-        data = C.set_dotted(data, key, value)
-    return C.from_dict(data)
-
-
-def frozen_inputs(learner, env, agent_params, episodes):
+def frozen_inputs(learner, agent_params, episodes):
     """The world model's inputs of ``episodes`` [E, ...] under a frozen agent, time-major:
-    the agent's hidden states are computed once (online = target: nothing moves them)."""
+    the agent's hidden states are computed once (online = target: nothing moves them),
+    the states standardised with the episodes' own statistics."""
     batch = time_major(episodes)
     norm = norm_update(norm_init(batch.state.shape[-1]), batch.state, valid_states(batch.filled))
-    obs_states = normalize(norm, batch.state)
-    global_raw = learner.global_from_state(batch.state)
-    states = obs_states if global_raw is batch.state else normalize(norm, global_raw)
+    obs_states, states = normalized_states(learner, norm, batch.state)
     actions = batch.actions.astype(jnp.int32)
     hs, qs, _, _ = agent_forward(learner, agent_params, agent_params, obs_states, actions)
     avail = slot_avail(learner, batch.avail, qs.shape[:-2])
@@ -142,13 +134,19 @@ def main(argv=None):
     p.add_argument("--json")
     args = p.parse_args(argv)
     check_scenarios(p, "--env", [args.env])
-    if not 0.0 <= args.epsilon <= 1.0:
-        p.error(f"--epsilon: {args.epsilon} is not in [0, 1]")
+    check_epsilons(p, "--epsilon", [args.epsilon])
     train_n, test_n = args.episodes
     if args.batch > train_n:
         p.error(f"--batch {args.batch}: more than the {train_n} training episodes")
-    overrides = dict(C.parse_assignment(text) for text in args.sets)
-    cfg = fit_config(args.env, args.episode_limit, overrides)
+    overrides = dict(C.parse_assignment(text) for text in args.sets)  # for the record
+    cfg = assemble_config(
+        env_name=args.env,
+        algo="mbvd",
+        config_files=[],
+        sets=[f"env.episode_limit={args.episode_limit}", *args.sets],
+        sweeps=[],
+        extra={},
+    )
     env = build.make_env(cfg)
     learner = build_learner(cfg, env)
     hp = hyper_from_config(cfg)
@@ -161,7 +159,7 @@ def main(argv=None):
             env, learner.agent, params["agent"], None, args.epsilon, k, train_n + test_n
         )
     )(k_collect)
-    inputs = jax.jit(lambda e: frozen_inputs(learner, env, params["agent"], e))(episodes)
+    inputs = jax.jit(lambda e: frozen_inputs(learner, params["agent"], e))(episodes)
     train_in = take(inputs, jnp.arange(train_n))
     test_in = take(inputs, jnp.arange(train_n, train_n + test_n))
 

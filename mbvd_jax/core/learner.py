@@ -186,6 +186,19 @@ def agent_forward(learner: Learner, params, target_params, states, actions):
     return hs[0], qs[0], hs[1], qs[1]
 
 
+def normalized_states(learner: Learner, norm, stored):
+    """The agents' and the mixer's views of stored states ``[..., S]``, standardised.
+
+    Agents gather from the observed state; the mixer and the world model read the
+    global state, the observed one clipped (walker2d's qvel). Both are standardised
+    with the statistics of the stored (observed) state (mbvd_jax/core/normalize.py).
+    """
+    obs_states = normalize(norm, stored)
+    global_raw = learner.global_from_state(stored)
+    # An env whose global state is the stored one returns its input: normalised once.
+    return obs_states, (obs_states if global_raw is stored else normalize(norm, global_raw))
+
+
 def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, learner: Learner):
     """Total loss of one batch and its metrics.
 
@@ -193,13 +206,7 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
       batch: sampled episodes, time-major: state [T+1, B, S] (observed states),
         actions [T, B, m], ...
     """
-    # Agents gather from the observed state; the mixer and the world model read the
-    # global state, the observed one clipped (walker2d's qvel). Both are standardised
-    # with the statistics of the stored (observed) state (mbvd_jax/core/normalize.py).
-    obs_states = normalize(norm, batch.state)
-    global_raw = learner.global_from_state(batch.state)
-    # An env whose global state is the stored one returns its input: normalised once.
-    states = obs_states if global_raw is batch.state else normalize(norm, global_raw)
+    obs_states, states = normalized_states(learner, norm, batch.state)
     actions = batch.actions.astype(jnp.int32)
     hs, qs, target_hs, target_qs = agent_forward(
         learner, params["agent"], target_params["agent"], obs_states, actions
