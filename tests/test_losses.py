@@ -186,8 +186,8 @@ def test_auto_scan_unroll_is_one_on_cpu_and_eight_elsewhere():
     assert build_learner(C.from_dict({"train": {"scan_unroll": 4}}), env).scan_unroll == 4
 
 
-# Each knob alone; the default suite runs only the combinations (an MBVD loss
-# compiles in ~20 s on 2 cores), which change the result if any one knob does.
+# Each knob alone and four combinations; the default suite runs two combinations (an
+# MBVD loss compiles in ~20 s on 2 cores), which change the result if any one knob does.
 # The reference: the cell's stacked scan without remat or unroll.
 REFERENCE_KNOBS = {"target_scan": "stacked", "agent_scan": "cell"}
 HOISTED = {"agent_scan": "hoisted"}
@@ -197,10 +197,18 @@ SPEED_KNOBS = [
     pytest.param({"target_scan": "paired"}, marks=pytest.mark.slow),
     pytest.param({"target_scan": "stacked", **HOISTED}, marks=pytest.mark.slow),
     pytest.param({"target_scan": "paired", **HOISTED}, marks=pytest.mark.slow),
-    {"target_scan": "stacked", "remat": True, "scan_unroll": 4},  # 4 does not divide T + 1
-    {"target_scan": "paired", "remat": True, "scan_unroll": 4},
+    pytest.param(
+        {"target_scan": "stacked", "remat": True, "scan_unroll": 4}, marks=pytest.mark.slow
+    ),
+    pytest.param(
+        {"target_scan": "paired", "remat": True, "scan_unroll": 4, **HOISTED},
+        marks=pytest.mark.slow,
+    ),
+    # By default two combinations that between them set every knob against the
+    # reference: the paired target scan, remat, an unroll of 4 (which does not divide
+    # T + 1) and the hoisted agent scan.
     {"target_scan": "stacked", "remat": True, "scan_unroll": 4, **HOISTED},
-    {"target_scan": "paired", "remat": True, "scan_unroll": 4, **HOISTED},
+    {"target_scan": "paired", "remat": True, "scan_unroll": 4},
 ]
 
 
