@@ -1,0 +1,13 @@
+# MBVD whose prior is trained by the balanced KL to the posterior alone: no
+# reconstruction of the prior's inputs from its sample and no KL(prior || N(0, I)),
+# the KL at a tenth so that the posterior does not collapse. On fixed halfcheetah
+# episodes (CPU, 3000 world-model steps) this is the one setting measured whose
+# prior forecasts better than "nothing changes" (0.54 of its error; the paper's
+# losses 3.2 times worse, docs/mbvd.md, "The world model on a latent space that
+# holds still"). Its effect on returns is not measured yet (docs/results.md).
+#   python -m mbvd_jax.train --env halfcheetah_6x1 --config configs/presets/mbvd_forecast.yaml
+algo: mbvd
+mbvd:
+  w_rc_prior: 0.0
+  w_kl: 0.1
+  w_kl_std: 0.0
