@@ -2,9 +2,10 @@
 # reconstruction of the prior's inputs from its sample and no KL(prior || N(0, I)),
 # the KL at a tenth so that the posterior does not collapse. On fixed halfcheetah
 # episodes (CPU, 3000 world-model steps) this is the one setting measured whose
-# prior forecasts better than "nothing changes" (0.54 of its error; the paper's
-# losses 3.2 times worse, docs/mbvd.md, "The world model on a latent space that
-# holds still"). Its effect on returns is not measured yet (docs/results.md).
+# prior forecasts better than "nothing changes": 0.54 and 0.55 of its error on
+# two seeds, where the paper's losses end 3.2 and 5.0 times worse (docs/mbvd.md,
+# "The world model on a latent space that holds still"). Its effect on returns is
+# not measured yet (docs/results.md, GPU plan item 5).
 #   python -m mbvd_jax.train --env halfcheetah_6x1 --config configs/presets/mbvd_forecast.yaml
 algo: mbvd
 mbvd:
