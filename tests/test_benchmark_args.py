@@ -259,3 +259,31 @@ def test_run_gpu_names_every_phase_in_its_usage_and_its_error():
     error = re.search(r"unknown phase '\$1'; phases: ([^\"]+)\"", text).group(1).split()
     assert "late" in phases and len(phases) > 20
     assert set(usage) == phases and set(error) == phases
+
+
+@pytest.mark.slow  # two short world-model fits on halfcheetah_6x1: about 2 minutes
+@pytest.mark.parametrize("residual", [False, True])
+def test_world_model_fit_reports_the_forecast_and_trains_the_world_model(tmp_path, residual):
+    """The fit's rows: ``ratio`` is ``prior_err / still``; a residual prior starts at
+    exactly "nothing changes" (ratio 1: its learned step starts at zero); 60 steps
+    of the world-model losses lower the held-out posterior reconstruction."""
+    out = tmp_path / "fit.json"
+    argv = ["--episode-limit", "10", "--episodes", "8", "4", "--batch", "4"]
+    argv += ["--steps", "60", "--eval-every", "30", "--json", str(out)]
+    if residual:
+        argv += ["--set", "mbvd.prior_residual=true"]
+    proc = run_script("world_model_fit.py", *argv, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(out.read_text())
+    rows = result["rows"]
+    assert [r["step"] for r in rows] == [0, 30, 60]
+    for row in rows:
+        test = row["test"]
+        assert test["ratio"] == pytest.approx(test["prior_err"] / test["still"])
+    first, last = rows[0]["test"], rows[-1]["test"]
+    if residual:
+        assert first["ratio"] == pytest.approx(1.0, abs=1e-6)
+    else:
+        assert first["ratio"] > 1.0  # an untrained prior is no forecast
+    assert last["loss_rc"] < 0.8 * first["loss_rc"]
+    assert result["set"] == ({"mbvd.prior_residual": True} if residual else {})
