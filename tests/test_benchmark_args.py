@@ -261,7 +261,7 @@ def test_run_gpu_names_every_phase_in_its_usage_and_its_error():
     assert set(usage) == phases and set(error) == phases
 
 
-@pytest.mark.slow  # two short world-model fits on halfcheetah_6x1: about 2 minutes
+@pytest.mark.slow  # two short world-model fits on halfcheetah_6x1: about a minute
 @pytest.mark.parametrize("residual", [False, True])
 def test_world_model_fit_reports_the_forecast_and_trains_the_world_model(tmp_path, residual):
     """The fit's rows: ``ratio`` is ``prior_err / still``; a residual prior starts at
