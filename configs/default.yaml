@@ -55,6 +55,8 @@ mbvd:  # imagination
   prior_residual: false
   # TD loss trains the prior through the rollout (paper); false keeps it a pure world model
   td_through_prior: true
+  # TD loss trains the posterior encoder through the rollout's start latents (paper); false: the encoder learns from the world-model losses alone and the TD loss trains the aggregator (and the prior, unless td_through_prior is false)
+  td_through_encoder: true
   # weight of the feasible-action loss (sweepable)
   w_fa: 1.0
   # fixed: every rollout imagines `horizon` steps (paper); adaptive: rollouts imagine `max_horizon` steps and each (episode, step) keeps those before its uncertainty estimate passes the threshold (docs/mbvd.md); mbvd only (one of fixed, adaptive)

@@ -72,9 +72,13 @@ def call_forward(wm, params, batch, spec, **kw):
     return world_model_forward(wm, params, q_fn, inputs, batch["key"], spec, **kw)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5, 6, 7))
-def _forward(wm, params, batch, mode, horizon, action_loss, prior_input, td_through_prior):
-    spec = RolloutSpec(mode, horizon, action_loss, prior_input, td_through_prior)
+@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5, 6, 7, 8))
+def _forward(
+    wm, params, batch, mode, horizon, action_loss, prior_input, td_through_prior, td_through_encoder
+):
+    spec = RolloutSpec(
+        mode, horizon, action_loss, prior_input, td_through_prior, td_through_encoder
+    )
     return call_forward(wm, params, batch, spec)
 
 
@@ -87,9 +91,20 @@ def forward(
     action_loss="ce",
     prior_input="sample",
     td_through_prior=True,
+    td_through_encoder=True,
 ):
     # Positional statics: jit caches a defaulted and an explicit keyword apart.
-    return _forward(wm, params, batch, mode, horizon, action_loss, prior_input, td_through_prior)
+    return _forward(
+        wm,
+        params,
+        batch,
+        mode,
+        horizon,
+        action_loss,
+        prior_input,
+        td_through_prior,
+        td_through_encoder,
+    )
 
 
 imagine = jax.jit(imagine_eager, static_argnums=(1, 2, 6))
@@ -288,6 +303,46 @@ def test_td_gradient_skips_the_prior_when_asked():
         strict=True,
     ):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("td_through_prior", [True, False])
+def test_td_gradient_skips_the_encoder_when_asked(td_through_prior):
+    wm, p = make_wm()
+    opts = dict(td_through_prior=td_through_prior, td_through_encoder=False)
+    norms = grad_norms(jax.jit(jax.grad(td_like(wm, make_batch(), "imagine", **opts)))(p))
+    assert group_norm(norms, "aggregator") > 0.0
+    assert group_norm(norms, "encoder") == 0.0 and group_norm(norms, "decoder") == 0.0
+    # The prior still learns from the TD loss through the rollout where asked: the
+    # rollout's steps after the first are its outputs.
+    assert (group_norm(norms, "prior_net") > 0.0) == td_through_prior
+    for a, b in zip(
+        jax.tree.leaves(forward(wm, p, make_batch())),
+        jax.tree.leaves(forward(wm, p, make_batch(), **opts)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_td_gradient_skips_the_encoder_in_the_real_latents_mode():
+    wm, p = make_wm()
+    loss = td_like(wm, make_batch(), "real_latents", td_through_encoder=False)
+    norms = grad_norms(jax.jit(jax.grad(loss))(p))
+    assert group_norm(norms, "aggregator") > 0.0
+    assert group_norm(norms, "encoder") == 0.0 and group_norm(norms, "prior") == 0.0
+
+
+@pytest.mark.parametrize("flag", [True, False])
+def test_the_config_sets_both_gradient_paths_of_the_rollout(flag):
+    from toy_env import CoordinationGame
+
+    from mbvd_jax import config as C
+    from mbvd_jax.core.learner import rollout_spec
+    from mbvd_jax.core.program import build_learner
+
+    mbvd = {"td_through_encoder": flag, "td_through_prior": not flag}
+    cfg = C.from_dict({"algo": "mbvd", "mbvd": mbvd})
+    spec = rollout_spec(build_learner(cfg, CoordinationGame(num_actions=4, episode_limit=5)))
+    assert spec.td_through_encoder is flag and spec.td_through_prior is (not flag)
 
 
 def test_td_gradient_in_real_modes():

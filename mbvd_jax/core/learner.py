@@ -63,6 +63,7 @@ class Learner:
     target_scan: str = "stacked"  # "stacked" or "paired" (agent_forward)
     agent_scan: str = "cell"  # "cell" or "hoisted" (agent_forward)
     adaptive: AdaptiveHorizon | None = None  # None: fixed horizon (mbvd_jax/core/horizon.py)
+    td_through_encoder: bool = True  # TD reaches the encoder through the start latents
     # Whether any run may have train.td_lambda > 0: only then does the loss run the
     # targets' reverse time scan (T more sequential steps per update); else the
     # one-step targets, the program as it was before the option existed.
@@ -275,6 +276,7 @@ def rollout_spec(learner: Learner) -> RolloutSpec:
         action_loss=learner.prior_action_loss,
         prior_input=learner.prior_input,
         td_through_prior=learner.td_through_prior,
+        td_through_encoder=learner.td_through_encoder,
         adaptive=learner.adaptive,
         per_run_horizon=learner.per_run_horizon,
     )

@@ -52,6 +52,10 @@ class RolloutSpec:
         same input the rollout feeds it).
       td_through_prior: whether gradients of ``s_roll`` reach the prior's weights through
         the rollout (the spec: yes).
+      td_through_encoder: whether gradients of ``s_roll`` reach the posterior encoder
+        through the start latents of the rollout (``imagine``) or the real latents
+        (``real_latents``) (the spec: yes). With both off the TD loss trains only the
+        aggregator, and the world model learns from its own losses.
       adaptive: the adaptive horizon's options (``imagine`` mode only; None: every rollout
         aggregates all ``horizon`` steps). With them each (episode, step) aggregates the
         steps before its uncertainty estimate passes the threshold (core/horizon.py).
@@ -65,6 +69,7 @@ class RolloutSpec:
     action_loss: str = "ce"
     prior_input: str = "sample"
     td_through_prior: bool = True
+    td_through_encoder: bool = True
     adaptive: AdaptiveHorizon | None = None
     per_run_horizon: bool = False
 
@@ -229,16 +234,21 @@ def rollout_sequence(wm_module, wm_params, q_fn, x: WorldModelInputs, real, vali
       ensemble's input, else None), ``errors`` the :func:`imagination_errors` triple
       (``imagine`` mode, else None).
     """
+    # Without td_through_encoder the aggregator's input starts from stop-gradient
+    # latents: the TD loss no longer moves the latent space the prior is asked to
+    # forecast (docs/mbvd.md). The imagination errors read sg(real) either way.
+    start = real if spec.td_through_encoder else sg(real)
     if spec.mode == "real_latents":
-        return future_window(real, spec.horizon, valid), None, None
+        return future_window(start, spec.horizon, valid), None, None
     if spec.mode == "real_states":
         return future_window(x.states, spec.horizon, valid), None, None
     # Without td_through_prior the rollout sees frozen copies of the world-model
-    # weights: gradients still reach the encoder through the start latents and the
-    # aggregator through seq, but not the prior's weights.
+    # weights: gradients still reach the encoder through the start latents (unless
+    # td_through_encoder is off) and the aggregator through seq, but not the prior's
+    # weights.
     params = wm_params if spec.td_through_prior else jax.tree.map(sg, wm_params)
     rolled = imagine(
-        params, wm_module, q_fn, real, x.h_online, x.avail, spec.horizon, x.q_online, spec.ensemble
+        params, wm_module, q_fn, start, x.h_online, x.avail, spec.horizon, x.q_online, spec.ensemble
     )
     seq, features = rolled if spec.ensemble else (rolled, None)
     return seq, features, imagination_errors(seq, real, valid, spec.horizon)

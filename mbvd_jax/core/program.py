@@ -146,6 +146,7 @@ def build_learner(cfg: Config, env) -> Learner:
         prior_action_loss=cfg.mbvd.prior_action_loss,
         prior_input=cfg.mbvd.prior_input,
         td_through_prior=cfg.mbvd.td_through_prior,
+        td_through_encoder=cfg.mbvd.td_through_encoder,
         slots=slots,
         scan_unroll=resolve_scan_unroll(cfg.train.scan_unroll, jax.default_backend()),
         remat=cfg.train.remat,
