@@ -4,8 +4,12 @@
 # episodes (CPU, 3000 world-model steps) this is the one setting measured whose
 # prior forecasts better than "nothing changes": 0.54 and 0.55 of its error on
 # two seeds, where the paper's losses end 3.2 and 5.0 times worse (docs/mbvd.md,
-# "The world model on a latent space that holds still"). Its effect on returns is
-# not measured yet (docs/results.md, GPU plan item 5).
+# "The world model on a latent space that holds still"). In training it does not
+# forecast: at 1M steps (halfcheetah, ten seeds, H200) its returns are level with
+# the paper's losses and its rollouts drift, the TD gradient through the rollout
+# moving the prior. With --set mbvd.td_through_prior=false as well, the forecast
+# improves through a CPU run (docs/mbvd.md, "The world model in training"); its
+# returns are GPU plan item 5 (docs/results.md).
 #   python -m mbvd_jax.train --env halfcheetah_6x1 --config configs/presets/mbvd_forecast.yaml
 algo: mbvd
 mbvd:
