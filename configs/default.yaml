@@ -55,7 +55,7 @@ mbvd:  # imagination
   prior_residual: false
   # TD loss trains the prior through the rollout (paper); false keeps it a pure world model
   td_through_prior: true
-  # TD loss trains the posterior encoder through the rollout's start latents (paper); false: the encoder learns from the world-model losses alone and the TD loss trains the aggregator (and the prior, unless td_through_prior is false)
+  # TD loss trains the posterior encoder through the rollout's start latents, or the real latents of qmix_ls (paper); false: the encoder learns from the world-model losses alone and, within the world model, the TD loss trains the aggregator (and the prior, unless td_through_prior is false)
   td_through_encoder: true
   # weight of the feasible-action loss (sweepable)
   w_fa: 1.0

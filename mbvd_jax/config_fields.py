@@ -148,9 +148,10 @@ class MBVDConfig:
     )
     td_through_encoder: bool = _f(
         True,
-        "TD loss trains the posterior encoder through the rollout's start latents (paper); "
-        "false: the encoder learns from the world-model losses alone and the TD loss trains "
-        "the aggregator (and the prior, unless td_through_prior is false)",
+        "TD loss trains the posterior encoder through the rollout's start latents, or the "
+        "real latents of qmix_ls (paper); false: the encoder learns from the world-model "
+        "losses alone and, within the world model, the TD loss trains the aggregator (and "
+        "the prior, unless td_through_prior is false)",
     )
     w_fa: float = _f(1.0, "weight of the feasible-action loss", sweep=True, low=0.0)
     horizon_mode: str = _f(

@@ -6,9 +6,9 @@
 # two seeds, where the paper's losses end 3.2 and 5.0 times worse (docs/mbvd.md,
 # "The world model on a latent space that holds still"). In training it does not
 # forecast: at 1M steps (halfcheetah, ten seeds, H200) its returns are level with
-# the paper's losses and its rollouts drift, the TD gradient through the rollout
-# moving the prior. With --set mbvd.td_through_prior=false as well, the forecast
-# improves through a CPU run (docs/mbvd.md, "The world model in training"); its
+# the paper's losses and its rollouts drift. On the CPU the TD gradient through
+# the rollout is what keeps its prior from forecasting: with --set
+# mbvd.td_through_prior=false as well, the forecast improves through a run (two seeds) (docs/mbvd.md, "The world model in training"); its
 # returns are GPU plan item 5 (docs/results.md).
 #   python -m mbvd_jax.train --env halfcheetah_6x1 --config configs/presets/mbvd_forecast.yaml
 algo: mbvd
