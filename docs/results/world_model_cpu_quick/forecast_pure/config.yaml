@@ -36,7 +36,7 @@ mbvd:
 train:
   seeds: 2
   seed: 0
-  total_steps: 150000
+  total_steps: 300000
   envs_per_seed: 1
   collect: episodes
   batch_size: 16

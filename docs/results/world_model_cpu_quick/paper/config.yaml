@@ -25,6 +25,7 @@ mbvd:
   w_kl_std: 1.0
   prior_residual: false
   td_through_prior: true
+  td_through_encoder: true
   w_fa: 1.0
   horizon_mode: fixed
   max_horizon: 8
@@ -35,7 +36,7 @@ mbvd:
 train:
   seeds: 2
   seed: 0
-  total_steps: 150000
+  total_steps: 300000
   envs_per_seed: 1
   collect: episodes
   batch_size: 16
