@@ -72,13 +72,8 @@ def call_forward(wm, params, batch, spec, **kw):
     return world_model_forward(wm, params, q_fn, inputs, batch["key"], spec, **kw)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5, 6, 7, 8))
-def _forward(
-    wm, params, batch, mode, horizon, action_loss, prior_input, td_through_prior, td_through_encoder
-):
-    spec = RolloutSpec(
-        mode, horizon, action_loss, prior_input, td_through_prior, td_through_encoder
-    )
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _forward(wm, params, batch, spec):
     return call_forward(wm, params, batch, spec)
 
 
@@ -93,18 +88,11 @@ def forward(
     td_through_prior=True,
     td_through_encoder=True,
 ):
-    # Positional statics: jit caches a defaulted and an explicit keyword apart.
-    return _forward(
-        wm,
-        params,
-        batch,
-        mode,
-        horizon,
-        action_loss,
-        prior_input,
-        td_through_prior,
-        td_through_encoder,
+    # The spec is the static argument: equal options give one compiled forward.
+    spec = RolloutSpec(
+        mode, horizon, action_loss, prior_input, td_through_prior, td_through_encoder
     )
+    return _forward(wm, params, batch, spec)
 
 
 imagine = jax.jit(imagine_eager, static_argnums=(1, 2, 6))

@@ -7,9 +7,10 @@
 # "The world model on a latent space that holds still"). In training it does not
 # forecast: at 1M steps (halfcheetah, ten seeds, H200) its returns are level with
 # the paper's losses and its rollouts drift. On the CPU the TD gradient through
-# the rollout is what keeps its prior from forecasting: with --set
-# mbvd.td_through_prior=false as well, the forecast improves through a run (two seeds) (docs/mbvd.md, "The world model in training"); its
-# returns are GPU plan item 5 (docs/results.md).
+# the rollout is what keeps its prior from forecasting: with
+# --set mbvd.td_through_prior=false as well, the forecast improves through a run
+# (two seeds; docs/mbvd.md, "The world model in training"). Its returns are GPU
+# plan item 5 (docs/results.md).
 #   python -m mbvd_jax.train --env halfcheetah_6x1 --config configs/presets/mbvd_forecast.yaml
 algo: mbvd
 mbvd:

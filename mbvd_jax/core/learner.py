@@ -57,13 +57,13 @@ class Learner:
     prior_action_loss: str
     prior_input: str
     td_through_prior: bool
+    td_through_encoder: bool
     slots: ActionSlots  # one discrete choice per joint (mbvd_jax/core/slots.py)
     scan_unroll: int = 1  # time steps per trip of the agent's time scan
     remat: bool = False  # recompute the agent scan's activations in the backward pass
     target_scan: str = "stacked"  # "stacked" or "paired" (agent_forward)
     agent_scan: str = "cell"  # "cell" or "hoisted" (agent_forward)
     adaptive: AdaptiveHorizon | None = None  # None: fixed horizon (mbvd_jax/core/horizon.py)
-    td_through_encoder: bool = True  # TD reaches the encoder through the start latents
     # Whether any run may have train.td_lambda > 0: only then does the loss run the
     # targets' reverse time scan (T more sequential steps per update); else the
     # one-step targets, the program as it was before the option existed.
