@@ -7,9 +7,14 @@
 #                           folder the caller gives the runs (--set run.compile_cache=...)
 #   save_compile_cache      packs that cache into $OUT/jax_cache.tar.xz.* (at most 2 parts;
 #                           past 30 MiB only the entries this call compiled)
-# Locally, replace .xla_cache/ with the parts a call brings back. JAX keys an entry by the
-# program, the jax version, the XLA flags and the device topology, so a stale entry is only
-# never read.
+#   merge_compile_cache DIR here, after a call: the parts it brought back (in DIR) merged
+#                           into .xla_cache/, the newest entries kept where the pack
+#                           passes $CARRY_CACHE_MIB (40: beside .whl's 21 MB, under the
+#                           64 MiB a call carries)
+# JAX keys an entry by the program, the jax version, the XLA flags and the device, so a
+# stale entry is only never read; an H100 compiled its own entries for programs an H200's
+# cache held (2026-12-24), so a call that packs only its own entries is merged, not copied,
+# to keep both cards'.
 JAX_CACHE=${JAX_CACHE:-/tmp/mbvd_jax_cache}
 RESTORED_AT=$JAX_CACHE.restored  # its time: when the carried entries were unpacked
 
@@ -48,4 +53,39 @@ save_compile_cache() {
   fi
   split -b 15M -d -a 1 "$JAX_CACHE.tar.xz" "$OUT/jax_cache.tar.xz."
   echo "compile cache: $count entries, $size bytes packed"
+}
+
+# _newest_first DIR: DIR's files, newest first (modification times survive tar).
+_newest_first() {
+  (cd "$1" && find . -type f -printf '%T@ %p\n' | sort -rn | cut -d' ' -f2-)
+}
+
+merge_compile_cache() {
+  local from=${1:?usage: merge_compile_cache DIR} src tmp count size drop
+  local cap=$((${CARRY_CACHE_MIB:-40} * 1024 * 1024))
+  tmp=$(mktemp -d) || return 1
+  mkdir -p "$tmp/cache"
+  # The returned parts unpack last: an entry in both is the call's.
+  for src in .xla_cache "$from"; do
+    compgen -G "$src/jax_cache.tar.xz.*" >/dev/null || continue
+    cat "$src"/jax_cache.tar.xz.* | tar -xJ -C "$tmp/cache" || { rm -rf "$tmp"; return 1; }
+  done
+  while :; do
+    _newest_first "$tmp/cache" >"$tmp/list"
+    count=$(wc -l <"$tmp/list")
+    if [ "$count" -eq 0 ]; then
+      echo "compile cache: no entries to merge"; rm -rf "$tmp"; return 0
+    fi
+    (cd "$tmp/cache" && XZ_OPT="-T0 -6" tar -cJ -T "$tmp/list" -f "$tmp/pack.tar.xz") \
+      || { rm -rf "$tmp"; return 1; }
+    size=$(stat -c %s "$tmp/pack.tar.xz")
+    [ "$size" -le "$cap" ] && break
+    # Too large: the oldest tenth goes (at least one entry), and the rest is packed again.
+    drop=$((count / 10 > 0 ? count / 10 : 1))
+    tail -n "$drop" "$tmp/list" | (cd "$tmp/cache" && xargs -d '\n' rm -f)
+  done
+  mkdir -p .xla_cache && rm -f .xla_cache/jax_cache.tar.xz.*
+  split -b 15M -d -a 1 "$tmp/pack.tar.xz" .xla_cache/jax_cache.tar.xz.
+  echo "compile cache: $count entries, $size bytes packed in .xla_cache/"
+  rm -rf "$tmp"
 }

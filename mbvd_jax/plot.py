@@ -153,7 +153,9 @@ def draw_curves(
         )
         ax.fill_between(c.steps, c.low, c.high, color=line.get_color(), alpha=0.2, linewidth=0)
         for steps, values in c.runs if seed_lines else ():
-            ax.plot(steps, values, color=line.get_color(), alpha=0.3, linewidth=0.6)
+            # A seed of one evaluation is a point, which a line alone would not draw.
+            marker = "." if len(steps) == 1 else None
+            ax.plot(steps, values, color=line.get_color(), alpha=0.3, linewidth=0.6, marker=marker)
     # One dash pattern per reference, so two lines at similar returns stay apart.
     for (label, value), style in zip(references, itertools.cycle(("--", ":", "-.")), strict=False):
         ax.axhline(value, color="0.3", linestyle=style, linewidth=1, label=label)

@@ -101,13 +101,18 @@ def evaluation_grid(steps: Sequence[np.ndarray]) -> np.ndarray:
     evaluation (its last point). The runs of one program collect the same number
     of episodes between evaluations, so a seed whose episodes last longer makes
     more env steps: past the earliest last evaluation, that seed's value would
-    be one it scored with fewer env steps than the point's.
+    be one it scored with fewer env steps than the point's. Where a seed's last
+    evaluation comes before another's first (one evaluation each, made at unequal
+    steps), the one point is the latest first evaluation, so that every seed has a
+    value there.
     """
     count = min(len(s) for s in steps)
     grid = np.max([np.asarray(s[:count], dtype=np.float64) for s in steps], axis=0)
     until = min(float(s[-1]) for s in steps)
     kept = grid[grid <= until]
-    if not len(kept) or kept[-1] < until:
+    if not len(kept):
+        return grid[:1]
+    if kept[-1] < until:
         kept = np.append(kept, until)
     return kept
 

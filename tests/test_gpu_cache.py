@@ -100,3 +100,65 @@ def test_a_cache_past_the_cap_on_its_own_is_not_saved(tmp_path):
     said = cache_call("save_compile_cache", tree, tmp_path / "gpu", out, 1)
     assert "over the 1 MiB that may come back; not saved" in said
     assert list(out.iterdir()) == []
+
+
+def merge_call(tree, returned, cap_mib=40):
+    env = {**os.environ, "CARRY_CACHE_MIB": str(cap_mib)}
+    done = subprocess.run(
+        ["bash", "-c", f"source {SCRIPT}; merge_compile_cache {returned}"],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def carried(tree, tmp_path, name):
+    """The entries a next call would restore from the tree's .xla_cache/."""
+    cache_call("restore_compile_cache", tree, tmp_path / name, tmp_path)
+    return entries(tmp_path / name)
+
+
+def test_a_merge_keeps_the_carried_entries_and_the_returned_ones(tmp_path):
+    tree, out = tmp_path / "tree", tmp_path / "out"
+    tree.mkdir(), out.mkdir()
+    carried_before = {"h200-chunk": os.urandom(100 << 10), "shared": b"old"}
+    fill(tmp_path / "gpu1", carried_before)
+    cache_call("save_compile_cache", tree, tmp_path / "gpu1", out)
+    bring_back(out, tree)
+    returned = {"h100-chunk": os.urandom(100 << 10), "shared": b"new"}
+    fill(tmp_path / "gpu2", returned)
+    cache_call("save_compile_cache", tree, tmp_path / "gpu2", out)
+    assert "3 entries" in merge_call(tree, out)
+    # An entry in both is the returned call's.
+    assert carried(tree, tmp_path, "gpu3") == {**carried_before, **returned}
+
+
+def test_a_merge_past_the_cap_drops_the_oldest_entries(tmp_path):
+    tree, out = tmp_path / "tree", tmp_path / "out"
+    tree.mkdir(), out.mkdir()
+    old = {"old-entry": os.urandom(600 << 10)}
+    fill(tmp_path / "gpu1", old)
+    os.utime(tmp_path / "gpu1" / "old-entry", (1e9, 1e9))
+    cache_call("save_compile_cache", tree, tmp_path / "gpu1", out)
+    bring_back(out, tree)
+    new = {"new-entry": os.urandom(600 << 10)}
+    fill(tmp_path / "gpu2", new)
+    cache_call("save_compile_cache", tree, tmp_path / "gpu2", out)
+    # Random bytes do not compress: both pass 1 MiB, the newer alone does not.
+    assert "1 entries" in merge_call(tree, out, cap_mib=1)
+    assert carried(tree, tmp_path, "gpu3") == new
+
+
+def test_a_merge_with_nothing_returned_keeps_the_carried_cache(tmp_path):
+    tree, out = tmp_path / "tree", tmp_path / "out"
+    tree.mkdir(), out.mkdir()
+    files = {"entry": os.urandom(10 << 10)}
+    fill(tmp_path / "gpu1", files)
+    cache_call("save_compile_cache", tree, tmp_path / "gpu1", out)
+    bring_back(out, tree)
+    assert "1 entries" in merge_call(tree, tmp_path / "empty")
+    assert carried(tree, tmp_path, "gpu2") == files

@@ -105,6 +105,13 @@ def test_grid_takes_each_seeds_last_evaluation_at_or_before_a_point():
     np.testing.assert_array_equal(
         report.align(*a, np.array([99.0, 100, 299, 1000])), [np.nan, 1, 2, 3]
     )
+    # One evaluation each at unequal steps: the earliest last evaluation (267) comes
+    # before the latest first (295); the one point is 295, where every seed has one.
+    once = [np.array([267.0]), np.array([272.0]), np.array([295.0])]
+    grid = report.evaluation_grid(once)
+    np.testing.assert_array_equal(grid, [295])
+    values = [report.align(s, np.array([float(i)]), grid) for i, s in enumerate(once)]
+    np.testing.assert_array_equal(np.concatenate(values), [0, 1, 2])
 
 
 def test_runs_evaluated_on_other_intervals_meet_at_the_same_steps(tmp_path):
