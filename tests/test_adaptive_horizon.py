@@ -320,10 +320,14 @@ def fixed_mode_case():
     return (digest, len(tree)), values
 
 
+# Diagnostics added since, outside the loss (tests/test_losses.py checks their values).
+DIAGNOSTICS_SINCE = {"q_tot_agg_swap", "q_tot_state_swap"}
+
+
 def test_fixed_mode_is_unchanged():
-    """Same parameter tree, loss, metrics (no new ones) and gradient as before."""
+    """Same parameter tree, loss, metrics (no new ones but diagnostics) and gradient."""
     tree, values = fixed_mode_case()
     assert tree == GOLDEN_TREE
-    assert set(values) == set(GOLDEN)
+    assert set(values) == set(GOLDEN) | DIAGNOSTICS_SINCE
     for name, want in GOLDEN.items():
         np.testing.assert_allclose(values[name], want, rtol=1e-6, err_msg=name)

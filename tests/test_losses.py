@@ -301,3 +301,62 @@ def test_mixer_reads_the_global_state_and_agents_the_observed_state(algo):
     assert float(loss(flat, moved_outside)) == base
     assert float(loss(flat, moved_inside)) != base
     assert float(loss(params["agent"], moved_outside)) != float(loss(params["agent"], state))
+
+
+class _LinearMixer:
+    """Q_tot = sum of utilities + input . w: a mixer whose dependence on each input is w."""
+
+    def apply(self, params, chosen, mixer_in):
+        return chosen.sum(-1) + mixer_in @ params["w"]
+
+
+def test_mixer_input_effect_by_hand():
+    from mbvd_jax.core.learner import mixer_input_effect
+
+    # T = 2, B = 3, a state of 1 feature and an aggregate of 1; w: state 1, aggregate 2.
+    params = {"w": jnp.array([1.0, 2.0])}
+    chosen = jnp.zeros((2, 3, 2))
+    states = jnp.array([[[0.0], [1.0], [3.0]], [[0.0], [2.0], [2.0]], [[9.0], [9.0], [9.0]]])
+    agg = jnp.array([[[1.0], [0.0], [0.0]], [[0.0], [1.0], [4.0]], [[9.0], [9.0], [9.0]]])
+    mixer = _LinearMixer()
+    q_tot = mixer.apply(params, chosen, jnp.concatenate([states[:-1], agg[:-1]], -1))
+    # Episode 2 ends after t = 0: its t = 1 is padding, so it and its neighbour
+    # (episode 0, which reads episode 2's inputs when rolled) count only at t = 0.
+    mask = jnp.array([[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]])
+    out = mixer_input_effect(mixer, params, chosen, states, agg, q_tot, mask)
+    # Rolled by one: episode b reads episode b-1's (b = 0 reads episode 2's).
+    # t = 0, aggregates (1, 0, 0) -> (0, 1, 0): changes 2 * (1, 1, 0);
+    # t = 1, (0, 1, .) -> (., 0, .): episode 1 only, 2 * 1. Mean over 4 steps: 6 / 4.
+    assert float(out["q_tot_agg_swap"]) == pytest.approx(6.0 / 4.0)
+    # t = 0, states (0, 1, 3) -> (3, 0, 1): changes 3, 1, 2; t = 1, episode 1: 2 -> 0.
+    assert float(out["q_tot_state_swap"]) == pytest.approx(8.0 / 4.0)
+    # An aggregate the mixer ignores moves nothing, whatever the state does.
+    blind = {"w": jnp.array([1.0, 0.0])}
+    q_blind = mixer.apply(blind, chosen, jnp.concatenate([states[:-1], agg[:-1]], -1))
+    out = mixer_input_effect(mixer, blind, chosen, states, agg, q_blind, mask)
+    assert float(out["q_tot_agg_swap"]) == 0.0 and float(out["q_tot_state_swap"]) > 0
+
+
+@pytest.mark.parametrize("algo", ["mbvd", "qmix_rs", "qmix"])
+def test_the_mixer_input_effect_is_logged_where_there_is_an_aggregate(algo):
+    env = CoordinationGame(num_actions=4, episode_limit=4)
+    cfg = C.from_dict({"algo": algo})
+    learner = build_learner(cfg, env)
+    params = init_params(learner, env, jax.random.key(0))
+    rng = np.random.default_rng(0)
+    batch = Episode(
+        state=jnp.asarray(rng.standard_normal((5, 4, 4)), jnp.float32),
+        actions=jnp.asarray(rng.integers(0, 4, (4, 4, 2)), jnp.uint8),
+        reward=jnp.asarray(rng.standard_normal((4, 4)), jnp.float32),
+        terminated=jnp.zeros((4, 4), bool),
+        filled=jnp.ones((4, 4), bool),
+    )
+    hp = hyper_from_config(cfg)
+    _, metrics = jax.jit(lambda p: loss_fn(p, p, batch, None, hp, jax.random.key(1), learner))(
+        params
+    )
+    if algo == "qmix":
+        assert "q_tot_agg_swap" not in metrics
+    else:
+        # Untrained mixers read both halves of their input.
+        assert float(metrics["q_tot_agg_swap"]) > 0 and float(metrics["q_tot_state_swap"]) > 0

@@ -246,6 +246,12 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     td = td_loss(q_tot, y, mask)
     metrics["loss_td"] = td
     metrics["q_tot_mean"] = masked_mean(q_tot, mask)
+    if s_roll is not None:
+        metrics.update(
+            mixer_input_effect(
+                learner.mixer, params["mixer"], chosen, states, s_roll, q_tot, mask
+            )
+        )
     return td + aux_total, metrics
 
 
@@ -338,6 +344,37 @@ def mixer_states(states, s_roll):
     """The mixer's state: the global state, with the rollout aggregate concatenated
     where the algorithm has one (MBVD: concat(s_t, s_roll_t)) [T+1, B, S or 2S]."""
     return states if s_roll is None else jnp.concatenate([states, s_roll], axis=-1)
+
+
+def mixer_input_effect(mixer, mixer_params, chosen, states, s_roll, q_tot, mask):
+    """How much Q_tot depends on each half of the mixer's input (diagnostics, no gradient).
+
+    Each episode's aggregate, or its state, is replaced by the next episode's of the
+    batch at the same step (the batch rolled by one along B), the rest kept; the mean
+    absolute change of Q_tot over the steps filled in both episodes. An aggregate the
+    mixer ignores reads 0 in ``q_tot_agg_swap`` whatever the state reads in
+    ``q_tot_state_swap``; both are 0 for a batch of one episode.
+
+    Args:
+      chosen: ``[T, B, n]`` the chosen actions' utilities; ``states``: ``[T+1, B, S]``
+        the mixer's view of the global states; ``s_roll``: ``[T+1, B, S']`` the
+        aggregate; ``q_tot``: ``[T, B]`` the mixer's output on them; ``mask``: ``[T, B]``.
+    Returns:
+      ``{"q_tot_agg_swap", "q_tot_state_swap"}``: scalars.
+    """
+    sg = jax.lax.stop_gradient
+    params, chosen, q_tot = sg(mixer_params), sg(chosen), sg(q_tot)
+    state, agg = sg(states[:-1]), sg(s_roll[:-1])
+    both = mask * jnp.roll(mask, 1, axis=1)
+
+    def change(state_in, agg_in):
+        swapped = mixer.apply(params, chosen, mixer_states(state_in, agg_in))
+        return masked_mean(jnp.abs(swapped - q_tot), both)
+
+    return {
+        "q_tot_agg_swap": change(state, jnp.roll(agg, 1, axis=1)),
+        "q_tot_state_swap": change(jnp.roll(state, 1, axis=1), agg),
+    }
 
 
 def sample_step(ts: TrainState, learner: Learner):
