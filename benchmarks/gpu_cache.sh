@@ -8,9 +8,9 @@
 #   save_compile_cache      packs that cache into $OUT/jax_cache.tar.xz.* (at most 2 parts;
 #                           past 30 MiB only the entries this call compiled)
 #   merge_compile_cache DIR here, after a call: the parts it brought back (in DIR) merged
-#                           into .xla_cache/, the newest entries kept where the pack
-#                           passes $CARRY_CACHE_MIB (40: beside .whl's 21 MB, under the
-#                           64 MiB a call carries)
+#                           into .xla_cache/; where the pack passes $CARRY_CACHE_MIB (40:
+#                           beside .whl's 21 MB, under the 64 MiB a call carries) the
+#                           autotune results go before the programs, the oldest first
 # JAX keys an entry by the program, the jax version, the XLA flags and the device, so a
 # stale entry is only never read; an H100 compiled its own entries for programs an H200's
 # cache held (2026-12-24), so a call that packs only its own entries is merged, not copied,
@@ -55,9 +55,13 @@ save_compile_cache() {
   echo "compile cache: $count entries, $size bytes packed"
 }
 
-# _newest_first DIR: DIR's files, newest first (modification times survive tar).
-_newest_first() {
-  (cd "$1" && find . -type f -printf '%T@ %p\n' | sort -rn | cut -d' ' -f2-)
+# _keep_order DIR: DIR's files, the first to keep first: the compiled programs (files at
+# the top), newest first, then what lies in folders (XLA's per-fusion autotune results,
+# most of the files but useful only where a program is compiled again), newest first.
+# Modification times survive tar; they are when an entry was written, not last read.
+_keep_order() {
+  (cd "$1" && find . -maxdepth 1 -type f -printf '%T@ %p\n' | sort -rn | cut -d' ' -f2- \
+    && find . -mindepth 2 -type f -printf '%T@ %p\n' | sort -rn | cut -d' ' -f2-)
 }
 
 merge_compile_cache() {
@@ -71,7 +75,7 @@ merge_compile_cache() {
     cat "$src"/jax_cache.tar.xz.* | tar -xJ -C "$tmp/cache" || { rm -rf "$tmp"; return 1; }
   done
   while :; do
-    _newest_first "$tmp/cache" >"$tmp/list"
+    _keep_order "$tmp/cache" >"$tmp/list"
     count=$(wc -l <"$tmp/list")
     if [ "$count" -eq 0 ]; then
       echo "compile cache: no entries to merge"; rm -rf "$tmp"; return 0
@@ -80,7 +84,7 @@ merge_compile_cache() {
       || { rm -rf "$tmp"; return 1; }
     size=$(stat -c %s "$tmp/pack.tar.xz")
     [ "$size" -le "$cap" ] && break
-    # Too large: the oldest tenth goes (at least one entry), and the rest is packed again.
+    # Too large: the last tenth of that order goes (at least one entry); pack again.
     drop=$((count / 10 > 0 ? count / 10 : 1))
     tail -n "$drop" "$tmp/list" | (cd "$tmp/cache" && xargs -d '\n' rm -f)
   done

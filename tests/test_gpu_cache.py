@@ -162,3 +162,19 @@ def test_a_merge_with_nothing_returned_keeps_the_carried_cache(tmp_path):
     bring_back(out, tree)
     assert "1 entries" in merge_call(tree, tmp_path / "empty")
     assert carried(tree, tmp_path, "gpu2") == files
+
+
+def test_a_merge_past_the_cap_drops_autotune_results_before_programs(tmp_path):
+    tree, out = tmp_path / "tree", tmp_path / "out"
+    tree.mkdir(), out.mkdir()
+    # An old program and newer autotune results: the program stays, the results go.
+    files = {
+        "jit_chunk-old": os.urandom(700 << 10),
+        "xla_gpu_per_fusion_autotune_cache_dir/a/fusion-1": os.urandom(400 << 10),
+        "xla_gpu_per_fusion_autotune_cache_dir/a/fusion-2": os.urandom(400 << 10),
+    }
+    fill(tmp_path / "gpu1", files)
+    os.utime(tmp_path / "gpu1" / "jit_chunk-old", (1e9, 1e9))
+    cache_call("save_compile_cache", tree, tmp_path / "gpu1", out)
+    assert "1 entries" in merge_call(tree, out, cap_mib=1)
+    assert carried(tree, tmp_path, "gpu2") == {"jit_chunk-old": files["jit_chunk-old"]}
