@@ -248,9 +248,7 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     metrics["q_tot_mean"] = masked_mean(q_tot, mask)
     if s_roll is not None:
         metrics.update(
-            mixer_input_effect(
-                learner.mixer, params["mixer"], chosen, states, s_roll, q_tot, mask
-            )
+            mixer_input_effect(learner.mixer, params["mixer"], chosen, states, s_roll, q_tot, mask)
         )
     return td + aux_total, metrics
 
