@@ -15,23 +15,24 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def cache_call(function, tree, cache, out, cap_mib=30):
-    env = {
-        **os.environ,
-        "JAX_CACHE": str(cache),
-        "OUT": str(out),
-        "JAX_CACHE_CAP_MIB": str(cap_mib),
-    }
+def script_call(command, tree, **env):
+    """``command`` run in ``tree`` with the script sourced and ``env`` set; its output."""
     done = subprocess.run(
-        ["bash", "-c", f"source {SCRIPT}; {function}"],
+        ["bash", "-c", f"source {SCRIPT}; {command}"],
         cwd=tree,
-        env=env,
+        env={**os.environ, **env},
         capture_output=True,
         text=True,
         timeout=60,
     )
     assert done.returncode == 0, done.stderr
     return done.stdout
+
+
+def cache_call(function, tree, cache, out, cap_mib=30):
+    return script_call(
+        function, tree, JAX_CACHE=str(cache), OUT=str(out), JAX_CACHE_CAP_MIB=str(cap_mib)
+    )
 
 
 def entries(cache):
@@ -103,17 +104,7 @@ def test_a_cache_past_the_cap_on_its_own_is_not_saved(tmp_path):
 
 
 def merge_call(tree, returned, cap_mib=40):
-    env = {**os.environ, "CARRY_CACHE_MIB": str(cap_mib)}
-    done = subprocess.run(
-        ["bash", "-c", f"source {SCRIPT}; merge_compile_cache {returned}"],
-        cwd=tree,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert done.returncode == 0, done.stderr
-    return done.stdout
+    return script_call(f"merge_compile_cache {returned}", tree, CARRY_CACHE_MIB=str(cap_mib))
 
 
 def carried(tree, tmp_path, name):
