@@ -109,6 +109,8 @@ train:  # training
   grad_clip: 10.0
   # discount (sweepable)
   gamma: 0.99
+  # factor on the rewards in the TD targets; 1 is the paper's unscaled rewards. Q values and the TD loss are then in scaled units (returns in metrics.csv stay the env's); with MBVD it sets the TD loss's weight against the world model's in their one clipped gradient (sweepable)
+  reward_scale: 1.0
   # TD(lambda) targets over the stored episode: 0 is the paper's one-step target, 1 the discounted return to the episode's end (bootstrapped there) (sweepable)
   td_lambda: 0.0
   # hard target update interval in episodes (sweepable)

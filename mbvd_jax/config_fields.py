@@ -273,6 +273,16 @@ class TrainConfig:
     rms_eps: float = _f(1e-5, "RMSProp epsilon", low=0.0, low_open=True)
     grad_clip: float = _f(10.0, "global-norm gradient clip", sweep=True, low=0.0, low_open=True)
     gamma: float = _f(0.99, "discount", sweep=True, low=0.0, high=1.0)
+    reward_scale: float = _f(
+        1.0,
+        "factor on the rewards in the TD targets; 1 is the paper's unscaled rewards. "
+        "Q values and the TD loss are then in scaled units (returns in metrics.csv stay "
+        "the env's); with MBVD it sets the TD loss's weight against the world model's "
+        "in their one clipped gradient",
+        sweep=True,
+        low=0.0,
+        low_open=True,
+    )
     td_lambda: float = _f(
         0.0,
         "TD(lambda) targets over the stored episode: 0 is the paper's one-step target, "

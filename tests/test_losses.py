@@ -360,3 +360,32 @@ def test_the_mixer_input_effect_is_logged_where_there_is_an_aggregate(algo):
     else:
         # Untrained mixers read both halves of their input.
         assert float(metrics["q_tot_agg_swap"]) > 0 and float(metrics["q_tot_state_swap"]) > 0
+
+
+def test_reward_scale_scales_the_rewards_in_the_targets_only():
+    # VDN with every parameter zero: Q_tot and its bootstrapped values are 0, so the
+    # targets are the scaled rewards alone.
+    env = CoordinationGame(num_actions=3, episode_limit=2)
+    losses = {}
+    for scale in (1.0, 0.1):
+        cfg = C.from_dict({"algo": "vdn", "train": {"gamma": 0.5, "reward_scale": scale}})
+        learner = build_learner(cfg, env)
+        params = jax.tree.map(jnp.zeros_like, init_params(learner, env, jax.random.key(0)))
+        batch = Episode(
+            state=jnp.zeros((3, 1, 4)),
+            actions=jnp.zeros((2, 1, 2), jnp.uint8),
+            reward=jnp.array([[10.0], [20.0]]),
+            terminated=jnp.array([[0], [1]], bool),
+            filled=jnp.ones((2, 1), bool),
+        )
+        hp = hyper_from_config(cfg)
+        _, metrics = jax.jit(
+            lambda p, b, hp=hp, learner=learner: loss_fn(
+                p, p, b, None, hp, jax.random.key(1), learner
+            )
+        )(params, batch)
+        losses[scale] = float(metrics["loss_td"])
+    # Zero parameters: every Q is 0, so the targets are the scaled rewards and the TD
+    # loss their mean square: (10^2 + 20^2) / 2 unscaled, (1^2 + 2^2) / 2 at 0.1.
+    assert losses[1.0] == pytest.approx(250.0)
+    assert losses[0.1] == pytest.approx(2.5)

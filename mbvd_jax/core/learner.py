@@ -236,12 +236,13 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
         target_params["mixer"], target_chosen, jax.lax.stop_gradient(mixer_state[1:])
     )
     terminated = batch.terminated.astype(jnp.float32)
+    reward = batch.reward * hp.reward_scale
     if learner.td_lambda:
         y = lambda_targets(
-            batch.reward, terminated, next_q_tot, hp.gamma, hp.td_lambda, learner.scan_unroll
+            reward, terminated, next_q_tot, hp.gamma, hp.td_lambda, learner.scan_unroll
         )
     else:
-        y = td_targets(batch.reward, terminated, next_q_tot, hp.gamma)
+        y = td_targets(reward, terminated, next_q_tot, hp.gamma)
     mask = batch.filled.astype(jnp.float32)
     td = td_loss(q_tot, y, mask)
     metrics["loss_td"] = td

@@ -22,6 +22,7 @@ class HyperParams:
     lr: jnp.ndarray
     grad_clip: jnp.ndarray
     gamma: jnp.ndarray
+    reward_scale: jnp.ndarray
     td_lambda: jnp.ndarray
     target_update_episodes: jnp.ndarray
     eps_start: jnp.ndarray
@@ -43,6 +44,7 @@ HYPER_SECTIONS = {
     "lr": "train",
     "grad_clip": "train",
     "gamma": "train",
+    "reward_scale": "train",
     "td_lambda": "train",
     "target_update_episodes": "train",
     "eps_start": "train",
