@@ -8,9 +8,10 @@
 #   save_compile_cache      packs that cache into $OUT/jax_cache.tar.xz.* (at most 2 parts;
 #                           past 30 MiB only the entries this call compiled)
 #   merge_compile_cache DIR here, after a call: the parts it brought back (in DIR) merged
-#                           into .xla_cache/; where the pack passes $CARRY_CACHE_MIB (40:
-#                           beside .whl's 21 MB, under the 64 MiB a call carries) the
-#                           autotune results go before the programs, the oldest first
+#                           into .xla_cache/; where the pack passes what a call can carry
+#                           beside the rest (the 64 MiB that travel, less the checkout's
+#                           files, .whl and 2 MiB to spare; $CARRY_CACHE_MIB overrides)
+#                           the autotune results go before the programs, the oldest first
 # JAX keys an entry by the program, the jax version, the XLA flags and the device, so a
 # stale entry is only never read; an H100 compiled its own entries for programs an H200's
 # cache held (2026-12-24), so a call that packs only its own entries is merged, not copied,
@@ -64,9 +65,23 @@ _keep_order() {
     && find . -mindepth 2 -type f -printf '%T@ %p\n' | sort -rn | cut -d' ' -f2-)
 }
 
+# _carry_room: the bytes a carried cache may take: 64 MiB travel with a call, and the
+# checkout's tracked and unignored files and .whl travel too, with 2 MiB to spare.
+_carry_room() {
+  local used
+  used=$( { git ls-files -z; git ls-files -oz --exclude-standard; } \
+    | xargs -0 -r stat -c %s 2>/dev/null | awk '{s += $1} END {print s + 0}')
+  [ -d .whl ] && used=$((used + $(du -sb .whl | cut -f1)))
+  echo $(((64 - 2) * 1024 * 1024 - used))
+}
+
 merge_compile_cache() {
-  local from=${1:?usage: merge_compile_cache DIR} src tmp count size drop
-  local cap=$((${CARRY_CACHE_MIB:-40} * 1024 * 1024))
+  local from=${1:?usage: merge_compile_cache DIR} src tmp count size total need cap
+  if [ -n "${CARRY_CACHE_MIB:-}" ]; then
+    cap=$((CARRY_CACHE_MIB * 1024 * 1024))
+  else
+    cap=$(_carry_room)
+  fi
   tmp=$(mktemp -d) || return 1
   mkdir -p "$tmp/cache"
   # The returned parts unpack last: an entry in both is the call's.
@@ -84,12 +99,16 @@ merge_compile_cache() {
       || { rm -rf "$tmp"; return 1; }
     size=$(stat -c %s "$tmp/pack.tar.xz")
     [ "$size" -le "$cap" ] && break
-    # Too large: the last tenth of that order goes (at least one entry); pack again.
-    drop=$((count / 10 > 0 ? count / 10 : 1))
-    tail -n "$drop" "$tmp/list" | (cd "$tmp/cache" && xargs -d '\n' rm -f)
+    # Too large: from the end of that order go entries of about the excess in unpacked
+    # bytes, scaled by the pack's ratio (at least one entry); then pack again.
+    total=$(cd "$tmp/cache" && xargs -d '\n' stat -c %s <"$tmp/list" | awk '{s += $1} END {print s}')
+    need=$(((size - cap) * total / size + 1))
+    (cd "$tmp/cache" && tac "$tmp/list" | xargs -d '\n' stat -c '%s %n') \
+      | awk -v need="$need" '{print substr($0, index($0, " ") + 1); got += $1; if (got >= need) exit}' \
+      | (cd "$tmp/cache" && xargs -d '\n' rm -f)
   done
   mkdir -p .xla_cache && rm -f .xla_cache/jax_cache.tar.xz.*
   split -b 15M -d -a 1 "$tmp/pack.tar.xz" .xla_cache/jax_cache.tar.xz.
-  echo "compile cache: $count entries, $size bytes packed in .xla_cache/"
+  echo "compile cache: $count entries, $size bytes packed in .xla_cache/ (room $cap)"
   rm -rf "$tmp"
 }
