@@ -71,7 +71,7 @@ _carry_room() {
   local used
   used=$( { git ls-files -z; git ls-files -oz --exclude-standard; } \
     | xargs -0 -r stat -c %s 2>/dev/null | awk '{s += $1} END {print s + 0}')
-  [ -d .whl ] && used=$((used + $(du -sb .whl | cut -f1)))
+  [ -d .whl ] && used=$((used + $(find .whl -type f -printf '%s\n' | awk '{s += $1} END {print s + 0}')))
   echo $(((64 - 2) * 1024 * 1024 - used))
 }
 

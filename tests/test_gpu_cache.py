@@ -169,3 +169,18 @@ def test_a_merge_past_the_cap_drops_autotune_results_before_programs(tmp_path):
     cache_call("save_compile_cache", tree, tmp_path / "gpu1", out)
     assert "1 entries" in merge_call(tree, out, cap_mib=1)
     assert carried(tree, tmp_path, "gpu2") == {"jit_chunk-old": files["jit_chunk-old"]}
+
+
+@pytest.mark.skipif(not shutil.which("git"), reason="needs git")
+def test_the_room_for_a_cache_is_what_the_checkout_and_wheels_leave(tmp_path):
+    tree = tmp_path / "tree"
+    (tree / ".whl").mkdir(parents=True)
+    subprocess.run(["git", "init", "-q", str(tree)], check=True)
+    (tree / ".gitignore").write_text(".whl/\n.xla_cache/\n")
+    (tree / "tracked").write_bytes(b"x" * 3000)
+    (tree / ".whl" / "a.whl").write_bytes(b"w" * 5000)
+    subprocess.run(["git", "-C", str(tree), "add", "tracked"], check=True)
+    # 64 MiB travel with a call, 2 to spare: the tracked file, the unignored
+    # .gitignore and the wheels take the rest.
+    room = int(script_call("_carry_room", tree))
+    assert room == 62 * 1024 * 1024 - 3000 - len(".whl/\n.xla_cache/\n") - 5000
