@@ -65,13 +65,16 @@ _keep_order() {
     && find . -mindepth 2 -type f -printf '%T@ %p\n' | sort -rn | cut -d' ' -f2-)
 }
 
+# _sum: the sum of the numbers on stdin, one a line (0 for none).
+_sum() { awk '{s += $1} END {print s + 0}'; }
+
 # _carry_room: the bytes a carried cache may take: 64 MiB travel with a call, and the
 # checkout's tracked and unignored files and .whl travel too, with 2 MiB to spare.
 _carry_room() {
   local used
   used=$( { git ls-files -z; git ls-files -oz --exclude-standard; } \
-    | xargs -0 -r stat -c %s 2>/dev/null | awk '{s += $1} END {print s + 0}')
-  [ -d .whl ] && used=$((used + $(find .whl -type f -printf '%s\n' | awk '{s += $1} END {print s + 0}')))
+    | xargs -0 -r stat -c %s 2>/dev/null | _sum)
+  [ -d .whl ] && used=$((used + $(find .whl -type f -printf '%s\n' | _sum)))
   echo $(((64 - 2) * 1024 * 1024 - used))
 }
 
@@ -101,7 +104,7 @@ merge_compile_cache() {
     [ "$size" -le "$cap" ] && break
     # Too large: from the end of that order go entries of about the excess in unpacked
     # bytes, scaled by the pack's ratio (at least one entry); then pack again.
-    total=$(cd "$tmp/cache" && xargs -d '\n' stat -c %s <"$tmp/list" | awk '{s += $1} END {print s}')
+    total=$(cd "$tmp/cache" && xargs -d '\n' stat -c %s <"$tmp/list" | _sum)
     need=$(((size - cap) * total / size + 1))
     (cd "$tmp/cache" && tac "$tmp/list" | xargs -d '\n' stat -c '%s %n') \
       | awk -v need="$need" '{print substr($0, index($0, " ") + 1); got += $1; if (got >= need) exit}' \

@@ -47,6 +47,13 @@ def fill(cache, files):
         (cache / name).write_bytes(data)
 
 
+def carried_in(tree, out, cache, files):
+    """``files`` compiled in ``cache``, packed by a call into ``out`` and brought back."""
+    fill(cache, files)
+    cache_call("save_compile_cache", tree, cache, out)
+    bring_back(out, tree)
+
+
 def bring_back(out, tree):
     """What the caller does with a call's files: they replace .xla_cache/."""
     shutil.rmtree(tree / ".xla_cache", ignore_errors=True)
@@ -80,9 +87,7 @@ def test_past_the_cap_only_this_calls_entries_are_packed(tmp_path):
     tree, out = tmp_path / "tree", tmp_path / "out"
     tree.mkdir(), out.mkdir()
     old = {"old-entry": os.urandom(700 << 10)}
-    fill(tmp_path / "gpu1", old)
-    cache_call("save_compile_cache", tree, tmp_path / "gpu1", out)
-    bring_back(out, tree)
+    carried_in(tree, out, tmp_path / "gpu1", old)
     cache_call("restore_compile_cache", tree, tmp_path / "gpu2", out)
     time.sleep(1.1)  # file times have a resolution of a second on some file systems
     new = {"new-entry": os.urandom(600 << 10)}
@@ -117,9 +122,7 @@ def test_a_merge_keeps_the_carried_entries_and_the_returned_ones(tmp_path):
     tree, out = tmp_path / "tree", tmp_path / "out"
     tree.mkdir(), out.mkdir()
     carried_before = {"h200-chunk": os.urandom(100 << 10), "shared": b"old"}
-    fill(tmp_path / "gpu1", carried_before)
-    cache_call("save_compile_cache", tree, tmp_path / "gpu1", out)
-    bring_back(out, tree)
+    carried_in(tree, out, tmp_path / "gpu1", carried_before)
     returned = {"h100-chunk": os.urandom(100 << 10), "shared": b"new"}
     fill(tmp_path / "gpu2", returned)
     cache_call("save_compile_cache", tree, tmp_path / "gpu2", out)
@@ -148,9 +151,7 @@ def test_a_merge_with_nothing_returned_keeps_the_carried_cache(tmp_path):
     tree, out = tmp_path / "tree", tmp_path / "out"
     tree.mkdir(), out.mkdir()
     files = {"entry": os.urandom(10 << 10)}
-    fill(tmp_path / "gpu1", files)
-    cache_call("save_compile_cache", tree, tmp_path / "gpu1", out)
-    bring_back(out, tree)
+    carried_in(tree, out, tmp_path / "gpu1", files)
     assert "1 entries" in merge_call(tree, tmp_path / "empty")
     assert carried(tree, tmp_path, "gpu2") == files
 
