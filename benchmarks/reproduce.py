@@ -67,6 +67,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     p.add_argument("--eval-every", type=int, default=25_000, help="env steps between evals")
     p.add_argument("--eval-episodes", type=int, default=8)
+    p.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="YAML config overrides for every run (repeatable; later files win; --set wins)",
+    )
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument(
         "--sweep",
@@ -160,7 +167,20 @@ def train_command(args: argparse.Namespace, job: Job, run_dir: Path) -> list[str
         str(run_dir),
         "--resume" if args.resume else "--overwrite",
     ]
-    sets = [
+    for path in args.config:
+        # Absolute: the training processes run in the checkout's root.
+        cmd += ["--config", str(Path(path).resolve())]
+    for s in run_sets(args, job):
+        cmd += ["--set", s]
+    for s in args.sweep:
+        cmd += ["--sweep", s]
+    return cmd
+
+
+def run_sets(args: argparse.Namespace, job: Job) -> list[str]:
+    """The ``--set`` overrides of ``job``'s training process: the protocol's, then the
+    user's (which win)."""
+    return [
         f"train.envs_per_seed={job.envs_per_seed}",
         f"run.eval_every={args.eval_every}",
         f"run.eval_episodes={args.eval_episodes}",
@@ -173,11 +193,30 @@ def train_command(args: argparse.Namespace, job: Job, run_dir: Path) -> list[str
         *QUIET,
         *args.set,
     ]
-    for s in sets:
-        cmd += ["--set", s]
-    for s in args.sweep:
-        cmd += ["--sweep", s]
-    return cmd
+
+
+def config_error(args: argparse.Namespace) -> str | None:
+    """Why some job's training config would be refused, or None: checked before any
+    process starts, so a mistyped field does not end every run a compile later."""
+    from mbvd_jax import cli
+    from mbvd_jax import config as C
+
+    for path in args.config:
+        if not Path(path).is_file():
+            return f"--config {path}: no such file"
+    for job in jobs(args):
+        try:
+            cli.assemble_config(
+                env_name=args.env,
+                algo=job.algo,
+                config_files=args.config,
+                sets=run_sets(args, job),
+                sweeps=args.sweep,
+                extra={"train.seeds": args.seeds, "train.total_steps": args.total_steps},
+            )
+        except C.ConfigError as err:
+            return f"{job.name}: {str(err).splitlines()[0]}"
+    return None
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:
@@ -252,6 +291,10 @@ def main(argv=None) -> int:
     results = Path(args.results) / args.env.replace("|", "_")
     work = Path(args.work) / args.env.replace("|", "_")
     todo = jobs(args)
+    problem = config_error(args)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     if args.resume:
         reasons = [r for r in (resumable(work / job.name) for job in todo) if r]
         if reasons:

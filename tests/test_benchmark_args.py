@@ -177,6 +177,36 @@ def test_reproduce_variants_and_resume_checks(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_reproduce_passes_config_files_and_refuses_bad_ones_before_any_run(
+    tmp_path, capsys, monkeypatch
+):
+    """--config files reach every training process (absolute: they run in the checkout's
+    root), and a missing file or a config the trainer would refuse ends the command in
+    one line, exit 2, before any process starts or any folder is made."""
+    reproduce = _reproduce()
+    monkeypatch.chdir(BENCHMARKS.parent)
+    preset = "configs/presets/mbvd_forecast.yaml"
+    base = ["--env", "halfcheetah_6x1", "--algos", "mbvd", "qmix"]
+    base += ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
+    args = reproduce.parse_args([*base, "--config", preset, "--set", "mbvd.w_kl=0.5"])
+    assert reproduce.config_error(args) is None
+    cmd = reproduce.train_command(args, reproduce.jobs(args)[0], tmp_path / "mbvd")
+    at = cmd.index("--config")
+    assert cmd[at + 1] == str(BENCHMARKS.parent.resolve() / preset)
+    assert cmd.index("mbvd.w_kl=0.5") > at  # --set wins over the file
+    cases = [
+        (["--config", str(tmp_path / "nosuch.yaml")], "nosuch.yaml: no such file"),
+        (["--set", "train.nosuch=1"], "unknown key train.nosuch"),
+        # Valid for MBVD, refused for QMIX: every job is checked.
+        (["--sweep", "mbvd.horizon=1,3"], "qmix: sweep mbvd.horizon: algo qmix has no"),
+    ]
+    for extra, needle in cases:
+        assert reproduce.main([*base, *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
+        assert not (tmp_path / "w").exists() and not (tmp_path / "r").exists()
+
+
 def test_reproduce_stops_every_run_at_once(tmp_path):
     """At the deadline every training process gets its SIGINT at once, not after the
     one before it has finished stopping (here the first takes 2 s to stop)."""
