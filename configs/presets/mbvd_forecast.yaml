@@ -9,8 +9,10 @@
 # the paper's losses and its rollouts drift. On the CPU the TD gradient through
 # the rollout is what keeps its prior from forecasting: with
 # --set mbvd.td_through_prior=false as well, the forecast improves through a run
-# (two seeds; docs/mbvd.md, "The world model in training"). Its returns are GPU
-# plan item 5 (docs/results.md).
+# (two seeds; docs/mbvd.md, "The world model in training"), and so it does on the
+# GPU: at 1M steps (ten seeds, H100) its three-step rollout ends below "nothing
+# changes" in 8 of 10 seeds, its returns still level with the paper's losses
+# (docs/results.md, "the forecast setting without the TD gradient").
 #   python -m mbvd_jax.train --env halfcheetah_6x1 --config configs/presets/mbvd_forecast.yaml
 algo: mbvd
 mbvd:
