@@ -321,7 +321,7 @@ def fixed_mode_case():
 
 
 # Diagnostics added since, outside the loss (tests/test_losses.py checks their values).
-DIAGNOSTICS_SINCE = {"q_tot_agg_swap", "q_tot_state_swap"}
+DIAGNOSTICS_SINCE = {"q_tot_agg_swap", "q_tot_state_swap", "q_tot_agent_slope"}
 
 
 def test_fixed_mode_is_unchanged():

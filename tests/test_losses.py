@@ -118,6 +118,7 @@ def test_learner_td_loss_counts_filled_steps_only():
     assert float(metrics["loss_td"]) == pytest.approx(27.0 / 5.0, rel=1e-6)
     assert float(loss) == pytest.approx(27.0 / 5.0, rel=1e-6)  # VDN: no other terms
     assert float(metrics["q_tot_mean"]) == pytest.approx(15.0 / 5.0, rel=1e-6)
+    assert float(metrics["q_tot_agent_slope"]) == pytest.approx(1.0)  # VDN's sum
     # train.td_lambda = 1: targets are the discounted rewards to the episode's end,
     # bootstrapped there: episode 0 (1 + .5 * 2, 2) = (2, 2), episode 1 (1, 2, 4).
     # Squared errors 1, 16, 1, 1, 1.
@@ -337,6 +338,36 @@ def test_mixer_input_effect_by_hand():
     assert float(out["q_tot_agg_swap"]) == 0.0 and float(out["q_tot_state_swap"]) > 0
 
 
+def test_mixer_agent_slope_by_hand_and_against_a_finite_difference():
+    from mbvd_jax.core.learner import mixer_agent_slope
+    from mbvd_jax.core.networks import QMixer
+
+    class Weighted:  # Q_tot = chosen . v + state: the slope is mean(v) everywhere
+        def apply(self, params, chosen, mixer_in):
+            return chosen @ params["v"] + mixer_in.sum(-1)
+
+    chosen = jnp.asarray(np.random.default_rng(0).standard_normal((3, 2, 4)), jnp.float32)
+    states = jnp.ones((3, 2, 5))
+    mask = jnp.array([[1.0, 1.0], [1.0, 0.0], [0.0, 0.0]])
+    v = {"v": jnp.array([0.5, 1.0, 2.0, 0.5])}
+    assert float(mixer_agent_slope(Weighted(), v, chosen, states, mask)) == pytest.approx(1.0)
+    # QMIX's mixer: the slope is the directional derivative along (1/n, ..., 1/n) on the
+    # filled steps only, and never negative (monotonic).
+    mixer = QMixer(embed_dim=8, hypernet_dim=16)
+    params = mixer.init(jax.random.key(0), chosen, states)
+    states = jnp.asarray(np.random.default_rng(1).standard_normal((3, 2, 5)), jnp.float32)
+    got = float(mixer_agent_slope(mixer, params, chosen, states, mask))
+    eps = 1e-3
+    up = mixer.apply(params, chosen + eps / 4, states)
+    down = mixer.apply(params, chosen - eps / 4, states)
+    numeric = np.asarray((up - down) / (2 * eps), np.float64)
+    want = float((numeric * np.asarray(mask)).sum() / np.asarray(mask).sum())
+    assert got == pytest.approx(want, rel=1e-3) and got > 0
+    # Padding counts for nothing: a different value there leaves the slope as it is.
+    padded = states.at[2].set(100.0)
+    assert float(mixer_agent_slope(mixer, params, chosen, padded, mask)) == pytest.approx(got)
+
+
 @pytest.mark.parametrize("algo", ["mbvd", "qmix_rs", "qmix"])
 def test_the_mixer_input_effect_is_logged_where_there_is_an_aggregate(algo):
     env = CoordinationGame(num_actions=4, episode_limit=4)
@@ -355,6 +386,7 @@ def test_the_mixer_input_effect_is_logged_where_there_is_an_aggregate(algo):
     _, metrics = jax.jit(lambda p: loss_fn(p, p, batch, None, hp, jax.random.key(1), learner))(
         params
     )
+    assert float(metrics["q_tot_agent_slope"]) > 0  # every algorithm's, monotonic
     if algo == "qmix":
         assert "q_tot_agg_swap" not in metrics
     else:

@@ -247,6 +247,9 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     td = td_loss(q_tot, y, mask)
     metrics["loss_td"] = td
     metrics["q_tot_mean"] = masked_mean(q_tot, mask)
+    metrics["q_tot_agent_slope"] = mixer_agent_slope(
+        learner.mixer, params["mixer"], chosen, mixer_state[:-1], mask
+    )
     if s_roll is not None:
         metrics.update(
             mixer_input_effect(learner.mixer, params["mixer"], chosen, states, s_roll, q_tot, mask)
@@ -343,6 +346,31 @@ def mixer_states(states, s_roll):
     """The mixer's state: the global state, with the rollout aggregate concatenated
     where the algorithm has one (MBVD: concat(s_t, s_roll_t)) [T+1, B, S or 2S]."""
     return states if s_roll is None else jnp.concatenate([states, s_roll], axis=-1)
+
+
+def mixer_agent_slope(mixer, mixer_params, chosen, mixer_in, mask):
+    """The mixer's mean slope in the agents' utilities (a diagnostic, no gradient).
+
+    The mean over agents and filled steps of dQ_tot/dQ_a: 1 for VDN's sum, and for
+    QMIX's monotonic mixer how much of a change in the utilities reaches Q_tot. A
+    mixer that explains the TD targets from its own inputs (a state or an aggregate
+    that reveals the reward) can do with a small slope, and then the agents' greedy
+    actions get little of the TD loss's credit.
+
+    Args:
+      chosen: ``[T, B, n]`` the chosen actions' utilities; ``mixer_in``: ``[T, B, D]``
+        the mixer's state input; ``mask``: ``[T, B]``.
+    """
+    sg = jax.lax.stop_gradient
+    params, mixer_in = sg(mixer_params), sg(mixer_in)
+    chosen = sg(chosen)
+    # One forward-mode pass: the directional derivative along (1/n, ..., 1/n).
+    _, slope = jax.jvp(
+        lambda c: mixer.apply(params, c, mixer_in),
+        (chosen,),
+        (jnp.full_like(chosen, 1.0 / chosen.shape[-1]),),
+    )
+    return masked_mean(slope, mask)
 
 
 def mixer_input_effect(mixer, mixer_params, chosen, states, s_roll, q_tot, mask):
