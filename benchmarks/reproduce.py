@@ -14,8 +14,9 @@ the card, the date, the commit, the command, each run's wall time and its
 sustained env steps/s (evaluations included).
 
 The protocol defaults to the paper's (configs/default.yaml) with greedy test
-returns every ``--eval-every`` env steps (8 episodes); ``--set`` passes any
-other config field to every run. Several ``--envs-per-seed`` values train side
+returns every ``--eval-every`` env steps (8 episodes); ``--config`` files and
+``--set`` pass any other config field to every run, and every run's config is
+checked before any process starts. Several ``--envs-per-seed`` values train side
 by side as variants of each algorithm (folders ``<algo>_e<N>``): the faithful
 protocol (one env per seed) against the batched one in one call.
 
