@@ -202,9 +202,11 @@ def config_error(args: argparse.Namespace) -> str | None:
     from mbvd_jax import cli
     from mbvd_jax import config as C
 
-    for path in args.config:
-        if not Path(path).is_file():
-            return f"--config {path}: no such file"
+    try:
+        for path in args.config:  # a file's own error, before any job's
+            C.load_yaml(path)
+    except C.ConfigError as err:
+        return f"--config: {err}"
     for job in jobs(args):
         try:
             cli.assemble_config(

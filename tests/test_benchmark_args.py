@@ -195,7 +195,10 @@ def test_reproduce_passes_config_files_and_refuses_bad_ones_before_any_run(
     assert cmd[at + 1] == str(BENCHMARKS.parent.resolve() / preset)
     assert cmd.index("mbvd.w_kl=0.5") > at  # --set wins over the file
     cases = [
-        (["--config", str(tmp_path / "nosuch.yaml")], "nosuch.yaml: no such file"),
+        (
+            ["--config", str(tmp_path / "nosuch.yaml")],
+            f"--config: config file not found: {tmp_path}/nosuch.yaml",
+        ),
         (["--set", "train.nosuch=1"], "unknown key train.nosuch"),
         # Valid for MBVD, refused for QMIX: every job is checked.
         (["--sweep", "mbvd.horizon=1,3"], "qmix: sweep mbvd.horizon: algo qmix has no"),

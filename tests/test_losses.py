@@ -342,15 +342,15 @@ def test_mixer_agent_slope_by_hand_and_against_a_finite_difference():
     from mbvd_jax.core.learner import mixer_agent_slope
     from mbvd_jax.core.networks import QMixer
 
-    class Weighted:  # Q_tot = chosen . v + state: the slope is mean(v) everywhere
+    class Weighted:  # Q_tot = chosen . v + state: the slope is mean(v) everywhere, not 1
         def apply(self, params, chosen, mixer_in):
             return chosen @ params["v"] + mixer_in.sum(-1)
 
     chosen = jnp.asarray(np.random.default_rng(0).standard_normal((3, 2, 4)), jnp.float32)
     states = jnp.ones((3, 2, 5))
     mask = jnp.array([[1.0, 1.0], [1.0, 0.0], [0.0, 0.0]])
-    v = {"v": jnp.array([0.5, 1.0, 2.0, 0.5])}
-    assert float(mixer_agent_slope(Weighted(), v, chosen, states, mask)) == pytest.approx(1.0)
+    v = {"v": jnp.array([0.5, 1.0, 3.0, 0.5])}
+    assert float(mixer_agent_slope(Weighted(), v, chosen, states, mask)) == pytest.approx(1.25)
     # QMIX's mixer: the slope is the directional derivative along (1/n, ..., 1/n) on the
     # filled steps only, and never negative (monotonic).
     mixer = QMixer(embed_dim=8, hypernet_dim=16)
