@@ -5,16 +5,21 @@
 Run as a script by tests/test_learning.py so that XLA compiles it with its
 optimisation passes (the suite compiles without them, under which this run is
 several times slower). Writes the first iteration's training returns, taken at
-epsilon = 1 (the uniformly random policy, measured in the same run), and the
-greedy test returns of every evaluation. The second argument is ``train.collect``
-(default episodes).
+epsilon = 1 (the uniformly random policy, measured in the same run), and, for
+every chunk, the seeds' mean training return over its iterations with the
+epsilon it ended at. The second argument is ``train.collect`` (default episodes).
+
+The run's score is its own training episodes once epsilon has annealed to 0.05,
+not separate greedy evaluations: on the 2-core CPU the physics compile is most of
+this run's time (about 50 s for each program holding the hopper's step), and an
+evaluation is a second such program; greedy evaluation has its own tests
+(tests/test_evaluate.py, tests/test_program.py).
 """
 
 import json
 import sys
 import time
 
-import jax
 import numpy as np
 
 from mbvd_jax import config as C
@@ -22,7 +27,7 @@ from mbvd_jax.build import make_env
 from mbvd_jax.core.program import make_train
 
 TOTAL = 20_000  # env steps per seed
-EVAL_FROM = 12_000  # greedy evaluations after each chunk from here on
+ANNEAL = TOTAL // 2  # epsilon reaches its floor here
 
 
 def main(out: str, collect: str = "episodes") -> None:
@@ -36,31 +41,34 @@ def main(out: str, collect: str = "episodes") -> None:
                 "envs_per_seed": 8,
                 "batch_size": 8,
                 "buffer_size": 500,
-                "eps_anneal_steps": TOTAL // 2,
+                "eps_anneal_steps": ANNEAL,
                 "target_update_episodes": 50,
                 "collect": collect,
             },
             # A chunk of 5 iterations (8 episodes of at most 50 steps each).
-            "run": {"log_every": 2_000, "eval_episodes": 16},
+            "run": {"log_every": 2_000},
         }
     )
     env = make_env(cfg)
     trainer = make_train(cfg, env)
     ts = trainer.init()
-    first, evals, key = None, [], jax.random.key(7)
+    first, chunks = None, []
     start = time.perf_counter()
     while int(np.min(np.asarray(ts.env_steps))) < TOTAL:
         ts, metrics = trainer.chunk(ts)
+        returns, eps = np.asarray(metrics["train_return"]), np.asarray(metrics["epsilon"])
         if first is None:
-            first = {k: np.asarray(metrics[k])[:, 0].tolist() for k in ("train_return", "epsilon")}
-        steps = int(np.min(np.asarray(ts.env_steps)))
-        if steps >= EVAL_FROM:
-            key, k = jax.random.split(key)
-            returns = np.asarray(trainer.evaluate(ts, k)).mean(axis=1)  # [seeds]
-            evals.append({"env_steps": steps, "test_return": returns.tolist()})
+            first = {"train_return": returns[:, 0].tolist(), "epsilon": eps[:, 0].tolist()}
+        chunks.append(
+            {
+                "env_steps": int(np.min(np.asarray(ts.env_steps))),
+                "train_return": returns.mean(axis=1).tolist(),  # [seeds]
+                "epsilon": eps[:, -1].tolist(),  # [seeds], at the chunk's end
+            }
+        )
     with open(out, "w") as f:
         wall = time.perf_counter() - start
-        json.dump({"first_iteration": first, "evaluations": evals, "wall_s": wall}, f)
+        json.dump({"first_iteration": first, "chunks": chunks, "wall_s": wall}, f)
 
 
 if __name__ == "__main__":
