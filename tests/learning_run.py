@@ -3,11 +3,11 @@
     python tests/learning_run.py OUT.json [episodes|rolling]
 
 Run as a script by tests/test_learning.py so that XLA compiles it with its
-optimisation passes (the suite compiles without them, under which this run is
-several times slower). Writes the first iteration's training returns, taken at
+optimisation passes (the suite compiles without them, under which the hopper's
+step runs about 80x slower). Writes the first iteration's training returns, taken at
 epsilon = 1 (the uniformly random policy, measured in the same run), and, for
 every chunk, the seeds' mean training return over its iterations with the
-epsilon it ended at. The second argument is ``train.collect`` (default episodes).
+epsilon of its last iteration. The second argument is ``train.collect`` (default episodes).
 
 The run's score is its own training episodes once epsilon has annealed to 0.05,
 not separate greedy evaluations: on the 2-core CPU the physics compile is most of
@@ -62,8 +62,10 @@ def main(out: str, collect: str = "episodes") -> None:
         chunks.append(
             {
                 "env_steps": int(np.min(np.asarray(ts.env_steps))),
-                "train_return": returns.mean(axis=1).tolist(),  # [seeds]
-                "epsilon": eps[:, -1].tolist(),  # [seeds], at the chunk's end
+                # [seeds]; under rolling envs an iteration may end no episode of a
+                # run (its mean is NaN then), so the mean is over those that did.
+                "train_return": np.nanmean(returns, axis=1).tolist(),
+                "epsilon": eps[:, -1].tolist(),  # [seeds], the last iteration's
             }
         )
     with open(out, "w") as f:

@@ -1,8 +1,9 @@
 """Learning on a real MuJoCo task: QMIX beats the random policy on hopper_3x1.
 
-About 2.5 minutes on a 2-core CPU. The whole training program runs (MJX
-physics, collection, replay, normalisation, learner, target syncs); a break
-anywhere in it that stops learning fails this test.
+About 3 minutes on a 2-core CPU (177 s alone, 230 s in the suite on
+2026-12-24). The whole training program runs (MJX physics, collection,
+replay, normalisation, learner, target syncs); a break anywhere in it that
+stops learning fails this test.
 """
 
 import json
