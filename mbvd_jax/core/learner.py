@@ -231,7 +231,8 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
             metrics.update(wm_metrics)
     mixer_state = mixer_states(states, s_roll)
 
-    q_tot = learner.mixer.apply(params["mixer"], chosen, mixer_state[:-1])
+    mixer_now = mixer_state[:-1]  # [T, B, D]: the mixer's input at each judged step
+    q_tot = learner.mixer.apply(params["mixer"], chosen, mixer_now)
     next_q_tot = learner.mixer.apply(
         target_params["mixer"], target_chosen, jax.lax.stop_gradient(mixer_state[1:])
     )
@@ -248,7 +249,7 @@ def loss_fn(params, target_params, batch: Episode, norm, hp: HyperParams, key, l
     metrics["loss_td"] = td
     metrics["q_tot_mean"] = masked_mean(q_tot, mask)
     metrics["q_tot_agent_slope"] = mixer_agent_slope(
-        learner.mixer, params["mixer"], chosen, mixer_state[:-1], mask
+        learner.mixer, params["mixer"], chosen, mixer_now, mask
     )
     if s_roll is not None:
         metrics.update(
@@ -361,9 +362,7 @@ def mixer_agent_slope(mixer, mixer_params, chosen, mixer_in, mask):
       chosen: ``[T, B, n]`` the chosen actions' utilities; ``mixer_in``: ``[T, B, D]``
         the mixer's state input; ``mask``: ``[T, B]``.
     """
-    sg = jax.lax.stop_gradient
-    params, mixer_in = sg(mixer_params), sg(mixer_in)
-    chosen = sg(chosen)
+    params, chosen, mixer_in = jax.lax.stop_gradient((mixer_params, chosen, mixer_in))
     # One forward-mode pass: the directional derivative along (1/n, ..., 1/n).
     _, slope = jax.jvp(
         lambda c: mixer.apply(params, c, mixer_in),
