@@ -1,0 +1,81 @@
+algo: mbvd
+env:
+  name: halfcheetah_6x1
+  episode_limit: 1000
+  num_bins: 31
+  obs_k: 1
+  physics: default
+model:
+  hidden_dim: 64
+  mixer_embed_dim: 32
+  hypernet_dim: 64
+  mixer_init: pytorch
+mbvd:
+  horizon: 3
+  latent_per_agent: 8
+  mlp_dim: 128
+  kl_alpha: 0.3
+  posterior_input: target
+  prior_input: sample
+  fa_head: false
+  prior_action_loss: ce
+  w_rc: 1.0
+  w_rc_prior: 1.0
+  w_kl: 1.0
+  w_kl_std: 1.0
+  prior_residual: false
+  td_through_prior: true
+  td_through_encoder: true
+  w_fa: 1.0
+  horizon_mode: fixed
+  max_horizon: 8
+  horizon_target: 3.0
+  horizon_estimate: error
+  ensemble_size: 5
+  w_horizon: 1.0
+train:
+  seeds: 5
+  seed: 0
+  total_steps: 1000000
+  envs_per_seed: 32
+  collect: episodes
+  batch_size: 32
+  remat: false
+  scan_unroll: 0
+  target_scan: auto
+  agent_scan: cell
+  length_buckets: 0
+  update_group: 5
+  buffer_size: 5000
+  lr: 0.0005
+  rms_decay: 0.99
+  rms_eps: 1.0e-05
+  grad_clip: 10.0
+  gamma: 0.99
+  reward_scale: 1.0
+  td_lambda: 0.8
+  target_update_episodes: 200
+  eps_start: 1.0
+  eps_finish: 0.05
+  eps_anneal_steps: 50000
+  normalize: true
+  state_dtype: float32
+run:
+  log_every: 32
+  eval_every: 25000
+  eval_episodes: 8
+  fused_eval: true
+  save_every: 1000000
+  keep_checkpoints: 1
+  save_buffer: true
+  tensorboard: false
+  progress: false
+  compile_cache: /tmp/mbvd_jax_cache
+  devices: 0
+  program_store: false
+sweep:
+  mbvd.horizon:
+  - 1
+  - 3
+  - 5
+  - 8
