@@ -5,15 +5,24 @@ iteration's env steps). Its time is the difference of `wall_time` to the row
 before, and the row logs the steps its collection loop ran (`batch_steps`: the
 whole env batch's sequential steps) and the mean length of its updates' version
 (`update_steps`). An ordinary least-squares fit of the row's time on those, and on
-whether the row played a greedy evaluation, splits a row between collection and
+whether the row played greedy test episodes, splits a row between collection and
 updates:
 
     python benchmarks/row_costs.py results/hopper_3x1/qmix_l08_rolling/metrics.csv
     python benchmarks/row_costs.py results/humanoid_17x1/*/metrics.csv --last 15
 
-A column that is the same in every row (the humanoid's `update_steps`, 250 throughout)
-cannot be told from the intercept and is left out of the fit, named as such. Rows of a
-resumed run whose `wall_time` restarts (a new process) are skipped, as is the first.
+Which rows are fitted:
+- A process's first row holds its compile and its last row the end of the call (an
+  evaluation played on its own, a deadline's stop, the checkpoint): both are left out.
+  A process starts at the file's first row and wherever `wall_time` (seconds since the
+  process started) falls; a resumed process whose first row came later than the
+  previous process's last would not be seen, which a call of minutes never gives.
+- Under `run.fused_eval` (read from the `config.yaml` beside the file) an evaluation
+  logged on a row plays its episodes in the next row's chunk, so that row is the one
+  marked; otherwise the row that logs it.
+- A term that is the same in every row (the humanoid's `update_steps`, 250 throughout)
+  cannot be told from the intercept and is left out, named as such; a row missing a
+  fitted term's value is left out (counted).
 All runs of a program share its rows, so the run axis is reduced: `batch_steps` by its
 maximum (the loop runs to the slowest run), `update_steps` by its mean.
 """
@@ -26,12 +35,30 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 TERMS = ("batch_steps", "update_steps", "evaluation")
 
 
-def row_table(path: Path) -> dict[str, np.ndarray]:
-    """Per-iteration columns of one metrics.csv: ``seconds`` and :data:`TERMS`, [rows]."""
+def _number(text: str | None) -> float:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def fused_evaluations(path: Path) -> bool:
+    """``run.fused_eval`` of the config beside ``path`` (False where there is none)."""
+    config = path.parent / "config.yaml"
+    if not config.is_file():
+        return False
+    data = yaml.safe_load(config.read_text()) or {}
+    return bool((data.get("run") or {}).get("fused_eval", False))
+
+
+def row_table(path: Path, fused: bool | None = None) -> dict[str, np.ndarray]:
+    """Per-iteration columns of one metrics.csv: ``seconds``, ``env_steps`` and
+    :data:`TERMS`, [fitted rows]; ``fused``: ``run.fused_eval`` (None: read beside it)."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
@@ -39,34 +66,33 @@ def row_table(path: Path) -> dict[str, np.ndarray]:
     missing = [c for c in ("run", "wall_time", "batch_steps") if c not in rows[0]]
     if missing:
         raise ValueError(f"{path}: no column {', '.join(missing)} (logged by later versions)")
+    if fused is None:
+        fused = fused_evaluations(path)
     by_run: dict[str, list[dict]] = {}
     for r in rows:
         by_run.setdefault(r["run"], []).append(r)
     runs = sorted(by_run, key=int)
     count = min(len(v) for v in by_run.values())
+    first = by_run[runs[0]][:count]
+    clock = np.array([_number(r["wall_time"]) for r in first])
+    starts = np.zeros(count, bool)
+    starts[0] = True
+    starts[1:] = ~(clock[1:] > clock[:-1])  # the clock fell (or is unreadable): a new process
+    ends = np.append(starts[1:], True)
+    logged = np.array([r.get("test_return", "") != "" for r in first])
+    played = np.append(False, logged[:-1]) if fused else logged
 
-    def number(text: str | None) -> float:
-        try:
-            return float(text)
-        except (TypeError, ValueError):
-            return float("nan")
-
-    out: dict[str, list[float]] = {k: [] for k in ("seconds", *TERMS)}
-    first = by_run[runs[0]]
+    out: dict[str, list[float]] = {k: [] for k in ("seconds", "env_steps", *TERMS)}
     for i in range(1, count):
-        seconds = number(first[i]["wall_time"]) - number(first[i - 1]["wall_time"])
-        if not seconds > 0:  # a resumed process's first row, or an unreadable time
+        if starts[i] or ends[i]:
             continue
-        batch = [number(by_run[k][i].get("batch_steps")) for k in runs]
-        update = [number(by_run[k][i].get("update_steps")) for k in runs]
-        if np.all(np.isnan(batch)):
-            continue
-        out["seconds"].append(seconds)
-        out["batch_steps"].append(float(np.nanmax(batch)))
-        out["update_steps"].append(
-            np.nan if np.all(np.isnan(update)) else float(np.nanmean(update))
-        )
-        out["evaluation"].append(float(first[i].get("test_return", "") != ""))
+        batch = [_number(by_run[k][i].get("batch_steps")) for k in runs]
+        update = [_number(by_run[k][i].get("update_steps")) for k in runs]
+        out["seconds"].append(clock[i] - clock[i - 1])
+        out["env_steps"].append(_number(first[i].get("env_steps")))
+        out["batch_steps"].append(np.nan if np.all(np.isnan(batch)) else np.nanmax(batch))
+        out["update_steps"].append(np.nan if np.all(np.isnan(update)) else np.nanmean(update))
+        out["evaluation"].append(float(played[i]))
     return {k: np.asarray(v, float) for k, v in out.items()}
 
 
@@ -74,23 +100,32 @@ def fit(table: dict[str, np.ndarray]) -> dict:
     """Least squares of ``seconds`` on an intercept and the terms that vary.
 
     Returns ``{"coef": {term: s per unit}, "intercept": s, "r2": float, "constant":
-    [terms left out], "rows": n}``.
+    [terms left out], "rows": rows fitted, "dropped": rows missing a fitted term}``.
     """
-    y = table["seconds"]
-    if len(y) < 3:
-        raise ValueError(f"{len(y)} usable rows: too few to fit")
-    used = [t for t in TERMS if np.all(np.isfinite(table[t])) and np.ptp(table[t]) > 0]
-    x = np.column_stack([np.ones_like(y)] + [table[t] for t in used])
+    used = []
+    for term in TERMS:
+        values = table[term][np.isfinite(table[term])]
+        if values.size and np.ptp(values) > 0:
+            used.append(term)
+    keep = np.all([np.isfinite(table[t]) for t in used], axis=0) if used else None
+    if keep is None:
+        keep = np.ones(table["seconds"].shape, bool)
+    y = table["seconds"][keep]
+    if len(y) < len(used) + 2:
+        raise ValueError(f"{len(y)} usable rows: too few to fit {len(used)} terms")
+    x = np.column_stack([np.ones_like(y)] + [table[t][keep] for t in used])
     beta, *_ = np.linalg.lstsq(x, y, rcond=None)
     residual = y - x @ beta
     total = ((y - y.mean()) ** 2).sum()
-    r2 = 1.0 - (residual**2).sum() / total if total > 0 else float("nan")
+    # An intercept alone explains nothing of the variance: 0 by definition.
+    r2 = 1.0 - (residual**2).sum() / total if used and total > 0 else 0.0
     return {
         "coef": dict(zip(used, beta[1:].tolist(), strict=True)),
         "intercept": float(beta[0]),
         "r2": float(r2),
         "constant": [t for t in TERMS if t not in used],
         "rows": len(y),
+        "dropped": int((~keep).sum()),
     }
 
 
@@ -98,27 +133,29 @@ def describe(path: Path, last: int) -> str:
     table = row_table(path)
     result = fit(table)
     coef = result["coef"]
-    lines = [f"{path}: {result['rows']} rows, R^2 {result['r2']:.3f}"]
+    dropped = f", {result['dropped']} rows missing a term left out" if result["dropped"] else ""
+    lines = [f"{path}: {result['rows']} rows fitted{dropped}, R^2 {result['r2']:.3f}"]
     lines.append(f"  intercept {result['intercept']:.3f} s")
     for term, value in coef.items():
         lines.append(f"  {term}: {value:.5f} s per unit")
     for term in result["constant"]:
-        if np.all(np.isnan(table[term])):
+        values = table[term]
+        if not np.isfinite(values).any():
             lines.append(f"  {term}: not logged")
-        elif np.all(np.isfinite(table[term])):
-            lines.append(f"  {term}: the same in every row ({table[term][0]:g}), in the intercept")
         else:
-            lines.append(f"  {term}: missing in some rows, left out")
+            value = values[np.isfinite(values)][0]
+            lines.append(f"  {term}: the same in every row ({value:g}), in the intercept")
     tail = {k: v[-last:] for k, v in table.items()}
     median = {
-        k: float(np.nanmedian(v)) if np.any(np.isfinite(v)) else np.nan for k, v in tail.items()
+        k: float(np.nanmedian(v)) if np.isfinite(v).any() else np.nan for k, v in tail.items()
     }
     parts = ", ".join(
         f"{term} {median[term]:g} -> {coef[term] * median[term]:.2f} s"
         for term in ("batch_steps", "update_steps")
         if term in coef
     )
-    tail_line = f"  last {len(tail['seconds'])} rows: median {median['seconds']:.2f} s"
+    span = f"from env step {tail['env_steps'][0]:,.0f}" if len(tail["env_steps"]) else ""
+    tail_line = f"  last {len(tail['seconds'])} rows ({span}): median {median['seconds']:.2f} s"
     lines.append(f"{tail_line}; {parts}" if parts else tail_line)
     return "\n".join(lines)
 
@@ -133,7 +170,7 @@ def main(argv=None) -> int:
     for path in args.metrics:
         try:
             print(describe(path, args.last))
-        except (OSError, ValueError) as err:
+        except (OSError, ValueError, yaml.YAMLError) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
     return 0
