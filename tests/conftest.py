@@ -4,35 +4,19 @@
 - XLA:CPU compiles without LLVM's optimisation passes
   (``--xla_backend_optimization_level=0``): the suite is bound by compiles of
   programs that then run for a few steps (on the 2-core CPU the ant's step
-  compiles in 24 s instead of 38 s), with the older fusion emitters, whose code runs
-  fast without those passes. The programs compute the same operations; set XLA_FLAGS
-  with another level to test under it.
+  compiles in 24 s instead of 38 s). The programs compute the same operations;
+  set XLA_FLAGS with another level to test under it.
 - One persistent compilation cache for the whole session (and, through the
   environment, its subprocesses): many tests build the same small programs,
   and on a 2-core CPU each compile costs seconds.
 """
 
 import os
-import subprocess
-import sys
 import tempfile
 
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     level = "--xla_backend_optimization_level=0"
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {level}".strip()
-    # Without LLVM's passes XLA:CPU's newer fusion emitters make slow code: the hopper's
-    # vmapped step runs 17x slower with them (460 against 28 ms, 2-core CPU) for the same
-    # numbers bit for bit, and compiles in the same time. A jaxlib that lacks the flag
-    # aborts on it, so it is tried once in a child process; the workers inherit it.
-    _EMITTERS = "--xla_cpu_use_fusion_emitters=false"
-    _trial = subprocess.run(
-        [sys.executable, "-c", "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"],
-        env={**os.environ, "XLA_FLAGS": f"{os.environ['XLA_FLAGS']} {_EMITTERS}"},
-        capture_output=True,
-        timeout=300,
-    )
-    if _trial.returncode == 0:
-        os.environ["XLA_FLAGS"] = f"{os.environ['XLA_FLAGS']} {_EMITTERS}"
 
 import mbvd_jax  # noqa: F401
 

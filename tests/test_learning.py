@@ -45,11 +45,9 @@ def test_qmix_on_hopper_beats_the_random_policy_by_a_margin(tmp_path, collect):
     out = tmp_path / "learning.json"
     env = dict(os.environ)
     # The suite's XLA_FLAGS turn LLVM's optimisation passes off (conftest.py); without
-    # them the hopper's step runs about 80x slower (2-core CPU), so this run has them,
-    # and XLA's default emitters with them, as a user's run on a CPU.
-    suite_only = ("xla_backend_optimization_level", "xla_cpu_use_fusion_emitters")
+    # them the hopper's step runs about 80x slower (2-core CPU), so this run has them.
     env["XLA_FLAGS"] = " ".join(
-        f for f in env.get("XLA_FLAGS", "").split() if not any(k in f for k in suite_only)
+        f for f in env.get("XLA_FLAGS", "").split() if "xla_backend_optimization_level" not in f
     )
     # -P: the script's folder (tests/) not first on sys.path, so `envs` and
     # `mbvd_jax` come from the checkout as the user's would.
