@@ -29,4 +29,8 @@ python3 benchmarks/reproduce.py --env "$task" --results "$OUT" --deadline "${DEA
   --poll 10 --commit "${COMMIT:-unknown}" --set "run.compile_cache=$JAX_CACHE" "$@" 2>&1 \
   | tee "$OUT/reproduce.log"
 tail -n 3 /tmp/mbvd_reproduce/"$task"/*.log
+# What the rows cost (collection steps, update length, evaluations), from the rows alone.
+for metrics in "$OUT/$task"/*/metrics.csv; do
+  [ -f "$metrics" ] && python3 benchmarks/row_costs.py "$metrics" --last 10 2>&1
+done
 save_compile_cache
