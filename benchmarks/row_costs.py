@@ -13,13 +13,17 @@ updates:
 
 Which rows are fitted:
 - A process's first row holds its compile and its last row the end of the call (an
-  evaluation played on its own, a deadline's stop, the checkpoint): both are left out.
+  evaluation played on its own, a deadline's stop): both are left out. (A checkpoint's
+  save falls in the row after it; the reproductions save only at their end.)
   A process starts at the file's first row and wherever `wall_time` (seconds since the
   process started) falls; a resumed process whose first row came later than the
   previous process's last would not be seen, which a call of minutes never gives.
 - Under `run.fused_eval` (read from the `config.yaml` beside the file) an evaluation
   logged on a row plays its episodes in the next row's chunk, so that row is the one
-  marked; otherwise the row that logs it.
+  marked; otherwise the row that logs it. (One due at a checkpoint plays on its own in
+  the row that logs it, which the shift misplaces; the reproductions save only at
+  their end.) With few evaluation rows their coefficient is little more than those
+  rows' residuals: the count is printed beside it.
 - A term that is the same in every row (the humanoid's `update_steps`, 250 throughout)
   cannot be told from the intercept and is left out, named as such; a row missing a
   fitted term's value is left out (counted).
@@ -53,7 +57,12 @@ def fused_evaluations(path: Path) -> bool:
     if not config.is_file():
         return False
     data = yaml.safe_load(config.read_text()) or {}
-    return bool((data.get("run") or {}).get("fused_eval", False))
+    if not isinstance(data, dict):
+        raise ValueError(f"{config}: expected a mapping of config sections")
+    run = data.get("run") or {}
+    if not isinstance(run, dict):
+        raise ValueError(f"{config}: run: expected a mapping")
+    return bool(run.get("fused_eval", False))
 
 
 def row_table(path: Path, fused: bool | None = None) -> dict[str, np.ndarray]:
@@ -102,14 +111,20 @@ def fit(table: dict[str, np.ndarray]) -> dict:
     Returns ``{"coef": {term: s per unit}, "intercept": s, "r2": float, "constant":
     [terms left out], "rows": rows fitted, "dropped": rows missing a fitted term}``.
     """
-    used = []
-    for term in TERMS:
-        values = table[term][np.isfinite(table[term])]
-        if values.size and np.ptp(values) > 0:
-            used.append(term)
-    keep = np.all([np.isfinite(table[t]) for t in used], axis=0) if used else None
-    if keep is None:
+    keep = np.ones(table["seconds"].shape, bool)
+    used = list(TERMS)
+    # A term is fitted where it varies over the rows that have every fitted term; a
+    # term missing in every row, or constant, leaves the fit (and frees its rows).
+    while True:
+        logged = [t for t in used if np.isfinite(table[t]).any()]
+        keep = np.all([np.isfinite(table[t]) for t in logged], axis=0) if logged else keep
+        varied = [t for t in logged if np.ptp(table[t][keep]) > 0] if keep.any() else []
+        if varied == used:
+            break
+        used = varied
         keep = np.ones(table["seconds"].shape, bool)
+    if used:
+        keep = np.all([np.isfinite(table[t]) for t in used], axis=0)
     y = table["seconds"][keep]
     if len(y) < len(used) + 2:
         raise ValueError(f"{len(y)} usable rows: too few to fit {len(used)} terms")
@@ -137,14 +152,17 @@ def describe(path: Path, last: int) -> str:
     lines = [f"{path}: {result['rows']} rows fitted{dropped}, R^2 {result['r2']:.3f}"]
     lines.append(f"  intercept {result['intercept']:.3f} s")
     for term, value in coef.items():
-        lines.append(f"  {term}: {value:.5f} s per unit")
+        played = int(table[term].sum())
+        count = f" ({played} row{'s' * (played != 1)} played one)" if term == "evaluation" else ""
+        lines.append(f"  {term}: {value:.5f} s per unit{count}")
     for term in result["constant"]:
         values = table[term]
         if not np.isfinite(values).any():
             lines.append(f"  {term}: not logged")
         else:
             value = values[np.isfinite(values)][0]
-            lines.append(f"  {term}: the same in every row ({value:g}), in the intercept")
+            rows = "every row" if np.isfinite(values).all() else "every row that has it"
+            lines.append(f"  {term}: the same in {rows} ({value:g}), in the intercept")
     tail = {k: v[-last:] for k, v in table.items()}
     median = {
         k: float(np.nanmedian(v)) if np.isfinite(v).any() else np.nan for k, v in tail.items()
@@ -167,13 +185,17 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.last < 1:
         parser.error(f"--last must be at least 1, got {args.last}")
+    failed = False
     for path in args.metrics:
         try:
             print(describe(path, args.last))
         except (OSError, ValueError, yaml.YAMLError) as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
-    return 0
+            # One line naming the file, whatever the error's own layout; the next file
+            # is still read.
+            text = " ".join(str(err).split())
+            print(f"error: {text if str(path) in text else f'{path}: {text}'}", file=sys.stderr)
+            failed = True
+    return 2 if failed else 0
 
 
 if __name__ == "__main__":

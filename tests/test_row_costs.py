@@ -125,3 +125,44 @@ def test_a_file_without_the_columns_is_refused_in_one_line(tmp_path, capsys):
     assert row_costs.main([str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "no column batch_steps" in err
+
+
+def test_a_term_not_logged_is_named_and_the_rest_fitted(tmp_path):
+    # The updates' cost is the same in every row (250 steps), as where it is not logged.
+    path = write_metrics(tmp_path / "run", 30, cost, runs=1, update=250.0, missing_at=range(30))
+    result = row_costs.fit(row_costs.row_table(path))
+    assert result["constant"] == ["update_steps"] and result["dropped"] == 0
+    assert result["coef"]["batch_steps"] == pytest.approx(0.016, rel=1e-6)
+    assert result["intercept"] == pytest.approx(0.2 + 0.0017 * 250, abs=1e-6)
+    assert "update_steps: not logged" in row_costs.describe(path, last=5)
+
+
+def test_an_unreadable_clock_starts_a_new_process(tmp_path):
+    path = write_metrics(tmp_path / "run", 30, cost, runs=1)
+    lines = path.read_text().splitlines()
+    head = lines[0].split(",")
+    row = lines[11].split(",")  # data row 10
+    row[head.index("wall_time")] = "nan"
+    lines[11] = ",".join(row)
+    path.write_text("\n".join(lines) + "\n")
+    table = row_costs.row_table(path)
+    # Row 10 has no time and row 11's would be measured from it: each is taken as a
+    # process's start, and rows 0, 9 (before the break) and 29 as starts or ends, so 25
+    # rows are fitted and the fit is unmoved.
+    assert len(table["seconds"]) == 25
+    assert row_costs.fit(table)["r2"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [("run: [1, 2\n", "while parsing"), ("- x\n", "expected a mapping of config sections")],
+)
+def test_a_bad_config_beside_it_is_one_line_naming_the_file(tmp_path, capsys, text, message):
+    good = write_metrics(tmp_path / "good", 30, cost, runs=1)
+    bad = write_metrics(tmp_path / "bad", 30, cost, runs=1)
+    (bad.parent / "config.yaml").write_text(text)
+    assert row_costs.main([str(bad), str(good)]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert err.count("\n") == 0 and message in err and str(bad.parent) in err
+    assert str(good) in captured.out  # the next file is still read
