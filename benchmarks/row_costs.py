@@ -152,8 +152,10 @@ def describe(path: Path, last: int) -> str:
     lines = [f"{path}: {result['rows']} rows fitted{dropped}, R^2 {result['r2']:.3f}"]
     lines.append(f"  intercept {result['intercept']:.3f} s")
     for term, value in coef.items():
-        played = int(table[term].sum())
-        count = f" ({played} row{'s' * (played != 1)} played one)" if term == "evaluation" else ""
+        count = ""
+        if term == "evaluation":
+            played = int(np.nansum(table[term]))
+            count = f" ({played} row{'s' * (played != 1)} played one)"
         lines.append(f"  {term}: {value:.5f} s per unit{count}")
     for term in result["constant"]:
         values = table[term]
