@@ -39,16 +39,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import yaml
+
+from mbvd_jax import config as C
+from mbvd_jax.plot import cell_number
 
 TERMS = ("batch_steps", "update_steps", "evaluation")
-
-
-def _number(text: str | None) -> float:
-    try:
-        return float(text)
-    except (TypeError, ValueError):
-        return float("nan")
 
 
 def fused_evaluations(path: Path) -> bool:
@@ -56,10 +51,7 @@ def fused_evaluations(path: Path) -> bool:
     config = path.parent / "config.yaml"
     if not config.is_file():
         return False
-    data = yaml.safe_load(config.read_text()) or {}
-    if not isinstance(data, dict):
-        raise ValueError(f"{config}: expected a mapping of config sections")
-    run = data.get("run") or {}
+    run = C.load_yaml(config).get("run") or {}
     if not isinstance(run, dict):
         raise ValueError(f"{config}: run: expected a mapping")
     return bool(run.get("fused_eval", False))
@@ -83,7 +75,7 @@ def row_table(path: Path, fused: bool | None = None) -> dict[str, np.ndarray]:
     runs = sorted(by_run, key=int)
     count = min(len(v) for v in by_run.values())
     first = by_run[runs[0]][:count]
-    clock = np.array([_number(r["wall_time"]) for r in first])
+    clock = np.array([cell_number(r["wall_time"]) for r in first])
     starts = np.zeros(count, bool)
     starts[0] = True
     starts[1:] = ~(clock[1:] > clock[:-1])  # the clock fell (or is unreadable): a new process
@@ -95,10 +87,10 @@ def row_table(path: Path, fused: bool | None = None) -> dict[str, np.ndarray]:
     for i in range(1, count):
         if starts[i] or ends[i]:
             continue
-        batch = [_number(by_run[k][i].get("batch_steps")) for k in runs]
-        update = [_number(by_run[k][i].get("update_steps")) for k in runs]
+        batch = [cell_number(by_run[k][i].get("batch_steps")) for k in runs]
+        update = [cell_number(by_run[k][i].get("update_steps")) for k in runs]
         out["seconds"].append(clock[i] - clock[i - 1])
-        out["env_steps"].append(_number(first[i].get("env_steps")))
+        out["env_steps"].append(cell_number(first[i].get("env_steps")))
         out["batch_steps"].append(np.nan if np.all(np.isnan(batch)) else np.nanmax(batch))
         out["update_steps"].append(np.nan if np.all(np.isnan(update)) else np.nanmean(update))
         out["evaluation"].append(float(played[i]))
@@ -111,20 +103,20 @@ def fit(table: dict[str, np.ndarray]) -> dict:
     Returns ``{"coef": {term: s per unit}, "intercept": s, "r2": float, "constant":
     [terms left out], "rows": rows fitted, "dropped": rows missing a fitted term}``.
     """
-    keep = np.ones(table["seconds"].shape, bool)
-    used = list(TERMS)
-    # A term is fitted where it varies over the rows that have every fitted term; a
-    # term missing in every row, or constant, leaves the fit (and frees its rows).
-    while True:
-        logged = [t for t in used if np.isfinite(table[t]).any()]
-        keep = np.all([np.isfinite(table[t]) for t in logged], axis=0) if logged else keep
-        varied = [t for t in logged if np.ptp(table[t][keep]) > 0] if keep.any() else []
-        if varied == used:
-            break
-        used = varied
-        keep = np.ones(table["seconds"].shape, bool)
-    if used:
-        keep = np.all([np.isfinite(table[t]) for t in used], axis=0)
+    all_rows = np.ones(table["seconds"].shape, bool)
+
+    def has(terms):  # the rows holding a value of every term named
+        return np.all([np.isfinite(table[t]) for t in terms], axis=0) if terms else all_rows
+
+    def varies(term, rows):
+        values = table[term][rows]
+        return values.size > 0 and np.ptp(values) > 0
+
+    # A term is fitted where it varies among the rows it was logged in, and then among
+    # the rows that hold every such term; one missing or constant is left out.
+    used = [t for t in TERMS if varies(t, has([t]))]
+    used = [t for t in used if varies(t, has(used))]
+    keep = has(used)
     y = table["seconds"][keep]
     if len(y) < len(used) + 2:
         raise ValueError(f"{len(y)} usable rows: too few to fit {len(used)} terms")
@@ -166,15 +158,13 @@ def describe(path: Path, last: int) -> str:
             rows = "every row" if np.isfinite(values).all() else "every row that has it"
             lines.append(f"  {term}: the same in {rows} ({value:g}), in the intercept")
     tail = {k: v[-last:] for k, v in table.items()}
-    median = {
-        k: float(np.nanmedian(v)) if np.isfinite(v).any() else np.nan for k, v in tail.items()
-    }
+    median = {k: float(np.nanmedian(tail[k])) for k in ("seconds", *coef)}
     parts = ", ".join(
         f"{term} {median[term]:g} -> {coef[term] * median[term]:.2f} s"
         for term in ("batch_steps", "update_steps")
         if term in coef
     )
-    span = f"from env step {tail['env_steps'][0]:,.0f}" if len(tail["env_steps"]) else ""
+    span = f"from env step {tail['env_steps'][0]:,.0f}"
     tail_line = f"  last {len(tail['seconds'])} rows ({span}): median {median['seconds']:.2f} s"
     lines.append(f"{tail_line}; {parts}" if parts else tail_line)
     return "\n".join(lines)
@@ -191,7 +181,7 @@ def main(argv=None) -> int:
     for path in args.metrics:
         try:
             print(describe(path, args.last))
-        except (OSError, ValueError, yaml.YAMLError) as err:
+        except (OSError, ValueError) as err:
             # One line naming the file, whatever the error's own layout; the next file
             # is still read.
             text = " ".join(str(err).split())

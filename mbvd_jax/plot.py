@@ -45,7 +45,8 @@ class Curve:
     runs: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
 
 
-def _number(text: str) -> float:
+def cell_number(text: str | None) -> float:
+    """A metrics.csv cell as a float; NaN where it is empty or missing."""
     try:
         return float(text)
     except (TypeError, ValueError):
@@ -74,12 +75,12 @@ def read_test_returns(
             raise UsageError(f"{metrics} lacks the column(s) {', '.join(sorted(missing))}")
         points: dict[tuple[str, ...], dict[str, list[tuple[float, float]]]] = {}
         for row in reader:
-            ret = _number(row[column])
+            ret = cell_number(row[column])
             if math.isnan(ret):
                 continue
             point = tuple(row[k] for k in sweep_keys)
             points.setdefault(point, {}).setdefault(row["run"], []).append(
-                (_number(row["env_steps"]), ret)
+                (cell_number(row["env_steps"]), ret)
             )
     if not points:
         raise UsageError(f"{metrics} has no {METRICS[column]}s yet (no evaluation was logged)")

@@ -155,7 +155,7 @@ def test_an_unreadable_clock_starts_a_new_process(tmp_path):
 
 @pytest.mark.parametrize(
     "text, message",
-    [("run: [1, 2\n", "while parsing"), ("- x\n", "expected a mapping of config sections")],
+    [("run: [1, 2\n", "malformed YAML in"), ("- x\n", "expected a mapping at the top level")],
 )
 def test_a_bad_config_beside_it_is_one_line_naming_the_file(tmp_path, capsys, text, message):
     good = write_metrics(tmp_path / "good", 30, cost, runs=1)
